@@ -1,0 +1,1 @@
+"""The udp-edge tag wire protocol (spec, codec, C reference and test vectors)."""

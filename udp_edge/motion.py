@@ -1,0 +1,271 @@
+"""SMPL-24 motion clips and loaders for the formats users have.
+
+``load_motion(path)`` dispatches on the file:
+
+* ``.bvh`` / ``.bvh.xz``: any hierarchy of a known rig (cgspeed Daz 43-joint, CC3 with or without
+  ``RL_BoneRoot``, cgspeed CMU 31-joint), retargeted to SMPL-24 (:mod:`udp_edge.retarget`);
+* ``.txt`` / ``.txt.xz``: DeepMimic humanoid3d JSON or the CMU exp-map CSV (:mod:`udp_edge.mocap_formats`);
+* ``.npz``: AMASS (SMPL+H ``poses (N, 156)`` or SMPL-X stage-ii ``(N, 165)``, Z-up) or this project's own
+  npz (AMASS keys, ``up_axis = 'y'``), written by :func:`save_motion`.
+
+Every loaded clip is y-up, metres, resampled to ``fps`` (60 by default; slerp for rotations).
+Mocap sources are placed on a floor at y = 0 (see :data:`FOOT_JOINT_HEIGHT`).
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from . import bvh as _bvh
+from .mocap_formats import SourceClip, read_deepmimic, read_expmap, read_text
+from .retarget import RIG_MAPS, detect_bvh_rig, retarget, source_fk
+from .rotations import (axis_angle_to_matrix, matrix_to_axis_angle, resample_grid, resample_rotations,
+                        rotation_between)
+from .skeleton import NUM_JOINTS, REST_JOINTS, Skeleton, forward_kinematics
+
+# Height of the SMPL foot (toe-base) joints above the sole when standing, m (approximate; from the
+# neutral rest pose, toe joint about 4.5 cm above the lowest foot vertex).
+FOOT_JOINT_HEIGHT = 0.045
+# AMASS is Z-up; (x, y, z) -> (x, z, -y) brings it to the y-up frame (udp_reference_spec.md §9).
+ZUP_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_BVH_UNITS = {"daz_hip43": 0.01, "cc3": 0.01, "cmu31": 0.0254 / 0.45, "smpl24": 1.0}
+
+
+@dataclass
+class Motion:
+    """An SMPL-24 motion clip.
+
+    ``local_rot (T, 24, 3, 3)`` (joint 0 = global root orientation), ``root_pos (T, 3)`` pelvis joint
+    position (m, y-up), ``fps``, ``name``, and optional body shape: SMPL ``betas (10,)`` and/or a scaled
+    :class:`Skeleton`.
+    """
+
+    local_rot: np.ndarray
+    root_pos: np.ndarray
+    fps: float = 60.0
+    name: str = "motion"
+    betas: np.ndarray | None = None
+    skeleton: Skeleton | None = None
+
+    def __post_init__(self):
+        self.local_rot = np.asarray(self.local_rot, dtype=np.float64)
+        self.root_pos = np.asarray(self.root_pos, dtype=np.float64)
+        T = self.local_rot.shape[0]
+        if self.local_rot.shape != (T, NUM_JOINTS, 3, 3):
+            raise ValueError(f"Motion {self.name!r}: local_rot must be (T, 24, 3, 3), got {self.local_rot.shape}")
+        if self.root_pos.shape != (T, 3):
+            raise ValueError(f"Motion {self.name!r}: root_pos must be ({T}, 3), got {self.root_pos.shape}")
+        if self.fps <= 0:
+            raise ValueError(f"Motion {self.name!r}: fps must be > 0, got {self.fps}")
+
+    def __len__(self) -> int:
+        return self.local_rot.shape[0]
+
+    @property
+    def num_frames(self) -> int:
+        return len(self)
+
+    @property
+    def offsets(self) -> np.ndarray:
+        return (self.skeleton or Skeleton.neutral()).offsets
+
+    def fk(self):
+        """``(global_rot (T, 24, 3, 3), joints (T, 24, 3))``."""
+        return forward_kinematics(self.local_rot, self.root_pos, self.offsets)
+
+    def axis_angle(self) -> np.ndarray:
+        """``(T, 72)`` SMPL pose vector."""
+        return matrix_to_axis_angle(self.local_rot).reshape(len(self), 72)
+
+    def resample(self, fps: float) -> "Motion":
+        if abs(fps - self.fps) < 1e-9:
+            return self
+        _, i0, i1, w = resample_grid(len(self), self.fps, fps)
+        rot = resample_rotations(self.local_rot, self.fps, fps)
+        pos = (1 - w)[:, None] * self.root_pos[i0] + w[:, None] * self.root_pos[i1]
+        return replace(self, local_rot=rot, root_pos=pos, fps=fps)
+
+    def slice(self, start: int, stop: int | None = None) -> "Motion":
+        return replace(self, local_rot=self.local_rot[start:stop], root_pos=self.root_pos[start:stop])
+
+
+# ---------------------------------------------------------------------------------------------- loading
+
+def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0) -> Motion:
+    """Load any supported motion file as a y-up SMPL-24 :class:`Motion` at ``fps`` (None: the source rate).
+
+    ``source_fps`` overrides the file's own frame time (use it where the header is known to be wrong).
+    Without it, an ``index.csv`` (columns ``path, fps``) in a parent folder supplies the true rate for
+    files it lists, as in ``../shared/data/mocap``.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such motion file")
+    if source_fps is None:
+        source_fps = _index_fps(path)
+    suffixes = [s.lower() for s in path.suffixes]
+    stem = suffixes[-2] if suffixes and suffixes[-1] == ".xz" and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
+    name = path.name.split(".")[0]
+    if stem == ".npz":
+        motion = _from_npz(path, name)
+        if source_fps is not None:
+            motion = replace(motion, fps=float(source_fps))
+    elif stem in (".bvh", ".txt", ".json", ".csv"):
+        clip, rest_offsets = read_source(path)
+        motion = _from_source_clip(clip, source_fps, name, str(path), rest_offsets)
+    else:
+        raise ValueError(f"{path}: unsupported motion format {''.join(path.suffixes)!r}; "
+                         "expected .bvh[.xz], .npz (AMASS or udp-edge), DeepMimic .txt[.xz] or exp-map .txt[.xz]")
+    return motion if fps is None else motion.resample(fps)
+
+
+def _index_fps(path: Path) -> float | None:
+    for d in list(path.resolve().parents)[:4]:
+        idx = d / "index.csv"
+        if idx.is_file():
+            rel = path.resolve().relative_to(d).as_posix()
+            with open(idx, newline="") as f:
+                for row in csv.DictReader(f):
+                    if row.get("path") == rel and row.get("fps"):
+                        return float(row["fps"])
+            return None
+    return None
+
+
+def _up_rotation(P: np.ndarray, jmap: dict[int, int]) -> np.ndarray:
+    """Rotation that turns the clip's median foot-to-head direction into +y (handles Z-up rigs)."""
+    up = np.median(P[:, jmap[15 if 15 in jmap else 12]] - 0.5 * (P[:, jmap[4]] + P[:, jmap[5]]), axis=0)
+    axis = np.zeros(3)
+    k = int(np.argmax(np.abs(up)))
+    axis[k] = np.sign(up[k])
+    return rotation_between(axis, np.array([0.0, 1.0, 0.0]))
+
+
+def read_source(path) -> tuple[SourceClip, np.ndarray | None]:
+    """The source skeleton of a mocap file as stored (before retargeting) and its BVH rest offsets."""
+    path = Path(path)
+    suffixes = [s.lower() for s in path.suffixes]
+    if ".bvh" in suffixes:
+        data = _bvh.read_bvh(path)
+        rig = detect_bvh_rig(data.names, str(path))
+        rot, trans = data.local_transforms()
+        # cgspeed files prepend a synthetic T-pose with zero root rotation; drop it.
+        rcols = [i for i, c in enumerate(data.channels[0]) if c.endswith("rotation")]
+        drop = rig in ("daz_hip43", "cmu31") and len(data.motion) > 1 and bool(np.all(np.abs(data.motion[0, rcols]) < 1e-9))
+        return SourceClip(data.names, data.parents, rot, trans, data.fps, rig, _BVH_UNITS[rig], drop), data.offsets
+    text = read_text(path)
+    clip = read_deepmimic(path, text) if text.lstrip()[:1] == "{" else read_expmap(path, text)
+    return clip, None
+
+
+def source_world(clip: SourceClip) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World rotations ``(T, J, 3, 3)``, positions ``(T, J, 3)`` (m, y-up, synthetic frame 0 dropped) of a
+    source clip, and the up-axis rotation applied."""
+    rot, trans = clip.local_rot, clip.local_trans
+    if clip.drop_first and len(rot) > 1:
+        rot, trans = rot[1:], trans[1:]
+    G, P = source_fk(clip.parents, rot, trans * clip.unit_m)
+    jmap = {j: clip.names.index(n) for j, n in RIG_MAPS[clip.rig].items() if n is not None and n in clip.names}
+    U = _up_rotation(P, jmap)
+    return U @ G, P @ U.T, U
+
+
+def _from_source_clip(clip: SourceClip, source_fps: float | None, name: str, source: str,
+                      rest_trans: np.ndarray | None = None) -> Motion:
+    if len(clip.local_rot) - int(clip.drop_first) < 2:
+        raise ValueError(f"{source}: needs at least 2 motion frames, got {len(clip.local_rot) - int(clip.drop_first)}")
+    fps = float(source_fps or clip.fps)
+    G, P, U = source_world(clip)
+    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(P))):
+        raise ValueError(f"{source}: non-finite values in the motion data")
+    jmap_names = RIG_MAPS[clip.rig]
+    rest = None
+    if rest_trans is not None:
+        J = len(clip.names)
+        Gr, Pr = source_fk(clip.parents, np.broadcast_to(np.eye(3), (1, J, 3, 3)), rest_trans[None] * clip.unit_m)
+        rest = (U @ Gr[0], Pr[0] @ U.T)
+    own = clip.rig == "smpl24"  # our own SMPL BVH: already SMPL-sized and placed, keep it exact
+    local, root = retarget(G, P, clip.names, jmap_names, rest=rest, source=source, scale_translation=not own)
+    motion = Motion(local, root, fps, name)
+    return motion if own else place_on_floor(motion)
+
+
+def place_on_floor(motion: Motion, percentile: float = 5.0) -> Motion:
+    """Shift ``root_pos`` vertically so the feet stand on y = 0.
+
+    The floor is the ``percentile``-th percentile of the per-frame lowest foot joint, so brief
+    foot-skating below the floor or jumps do not move it.
+    """
+    _, joints = motion.fk()
+    lowest = joints[:, [7, 8, 10, 11], 1].min(axis=1)
+    shift = FOOT_JOINT_HEIGHT - np.percentile(lowest, percentile)
+    return replace(motion, root_pos=motion.root_pos + [0.0, shift, 0.0])
+
+
+# ------------------------------------------------------------------------------------------------ npz
+
+def _npz_scalar(d, key, default=None):
+    if key not in d:
+        return default
+    v = d[key]
+    return v.item() if getattr(v, "shape", None) == () else v
+
+
+def _from_npz(path: Path, name: str) -> Motion:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except ValueError as e:
+        raise ValueError(f"{path}: npz holds pickled objects, which are never loaded ({e})") from e
+    keys = set(d)
+    if "poses" not in keys or "trans" not in keys:
+        raise ValueError(f"{path}: npz needs 'poses' and 'trans' (AMASS keys); found {sorted(keys)}")
+    poses = np.asarray(d["poses"], dtype=np.float64)
+    trans = np.asarray(d["trans"], dtype=np.float64)
+    fr = _npz_scalar(d, "mocap_framerate", _npz_scalar(d, "mocap_frame_rate"))
+    if fr is None:
+        raise ValueError(f"{path}: npz lacks 'mocap_framerate' / 'mocap_frame_rate'")
+    if poses.ndim != 2 or trans.shape != (poses.shape[0], 3):
+        raise ValueError(f"{path}: 'poses' must be (N, D) and 'trans' (N, 3); got {poses.shape} and {trans.shape}")
+    N = poses.shape[0]
+    up = str(_npz_scalar(d, "up_axis", "z"))
+    betas = np.asarray(d["betas"], dtype=np.float64)[:10] if "betas" in keys else None
+    if poses.shape[1] == 72:
+        aa = poses.reshape(N, 24, 3)
+    elif poses.shape[1] == 156:  # SMPL+H: 22 body joints, hand joints 22 (left_index1) and 37 (right_index1)
+        p = poses.reshape(N, 52, 3)
+        aa = np.concatenate([p[:, :22], p[:, 22:23], p[:, 37:38]], 1)
+    elif poses.shape[1] == 165:  # SMPL-X: root, 21 body, jaw, 2 eyes, 15+15 hand joints
+        p = poses.reshape(N, 55, 3)
+        aa = np.concatenate([p[:, :22], p[:, 25:26], p[:, 40:41]], 1)
+    else:
+        raise ValueError(f"{path}: 'poses' has {poses.shape[1]} values per frame; expected 72, 156 (SMPL+H) or 165 (SMPL-X)")
+    local = axis_angle_to_matrix(aa)
+    # AMASS 'trans' is smplx transl: the pelvis sits at transl + J0 (rotation is about the pelvis).
+    pelvis = trans + REST_JOINTS[0]
+    if up == "z":
+        local[:, 0] = ZUP_TO_YUP @ local[:, 0]
+        pelvis = (trans + REST_JOINTS[0]) @ ZUP_TO_YUP.T
+    elif up != "y":
+        raise ValueError(f"{path}: field 'up_axis': expected 'y' or 'z', got {up!r}")
+    nm = str(_npz_scalar(d, "name", name))
+    return Motion(local, pelvis, float(fr), nm, betas)
+
+
+def save_motion(path, motion: Motion, gender: str = "neutral") -> None:
+    """Write the project's npz: AMASS keys (``poses (T, 72)``, ``trans``, ``betas``, ``mocap_framerate``,
+    ``gender``) in the y-up frame, marked ``up_axis = 'y'``. ``trans`` follows smplx (pelvis − J0)."""
+    betas = motion.betas if motion.betas is not None else np.zeros(10)
+    np.savez(
+        path,
+        poses=motion.axis_angle().astype(np.float64),
+        trans=(motion.root_pos - REST_JOINTS[0]).astype(np.float64),
+        betas=np.asarray(betas, dtype=np.float64),
+        mocap_framerate=np.float64(motion.fps),
+        gender=np.str_(gender),
+        up_axis=np.str_("y"),
+        name=np.str_(motion.name),
+    )
