@@ -20,3 +20,26 @@ def random_rotations(rng, shape):
     v = rng.normal(size=tuple(shape) + (3,))
     v = v / np.linalg.norm(v, axis=-1, keepdims=True) * rng.uniform(0, np.pi, tuple(shape))[..., None]
     return axis_angle_to_matrix(v)
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """build-data -> train (tiny config, CPU) -> export -> model dir; shared by the model and runtime tests."""
+    from export.data import build_dataset
+    from export.models import CONFIGS
+    from export.onnx import export_model, load_run
+    from export.train import train
+    from udp_edge.motion import save_motion
+    from udp_edge.procedural import generate
+
+    root = tmp_path_factory.mktemp("tiny")
+    src = root / "src"
+    src.mkdir()
+    for i, kind in enumerate(["walk", "arms", "squat", "turn", "mix", "walk", "mix", "squat"]):
+        save_motion(src / f"clip{i}.npz", generate(kind, seconds=5.0, seed=i))
+    build_dataset(None, root / "data", amass=src, progress=False)
+    rec = train(CONFIGS["tiny"], root / "data", root / "run", steps=30, batch=8, val_every=15, progress=False)
+    model, ck = load_run(root / "run")
+    export_model(model, root / "model", {"test": True, **ck})
+    return {"root": root, "data": root / "data", "run": root / "run", "model_dir": root / "model", "model": model,
+            "last": rec}

@@ -269,3 +269,14 @@ def save_motion(path, motion: Motion, gender: str = "neutral") -> None:
         up_axis=np.str_("y"),
         name=np.str_(motion.name),
     )
+
+
+_MIRROR = np.diag([-1.0, 1.0, 1.0])
+
+
+def mirror_motion(motion: Motion) -> Motion:
+    """Left/right mirror (x -> −x): ``R' = M R M`` with left and right joints swapped."""
+    from .skeleton import MIRROR_JOINTS
+
+    rot = _MIRROR @ motion.local_rot[:, MIRROR_JOINTS] @ _MIRROR
+    return replace(motion, local_rot=rot, root_pos=motion.root_pos @ _MIRROR, name=f"{motion.name}_mirror")

@@ -120,17 +120,28 @@ def pairwise_distances(p: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p[..., :, None, :] - p[..., None, :, :], axis=-1)
 
 
+def clean_readings(motion: Motion, placement: Placement | None = None):
+    """Noise-free ``(positions (T, 6, 3), ori (T, 6, 3, 3), acc (T, 6, 3))`` of a motion."""
+    placement = placement or DEFAULT_PLACEMENT
+    g, j = motion.fk()
+    pos = placement.sensor_positions(g, j)
+    return pos, placement.sensor_orientations(g), finite_difference_acc(pos, motion.fps)
+
+
 def synthesize(motion: Motion, placement: Placement | None = None, noise: NoiseModel | str | None = None,
                seed: int = 0) -> SensorSequence:
     """Sensor readings for ``motion``; deterministic for a given ``seed``."""
-    placement = placement or DEFAULT_PLACEMENT
+    pos, ori, acc = clean_readings(motion, placement)
+    return apply_noise(pos, ori, acc, motion.fps, noise, np.random.default_rng(seed))
+
+
+def apply_noise(pos: np.ndarray, ori: np.ndarray, acc: np.ndarray, fps: float = 60.0,
+                noise: NoiseModel | str | float | None = None, rng: np.random.Generator | None = None) -> SensorSequence:
+    """Turn clean ``pos (T, 6, 3)``, ``ori (T, 6, 3, 3)``, ``acc (T, 6, 3)`` into noisy tag readings."""
     noise = NoiseModel.preset(noise) if isinstance(noise, (str, int, float)) else (noise or NoiseModel())
-    rng = np.random.default_rng(seed)
-    g, j = motion.fk()
-    T = len(motion)
-    pos = placement.sensor_positions(g, j)
-    ori = placement.sensor_orientations(g).copy()
-    acc = finite_difference_acc(pos, motion.fps)
+    rng = rng or np.random.default_rng(0)
+    T = pos.shape[0]
+    ori = ori.copy()
     if noise.acc_std > 0:
         acc = acc + rng.normal(0.0, noise.acc_std, acc.shape)
     if noise.ori_bias_std > 0 or noise.ori_std > 0:
@@ -162,4 +173,4 @@ def synthesize(motion: Motion, placement: Placement | None = None, noise: NoiseM
     tag_valid = tag_ok_s[sample_of_frame]
     acc[~tag_valid] = np.nan
     ori[~tag_valid] = np.nan
-    return SensorSequence(acc, ori, d, m, tag_valid, pos, motion.fps)
+    return SensorSequence(acc, ori, d, m, tag_valid, pos, fps)

@@ -1,0 +1,199 @@
+"""Training data: clips from ../shared/data/mocap (and AMASS) -> per-clip arrays; windows with augmentation.
+
+``python -m export.data --mocap ../shared/data/mocap [--amass DIR] --out data/cmu`` writes
+``clips/*.npz`` (float32: 6D pose, pelvis position, clean sensor positions/orientations/accelerations, for
+the clip and its mirror) and ``meta.json`` (split by CMU take, provenance, licence, attribution).
+Sensors are synthesized once here; windows then add yaw, body-scale and sensor-noise augmentation.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from udp_edge.features import MOTION_DIM, imu_features, motion_to_vector
+from udp_edge.layout import LayoutState, spatial_layout
+from udp_edge.motion import Motion, load_motion, mirror_motion
+from udp_edge.rotations import axis_angle_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix
+from udp_edge.synthesis import NoiseModel, apply_noise, clean_readings
+
+ATTRIBUTION = ("The data used in this project was obtained from mocap.cs.cmu.edu. "
+               "The database was created with funding from NSF EIA-0196217.")
+CMU_LICENCE = ("CMU: free for use in research projects; may be included in commercially-sold products, "
+               "but not resold directly, even in converted form.")
+
+
+def take_key(row: dict) -> str:
+    """CMU take id (``SS_TT``) so the same take in several conversions lands in one split."""
+    desc, path = row.get("description", ""), row["path"]
+    m = re.search(r"CMU (\d+)_(\d+)", desc)
+    if m:
+        return f"{int(m.group(1)):02d}_{int(m.group(2)):02d}"
+    m = re.search(r"/(\d+)_(\d+)\.", path)
+    if m:
+        return f"{int(m.group(1)):02d}_{int(m.group(2)):02d}"
+    m = re.search(r"salsa/(\d+)\.", path)
+    if m:  # files NN and NN+15 are the two partners of one take (SOURCES.md)
+        return f"salsa_{(int(m.group(1)) - 1) % 15:02d}"
+    return path
+
+
+def is_validation(key: str, fraction: float = 0.1) -> bool:
+    h = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16)
+    return (h % 1000) < fraction * 1000
+
+
+def clip_arrays(m: Motion) -> dict:
+    pos, ori, acc = clean_readings(m)
+    return {
+        "pose6d": motion_to_vector(m.local_rot, m.root_pos)[:, :144].astype(np.float32),
+        "root": m.root_pos.astype(np.float32),
+        "pos": pos.astype(np.float32),
+        "ori": ori.astype(np.float32),
+        "acc": acc.astype(np.float32),
+    }
+
+
+def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_frames: int = 60,
+                  limit: int | None = None, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out = Path(out)
+    (out / "clips").mkdir(parents=True, exist_ok=True)
+    items = []
+    if mocap is not None:
+        with open(Path(mocap) / "index.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                if "not a motion clip" in row["description"]:
+                    continue
+                items.append((Path(mocap) / row["path"], take_key(row), row["source"]))
+    if amass is not None:
+        for p in sorted(Path(amass).rglob("*.npz")):
+            if p.name.endswith(("shape.npz", "_stagei.npz")):
+                continue
+            items.append((p, str(p.relative_to(amass)), "amass"))
+    items = items[:limit] if limit else items
+    clips = []
+    for path, key, source in tqdm(items, desc="clips", disable=not progress):
+        m = load_motion(path)
+        if len(m) < min_frames:
+            continue
+        name = re.sub(r"[^A-Za-z0-9_]+", "_", str(path.relative_to(path.parents[2]) if len(path.parents) > 2 else path.name))
+        split = "val" if is_validation(key) else "train"
+        for variant, mm in (("orig", m), ("mirror", mirror_motion(m))):
+            np.savez(out / "clips" / f"{name}_{variant}.npz", **clip_arrays(mm))
+            clips.append({"file": f"clips/{name}_{variant}.npz", "source": source, "path": str(path), "take": key,
+                          "split": split, "frames": len(mm), "variant": variant})
+    if clips and not any(c["split"] == "val" for c in clips):
+        for c in clips:  # tiny datasets: keep one take out for validation
+            if c["take"] == clips[-1]["take"]:
+                c["split"] = "val"
+    meta = {"fps": 60, "clips": clips, "attribution": ATTRIBUTION, "licence": CMU_LICENCE,
+            "sources": sorted({c["source"] for c in clips})}
+    (out / "meta.json").write_text(json.dumps(meta, indent=1))
+    return meta
+
+
+@dataclass
+class Batch:
+    x_imu: np.ndarray  # (B, W, 108)
+    layout: np.ndarray  # (B, W, 6, 3)
+    mirrored: np.ndarray  # (B, W, 6, 3)
+    target: np.ndarray  # (B, N, 147)
+    history: np.ndarray  # (B, H, 147)
+    ar: np.ndarray  # (B,)
+    scale: np.ndarray  # (B,)
+
+
+class WindowSampler:
+    """Random training windows of ``history + segment`` frames with augmentation."""
+
+    def __init__(self, data_dir: Path, split: str, history: int, segment: int, noise: str | None = "realistic",
+                 augment: bool = True, seed: int = 0):
+        meta = json.loads((Path(data_dir) / "meta.json").read_text())
+        self.H, self.N = history, segment
+        self.W = history + segment
+        self.clips = []
+        for c in meta["clips"]:
+            if c["split"] == split and c["frames"] > self.W:
+                with np.load(Path(data_dir) / c["file"]) as z:
+                    self.clips.append({k: z[k].astype(np.float64) for k in z.files})
+        if not self.clips:
+            raise ValueError(f"{data_dir}: no {split} clips longer than {self.W} frames")
+        self.lengths = np.array([len(c["root"]) for c in self.clips])
+        self.noise = NoiseModel.preset(noise) if noise else None
+        self.augment = augment
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def frames(self) -> int:
+        return int(self.lengths.sum())
+
+    def sample(self, B: int) -> Batch:
+        w = (self.lengths - self.W).astype(np.float64)
+        ci = self.rng.choice(len(self.clips), size=B, p=w / w.sum())
+        out = [self._window(self.clips[i], int(self.rng.integers(0, self.lengths[i] - self.W))) for i in ci]
+        return Batch(*(np.stack([o[k] for o in out]) for k in range(7)))
+
+    def _window(self, c: dict, s: int):
+        rng, W, H = self.rng, self.W, self.H
+        sl = slice(s, s + W)
+        pose6d, root = c["pose6d"][sl].copy(), c["root"][sl].copy()
+        pos, ori, acc = c["pos"][sl].copy(), c["ori"][sl].copy(), c["acc"][sl].copy()
+        scale = 1.0
+        if self.augment:
+            # Yaw about the vertical through the pelvis at frame 0, and a uniform body scale.
+            Ry = axis_angle_to_matrix(np.array([0.0, rng.uniform(-np.pi, np.pi), 0.0]))
+            pivot = root[0] * [1, 0, 1]
+            root = (root - pivot) @ Ry.T + pivot
+            pos = (pos - pivot) @ Ry.T + pivot
+            acc = acc @ Ry.T
+            ori = Ry @ ori
+            R0 = rotation_6d_to_matrix(pose6d[:, :6])
+            pose6d[:, :6] = matrix_to_rotation_6d(Ry @ R0)
+            scale = float(rng.uniform(0.85, 1.15))
+            root, pos, acc = root * scale, pos * scale, acc * scale
+        noise = self.noise
+        if noise is not None and self.augment:
+            k = float(rng.uniform(0.0, 1.5))
+            noise = NoiseModel(noise.acc_std * k, noise.ori_std * k, noise.ori_bias_std * k, noise.uwb_std, k,
+                               noise.nlos_prob * k, noise.nlos_mean_m, noise.uwb_hold, noise.pair_dropout * k,
+                               noise.tag_dropout * k)
+        seq = apply_noise(pos, ori, acc, 60.0, noise, rng)
+        lay = spatial_layout(seq.dist, seq.mask, LayoutState.initial())
+        acc_f = np.nan_to_num(seq.acc)
+        ori_f = np.where(np.isfinite(seq.ori), seq.ori, np.eye(3))
+        x_imu = imu_features(acc_f, ori_f, lay.dist)
+        ar = bool(rng.random() < 0.5)
+        origin = root[H - 1] if ar else root[H]
+        trans = root - origin * [1.0, 0.0, 1.0]
+        vec = np.concatenate([pose6d, trans], -1)
+        hist = vec[:H] if ar else np.zeros((H, MOTION_DIM))
+        return (x_imu.astype(np.float32), lay.resolved.astype(np.float32), lay.mirrored.astype(np.float32),
+                vec[H:].astype(np.float32), hist.astype(np.float32), np.float32(ar), np.float32(scale))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m export.data", description=__doc__.splitlines()[0])
+    p.add_argument("--mocap", type=Path, default=None, help="folder with index.csv (../shared/data/mocap)")
+    p.add_argument("--amass", type=Path, default=None, help="AMASS root folder (optional)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--limit", type=int, default=None, help="first N clips only (smoke tests)")
+    a = p.parse_args(argv)
+    if a.mocap is None and a.amass is None:
+        p.error("give --mocap and/or --amass")
+    meta = build_dataset(a.mocap, a.out, a.amass, limit=a.limit)
+    tr = sum(c["frames"] for c in meta["clips"] if c["split"] == "train")
+    va = sum(c["frames"] for c in meta["clips"] if c["split"] == "val")
+    print(f"wrote {len(meta['clips'])} clip variants to {a.out}: {tr} train / {va} val frames")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

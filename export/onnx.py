@@ -1,0 +1,124 @@
+"""Export a trained run to the ONNX graphs and manifest the runtime loads.
+
+    python -m export.onnx RUN_DIR --out MODEL_DIR [--checkpoint best|last]
+
+Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
+
+* ``rotation_estimator.onnx``: (feat (B,S,145), X, Xbar (B,S,6,3), h0, c0) -> (P, Pbar, h, c)
+* ``denoiser_prefix.onnx``: (t (B,), history (B,H,147), ar (B,)) -> (h, c) after [e_t ; history]
+* ``denoiser.onnx``: (x_t (B,S,147), cond (B,S,145), t (B,), h0, c0) -> (x0 (B,S,147), h, c)
+* ``fk_jacobian.onnx``: (pose6d (B,144), scale (B,1)) -> (sensors (B,6,3), jac (B,18,144))
+
+``manifest.json`` records dims, schedule, config, placement, skeleton, provenance and each graph's sha256.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import warnings
+from pathlib import Path
+
+import torch
+
+from udp_edge import __version__
+from udp_edge.diffusion import Schedule
+from udp_edge.features import COND_DIM, IMU_DIM, MOTION_DIM, RE_DIM
+from udp_edge.placement import DEFAULT_PLACEMENT
+from udp_edge.skeleton import Skeleton
+
+from .data import ATTRIBUTION, CMU_LICENCE
+from .fk_jacobian import FKJacobian
+from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
+
+OPSET = 17
+
+
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def load_run(run_dir: Path, checkpoint: str = "best") -> tuple[UDPModel, dict]:
+    ck_path = Path(run_dir) / f"{checkpoint}.pt"
+    if not ck_path.is_file():
+        ck_path = Path(run_dir) / "last.pt"
+    ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+    cfg = ModelConfig(**ck["config"])
+    model = UDPModel(cfg)
+    model.load_state_dict(ck["model"])
+    return model.eval(), {"checkpoint": ck_path.name, "step": ck["step"], "best_val_loss": ck["best"]}
+
+
+def _export(module, args, path, inputs, outputs, dynamic):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs, dynamic_axes=dynamic,
+                          opset_version=OPSET, dynamo=False)
+
+
+def export_model(model: UDPModel, out: Path, provenance: dict | None = None) -> dict:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = model.cfg
+    est, den = model.estimator, model.denoiser
+    B, S = 2, 3
+    st = {1: "batch"}
+    bs = {0: "batch", 1: "seq"}
+    h = torch.zeros(est.layers, B, est.hidden)
+    _export(est, (torch.randn(B, S, RE_DIM), torch.randn(B, S, 6, 3), torch.randn(B, S, 6, 3), h, h),
+            out / "rotation_estimator.onnx", ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
+            {"feat": bs, "X": bs, "Xbar": bs, "h0": st, "c0": st, "P": bs, "Pbar": bs, "h": st, "c": st})
+    hd = torch.zeros(den.layers, B, den.latent)
+    t = torch.tensor([3, 7])
+    _export(PrefixGraph(den), (t, torch.randn(B, cfg.history, MOTION_DIM), torch.tensor([0.0, 1.0])),
+            out / "denoiser_prefix.onnx", ["t", "history", "ar"], ["h", "c"],
+            {"t": {0: "batch"}, "history": {0: "batch", 1: "hist"}, "ar": {0: "batch"}, "h": st, "c": st})
+    _export(StepGraph(den), (torch.randn(B, S, MOTION_DIM), torch.randn(B, S, COND_DIM), t, hd, hd),
+            out / "denoiser.onnx", ["x_t", "cond", "t", "h0", "c0"], ["x0", "h", "c"],
+            {"x_t": bs, "cond": bs, "t": {0: "batch"}, "h0": st, "c0": st, "x0": bs, "h": st, "c": st})
+    _export(FKJacobian(), (torch.randn(B, 144), torch.ones(B, 1)), out / "fk_jacobian.onnx", ["pose6d", "scale"],
+            ["sensors", "jac"], {"pose6d": {0: "batch"}, "scale": {0: "batch"}, "sensors": {0: "batch"}, "jac": {0: "batch"}})
+    graphs = ["rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx"]
+    manifest = {
+        "format": "udp-edge-model/1",
+        "udp_edge_version": __version__,
+        "model": cfg.to_dict(),
+        "dims": {"imu": IMU_DIM, "estimator_input": RE_DIM, "cond": COND_DIM, "motion": MOTION_DIM,
+                 "denoiser_latent": den.latent, "denoiser_layers": den.layers,
+                 "estimator_hidden": est.hidden, "estimator_layers": est.layers},
+        "schedule": Schedule.linear_alpha_bar(cfg.diffusion_steps).to_dict(),
+        "guidance": {"lambda": cfg.guidance_lambda, "ddim_fraction": 0.5, "t_start": cfg.guidance_t_start},
+        "normalization": {"acc_unit_m_s2": 9.81, "uwb_unit": "m", "layout": "see udp_edge.features"},
+        "placement": DEFAULT_PLACEMENT.to_dict(),
+        "skeleton": Skeleton.neutral().to_dict(),
+        "training": provenance or {},
+        "graphs": {g: {"sha256": sha256(out / g)} for g in graphs},
+    }
+    (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
+    return manifest
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m export.onnx", description="export a run to ONNX + manifest")
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--checkpoint", choices=["best", "last"], default="best")
+    a = p.parse_args(argv)
+    model, ck = load_run(a.run_dir, a.checkpoint)
+    cfg_path = a.run_dir / "config.json"
+    run_cfg = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+    data_meta = {}
+    if run_cfg.get("data") and (Path(run_cfg["data"]) / "meta.json").is_file():
+        meta = json.loads((Path(run_cfg["data"]) / "meta.json").read_text())
+        clips = meta["clips"]
+        data_meta = {"sources": meta["sources"], "train_frames": sum(c["frames"] for c in clips if c["split"] == "train"),
+                     "val_frames": sum(c["frames"] for c in clips if c["split"] == "val"),
+                     "val_takes": sorted({c["take"] for c in clips if c["split"] == "val"})}
+    prov = {**ck, "run": run_cfg, "data": data_meta, "licence": CMU_LICENCE, "attribution": ATTRIBUTION}
+    m = export_model(model, a.out, prov)
+    print(f"wrote {len(m['graphs'])} graphs and manifest.json to {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

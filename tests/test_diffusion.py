@@ -1,0 +1,88 @@
+import numpy as np
+import pytest
+
+from udp_edge.diffusion import (Schedule, ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, guidance_gradient,
+                                q_sample)
+
+
+def test_schedule_matches_reference_constants():
+    s = Schedule.linear_alpha_bar(50)
+    assert s.beta[0] == pytest.approx(0.019997, abs=1e-6)
+    assert s.beta[49] == pytest.approx(0.99206, abs=1e-5)
+    assert s.alpha_bar[0] == pytest.approx(0.98000, abs=1e-5)
+    assert s.alpha_bar[49] == pytest.approx(1.6e-4, abs=1e-5)
+    np.testing.assert_allclose(s.beta, 1.0 / (50 + 0.008 - np.arange(50)), rtol=1e-9)
+    assert s.posterior_var[0] == 0.0
+    np.testing.assert_allclose(s.posterior_var[[1, 10, 20]], [0.0102, 0.0227, 0.0317], atol=1e-4)
+    assert s.c1[0] == pytest.approx(1.0) and s.c2[0] == pytest.approx(0.0)
+    s200 = Schedule.linear_alpha_bar(200)
+    assert s200.beta[0] == pytest.approx(0.0049998, abs=1e-7)
+    assert Schedule.from_dict(s.to_dict()).T == 50
+    bad = dict(s.to_dict(), alpha_bar=[0.5] * 50)
+    with pytest.raises(ValueError, match="does not match"):
+        Schedule.from_dict(bad)
+
+
+def test_ddim_respacing():
+    assert ddim_timesteps(50, 5).tolist() == [40, 30, 20, 10, 0]
+    assert ddim_timesteps(50, 10).tolist() == list(range(45, -1, -5))
+    assert ddim_timesteps(50, 25).tolist() == list(range(48, -1, -2))
+    assert ddim_timesteps(50, 50).tolist() == list(range(49, -1, -1))
+    with pytest.raises(ValueError, match="steps must be in 1..50"):
+        ddim_timesteps(50, 0)
+
+
+def test_ddim_with_perfect_x0_recovers_it(rng):
+    s = Schedule.linear_alpha_bar(50)
+    x0 = rng.normal(size=(4, 147))
+    x = rng.normal(size=x0.shape)
+    ts = ddim_timesteps(50, 5)
+    for k, t in enumerate(ts):
+        x = ddim_step(s, x, x0, t, ts[k + 1] if k + 1 < len(ts) else -1)
+    np.testing.assert_allclose(x, x0)
+    # DDIM with exact x0 keeps the noise direction: x_prev is on the q(x_prev | x0) manifold
+    eps = rng.normal(size=x0.shape)
+    xt = q_sample(s, x0, np.array(30), eps)
+    np.testing.assert_allclose(ddim_step(s, xt, x0, 30, 20), q_sample(s, x0, np.array(20), eps), atol=1e-12)
+
+
+def test_ddpm_final_step_returns_x0(rng):
+    s = Schedule.linear_alpha_bar(50)
+    x0, xt, z = rng.normal(size=(3, 10))
+    np.testing.assert_allclose(ddpm_step(s, xt, x0, 0, z), x0)
+    mu = s.c1[5] * x0 + s.c2[5] * xt
+    np.testing.assert_allclose(ddpm_step(s, xt, x0, 5, z), mu + np.sqrt(s.posterior_var[5]) * z)
+
+
+def test_distance_loss_grad_matches_finite_differences(rng):
+    p = rng.normal(size=(6, 3))
+    d = np.abs(rng.normal(1.0, 0.2, (6, 6)))
+    d = (d + d.T) / 2
+    mask = np.ones((6, 6), bool)
+    mask[0, 3] = mask[3, 0] = False
+    eps, g = distance_loss_grad(p, d, mask)
+    iu = np.triu_indices(6, 1)
+    dh = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    expected = sum((dh[i, j] - d[i, j]) ** 2 for i, j in zip(*iu) if mask[i, j])
+    assert eps == pytest.approx(expected)
+    h = 1e-6
+    fd = np.zeros_like(p)
+    for i in range(6):
+        for k in range(3):
+            e = np.zeros_like(p)
+            e[i, k] = h
+            fd[i, k] = (distance_loss_grad(p + e, d, mask)[0] - distance_loss_grad(p - e, d, mask)[0]) / (2 * h)
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+    # masked pair and NaN distances contribute nothing
+    d2 = d.copy()
+    d2[0, 3] = d2[3, 0] = np.nan
+    np.testing.assert_allclose(distance_loss_grad(p, d2, mask)[1], g)
+
+
+def test_guidance_gradient_zeroes_root_and_translation(rng):
+    jac = rng.normal(size=(2, 18, 144))
+    gp = rng.normal(size=(2, 6, 3))
+    g = guidance_gradient(jac, gp, 147)
+    assert g.shape == (2, 147)
+    assert np.all(g[:, :6] == 0) and np.all(g[:, 144:] == 0)
+    np.testing.assert_allclose(g[:, 6:144], -np.einsum("bki,bk->bi", jac, gp.reshape(2, 18))[:, 6:144])

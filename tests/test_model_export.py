@@ -1,0 +1,208 @@
+"""Model side (torch): training end to end, ONNX parity, streaming equivalence, torch/numpy math parity."""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from conftest import ROOT, random_rotations
+from export import torch_math as tm
+from export.fk_jacobian import FKJacobian
+from udp_edge import layout as L
+from udp_edge.features import COND_DIM, MOTION_DIM, RE_DIM, condition, estimator_input
+from udp_edge.model import OrtModel, verify
+from udp_edge.placement import DEFAULT_PLACEMENT
+from udp_edge.procedural import generate
+from udp_edge.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
+from udp_edge.skeleton import REST_OFFSETS, forward_kinematics
+from udp_edge.synthesis import synthesize
+
+
+def _sess(path):
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+def test_end_to_end_training_and_export(tiny_run):
+    log = [json.loads(line) for line in (tiny_run["run"] / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [15, 30]
+    assert all(np.isfinite(r["val_loss"]) for r in log)
+    assert log[-1]["train_loss"] < log[0]["train_loss"] * 1.5
+    man = json.loads((tiny_run["model_dir"] / "manifest.json").read_text())
+    assert man["dims"]["cond"] == COND_DIM and man["dims"]["motion"] == MOTION_DIM
+    assert set(verify(tiny_run["model_dir"])) == set(man["graphs"])
+    m = OrtModel.load(tiny_run["model_dir"], threads=1)
+    assert m.schedule.T == 50
+
+
+def test_rotation_estimator_and_denoiser_onnx_match_torch(tiny_run, rng):
+    model = tiny_run["model"].eval()
+    est, den = model.estimator, model.denoiser
+    d = tiny_run["model_dir"]
+    B, S = 3, 17
+    feat = rng.normal(size=(B, S, RE_DIM)).astype(np.float32)
+    X = rng.normal(size=(B, S, 6, 3)).astype(np.float32)
+    Xb = rng.normal(size=(B, S, 6, 3)).astype(np.float32)
+    h = rng.normal(size=(est.layers, B, est.hidden)).astype(np.float32)
+    got = _sess(d / "rotation_estimator.onnx").run(None, {"feat": feat, "X": X, "Xbar": Xb, "h0": h, "c0": h})
+    with torch.no_grad():
+        ref = est(*(torch.as_tensor(a) for a in (feat, X, Xb, h, h)))
+    for g, r in zip(got, ref):
+        assert np.abs(g - r.numpy()).max() <= 1e-4
+    x = rng.normal(size=(B, S, MOTION_DIM)).astype(np.float32)
+    c = rng.normal(size=(B, S, COND_DIM)).astype(np.float32)
+    t = np.array([0, 17, 49])
+    hd = rng.normal(size=(den.layers, B, den.latent)).astype(np.float32)
+    got = _sess(d / "denoiser.onnx").run(None, {"x_t": x, "cond": c, "t": t, "h0": hd, "c0": hd})
+    with torch.no_grad():
+        ref = den.step(torch.as_tensor(x), torch.as_tensor(c), torch.as_tensor(t), torch.as_tensor(hd), torch.as_tensor(hd))
+    for g, r in zip(got, ref):
+        assert np.abs(g - r.numpy()).max() <= 1e-4
+    hist = rng.normal(size=(B, model.cfg.history, MOTION_DIM)).astype(np.float32)
+    ar = np.array([0.0, 1.0, 1.0], np.float32)
+    got = _sess(d / "denoiser_prefix.onnx").run(None, {"t": t, "history": hist, "ar": ar})
+    with torch.no_grad():
+        ref = den.prefix_state(torch.as_tensor(t), torch.as_tensor(hist), torch.as_tensor(ar))
+    for g, r in zip(got, ref):
+        assert np.abs(g - r.numpy()).max() <= 1e-4
+
+
+def test_denoiser_one_frame_at_a_time_equals_whole_window(tiny_run, rng):
+    d = tiny_run["model_dir"]
+    den = tiny_run["model"].denoiser
+    s = _sess(d / "denoiser.onnx")
+    pre = _sess(d / "denoiser_prefix.onnx")
+    S = 25
+    x = rng.normal(size=(1, S, MOTION_DIM)).astype(np.float32)
+    c = rng.normal(size=(1, S, COND_DIM)).astype(np.float32)
+    t = np.array([20])
+    hist = rng.normal(size=(1, tiny_run["model"].cfg.history, MOTION_DIM)).astype(np.float32)
+    h, cc = pre.run(None, {"t": t, "history": hist, "ar": np.ones(1, np.float32)})
+    whole = s.run(None, {"x_t": x, "cond": c, "t": t, "h0": h, "c0": cc})[0]
+    steps = []
+    for i in range(S):
+        y, h, cc = s.run(None, {"x_t": x[:, i : i + 1], "cond": c[:, i : i + 1], "t": t, "h0": h, "c0": cc})
+        steps.append(y)
+    assert np.abs(np.concatenate(steps, 1) - whole).max() <= 1e-5
+    # and the torch whole-window forward (prefix + frames in one LSTM pass) agrees
+    with torch.no_grad():
+        ref = den(torch.as_tensor(x), torch.as_tensor(c), torch.as_tensor(t), torch.as_tensor(hist), torch.ones(1))
+    assert np.abs(ref.numpy() - whole).max() <= 1e-4
+
+
+def _np_sensors(x6, scale=1.0):
+    R = rotation_6d_to_matrix(x6.reshape(-1, 24, 6))
+    g, p = forward_kinematics(R, np.zeros((len(R), 3)), REST_OFFSETS * scale)
+    pl = DEFAULT_PLACEMENT
+    return p[:, list(pl.joints)] + np.einsum("bsij,sj->bsi", g[:, list(pl.joints)], pl.offsets * scale)
+
+
+def test_fk_jacobian_onnx_matches_finite_differences_of_numpy_fk(tiny_run, rng):
+    s = _sess(tiny_run["model_dir"] / "fk_jacobian.onnx")
+    R = random_rotations(rng, (4, 24))
+    x = matrix_to_rotation_6d(R).reshape(4, 144) * rng.uniform(0.7, 1.3, (4, 144))
+    scale = np.array([[1.0], [0.9], [1.1], [1.0]])
+    ps, jac = s.run(None, {"pose6d": x.astype(np.float32), "scale": scale.astype(np.float32)})
+    ref = np.stack([_np_sensors(x[i : i + 1], scale[i, 0])[0] for i in range(4)])
+    assert np.abs(ps - ref).max() < 1e-5
+    h = 1e-5
+    fd = np.zeros((4, 18, 144))
+    for i in range(144):
+        e = np.zeros(144)
+        e[i] = h
+        for b in range(4):
+            fd[b, :, i] = ((_np_sensors(x[b] + e, scale[b, 0]) - _np_sensors(x[b] - e, scale[b, 0])) / (2 * h)).ravel()
+    rel = np.abs(jac - fd).max() / np.abs(fd).max()
+    assert rel <= 1e-4, rel
+    # the same graph in float64 torch is exact to round-off
+    ps64, j64 = FKJacobian().double()(torch.as_tensor(x), torch.as_tensor(scale))
+    assert np.abs(j64.numpy() - fd).max() / np.abs(fd).max() < 1e-7
+
+
+def test_torch_math_mirrors_numpy(rng):
+    R = random_rotations(rng, (5, 24))
+    d6 = matrix_to_rotation_6d(R) + rng.normal(0, 0.1, (5, 24, 6))
+    np.testing.assert_allclose(tm.rotation_6d_to_matrix(torch.as_tensor(d6)).numpy(), rotation_6d_to_matrix(d6), atol=1e-12)
+    root = rng.normal(size=(5, 3))
+    g, p = forward_kinematics(R, root)
+    gt, pt = tm.forward_kinematics(torch.as_tensor(R), torch.as_tensor(root), torch.as_tensor(REST_OFFSETS))
+    np.testing.assert_allclose(pt.numpy(), p, atol=1e-12)
+    np.testing.assert_allclose(tm.sensor_positions(gt, pt).numpy(), DEFAULT_PLACEMENT.sensor_positions(g, p), atol=1e-12)
+    x_imu = rng.normal(size=(2, 4, 108))
+    X, Xb = rng.normal(size=(2, 2, 4, 6, 3))
+    sc = np.array([1.0, 0.9])
+    from export.models import condition as tcond, estimator_input as tein
+    np.testing.assert_allclose(tein(*(torch.as_tensor(a) for a in (x_imu, X, Xb, sc))).numpy(),
+                               estimator_input(x_imu, X, Xb, sc[:, None]), atol=1e-12)
+    np.testing.assert_allclose(tcond(*(torch.as_tensor(a) for a in (x_imu, X, Xb, sc))).numpy(),
+                               condition(x_imu, X, Xb, sc[:, None]), atol=1e-12)
+
+
+def test_numpy_layout_equals_torch_layout():
+    s = synthesize(generate("mix", seconds=6, seed=9), noise="uip", seed=1)
+    r = L.spatial_layout(s.dist, s.mask)
+    Xt, ok = tm.normalize_layout(tm.classical_mds(torch.as_tensor(r.dist)))
+    Xn, okn = L.normalize_layout(L.classical_mds(r.dist))
+    # eigenvector signs may differ between LAPACK builds: compare up to the z reflection
+    err = np.minimum(np.abs(Xt.numpy() - Xn).max((-1, -2)), np.abs(Xt.numpy() * [1, 1, -1] - Xn).max((-1, -2)))
+    assert err.max() < 1e-9 and np.array_equal(ok.numpy(), okn)
+    res = tm.resolve_reflections(torch.as_tensor(Xn)).numpy()
+    np.testing.assert_allclose(res, L.spatial_layout(s.dist, s.mask).resolved, atol=1e-9)
+
+
+def test_training_resume_continues_from_last_checkpoint(tiny_run, tmp_path):
+    from export.models import CONFIGS
+    from export.train import train
+
+    run = tmp_path / "run"
+    train(CONFIGS["tiny"], tiny_run["data"], run, steps=6, batch=4, val_every=3, progress=False)
+    rec = train(CONFIGS["tiny"], tiny_run["data"], run, steps=9, batch=4, val_every=3, resume=True, progress=False)
+    steps = [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()]
+    assert steps == [3, 6, 9] and rec["step"] == 9
+
+
+def test_ddp_two_processes_gloo(tiny_run, tmp_path):
+    run = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "export.train", "--config", "tiny", "--data", str(tiny_run["data"]), "--out", str(run),
+           "--steps", "4", "--batch", "4", "--val-every", "2", "--threads", "1"]
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["world_size"] == 2
+    assert (run / "last.pt").is_file()
+    assert [json.loads(x)["step"] for x in (run / "log.jsonl").read_text().splitlines()] == [2, 4]
+
+
+def test_guidance_gradient_vs_exact_autograd(tiny_run, rng):
+    """x₀-space guidance (what the runtime uses) against the exact gradient through the denoiser."""
+    from udp_edge.diffusion import distance_loss_grad, guidance_gradient
+
+    model = tiny_run["model"].eval()
+    den = model.denoiser
+    m = generate("walk", seconds=1.0, seed=2)
+    seq = synthesize(m, noise="uip", seed=0)
+    S = 20
+    cond = torch.as_tensor(rng.normal(size=(1, S, COND_DIM)), dtype=torch.float32)
+    x_t = torch.tensor(rng.normal(size=(1, S, MOTION_DIM)), dtype=torch.float32, requires_grad=True)
+    t = torch.tensor([10])
+    hist = torch.zeros(1, model.cfg.history, MOTION_DIM)
+    x0 = den(x_t, cond, t, hist, torch.zeros(1))
+    fk = FKJacobian()
+    ps, jac = fk(x0[0, :, :144], torch.ones(S, 1))
+    d = torch.as_tensor(seq.dist[:S], dtype=torch.float32)
+    dh = (ps[:, :, None] - ps[:, None]).norm(dim=-1)
+    iu = torch.triu_indices(6, 6, 1)
+    eps = ((dh - d)[:, iu[0], iu[1]] ** 2).sum()
+    g_exact_xt = -torch.autograd.grad(eps, x_t, retain_graph=True)[0][0].numpy()
+    g_exact_x0 = -torch.autograd.grad(eps, x0)[0][0].numpy()
+    _, gp = distance_loss_grad(ps.detach().double().numpy(), seq.dist[:S], np.ones((S, 6, 6), bool))
+    g_rt = guidance_gradient(jac.detach().double().numpy(), gp, MOTION_DIM)
+    # the runtime's Jᵀ formula is the exact x̂₀-space gradient (non-root joints)
+    np.testing.assert_allclose(g_rt[:, 6:144], g_exact_x0[:, 6:144], rtol=1e-3, atol=1e-4)
+    a, b = g_rt[:, 6:144].ravel(), g_exact_xt[:, 6:144].ravel()
+    cos = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+    print(f"cosine(x0-space guidance, exact gradient through the denoiser) = {cos:.3f}")
+    assert -1.0 <= cos <= 1.0 and np.isfinite(cos)

@@ -1,0 +1,131 @@
+"""Runtime (no torch at run time): Poser on the tiny exported model."""
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from udp_edge.model import ModelError, OrtModel
+from udp_edge.poser import Pose, Poser, PoseSequence, SensorFrame
+from udp_edge.procedural import generate
+from udp_edge.synthesis import synthesize
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return synthesize(generate("mix", seconds=3.0, seed=21), noise="uip", seed=1)
+
+
+@pytest.fixture(scope="module")
+def model(tiny_run):
+    return OrtModel.load(tiny_run["model_dir"], threads=1)
+
+
+def _push_all(p, s, mask=True):
+    return PoseSequence.from_poses([p.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i] if mask else None))
+                                    for i in range(len(s))])
+
+
+@pytest.mark.parametrize("sampler,steps", [("ddim", 5), ("ddim", 10), ("ddpm", 50)])
+def test_push_equals_estimate(model, seq, sampler, steps):
+    a = Poser(model, steps=steps, sampler=sampler, seed=3)
+    est = a.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    a.reset()
+    pushed = _push_all(a, seq)
+    assert np.abs(pushed.local_rot - est.local_rot).max() <= 1e-4
+    assert np.abs(pushed.translation - est.translation).max() <= 1e-4
+    assert len(est) == len(seq)
+    # segments of 40 frames (tiny config): primed at 0, 40, 80, ...
+    assert est.quality["segment_start"].nonzero()[0].tolist() == list(range(0, len(seq), 40))
+
+
+def test_pose_fields(model, seq):
+    p = Poser(model, steps=5).push(SensorFrame(seq.acc[0], seq.ori[0], seq.dist[0]))
+    assert isinstance(p, Pose)
+    assert p.local_rot.shape == (24, 3, 3) and p.axis_angle.shape == (72,) and p.translation.shape == (3,)
+    assert p.joints.shape == (24, 3) and p.sensors.shape == (6, 3) and p.compute_ms > 0
+    np.testing.assert_allclose(np.swapaxes(p.local_rot, -1, -2) @ p.local_rot, np.broadcast_to(np.eye(3), (24, 3, 3)), atol=1e-6)
+    assert p.quality.tags_valid == 6 and p.quality.pairs_valid == 15 and p.quality.segment_start
+
+
+def test_seed_changes_samples_deterministically(model, seq):
+    a = Poser(model, steps=5, seed=1).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
+    b = Poser(model, steps=5, seed=1).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
+    c = Poser(model, steps=5, seed=2).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
+    np.testing.assert_array_equal(a.local_rot, b.local_rot)
+    assert not np.allclose(a.local_rot, c.local_rot)
+
+
+def test_guidance_pulls_toward_measured_distances(model):
+    s = synthesize(generate("walk", seconds=2.0, seed=5))
+    off = Poser(model, steps=5, guidance=0).estimate(s.acc, s.ori, s.dist)
+    on = Poser(model, steps=5, guidance=0.5).estimate(s.acc, s.ori, s.dist)
+    r_off, r_on = np.nanmean(off.quality["uwb_residual_m"]), np.nanmean(on.quality["uwb_residual_m"])
+    assert r_on < 0.8 * r_off, (r_on, r_off)
+
+
+def test_missing_tags_pairs_and_nans_never_raise(model, seq):
+    acc, ori, dist, mask = seq.acc.copy(), seq.ori.copy(), seq.dist.copy(), seq.mask.copy()
+    acc[10:20, 2] = np.nan  # tag 2 IMU missing
+    ori[15:30, 4] = np.nan
+    dist[40:50] = np.nan  # all distances missing
+    mask[60:70, 0, :] = mask[60:70, :, 0] = False
+    dist[80, 1, 3] = np.inf
+    p = Poser(model, steps=5)
+    out = p.estimate(acc, ori, dist, mask)
+    assert np.all(np.isfinite(out.local_rot)) and np.all(np.isfinite(out.translation))
+    q = out.quality
+    assert q["tags_valid"][[12, 16, 20, 35]].tolist() == [5, 4, 5, 6]
+    assert q["pairs_valid"][45] == 0 and q["layout_completed"][45]
+    assert q["pairs_valid"][65] == 10
+    assert q["pairs_valid"][80] == 14
+    # the same through push
+    p.reset()
+    pushed = PoseSequence.from_poses([p.push(SensorFrame(acc[i], ori[i], dist[i], mask[i])) for i in range(len(acc))])
+    assert np.abs(pushed.local_rot - out.local_rot).max() <= 1e-4
+
+
+def test_gap_reprimes_without_jump(model, seq):
+    p = Poser(model, steps=5, gap_s=0.2)
+    t = np.arange(len(seq)) / 60.0
+    t[90:] += 2.0  # the input stalls for 2 s
+    out = p.estimate(seq.acc, seq.ori, seq.dist, seq.mask, t=t)
+    assert out.quality["reprimed"].nonzero()[0].tolist() == [90]
+    assert out.quality["segment_start"][90]
+    p.reset()
+    pushed = PoseSequence.from_poses([p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i], t=t[i]))
+                                      for i in range(len(seq))])
+    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [90]
+    assert np.abs(pushed.local_rot - out.local_rot).max() <= 1e-4
+    # translation continues from where it was (x, z), no jump back to the origin
+    assert np.linalg.norm((out.translation[90] - out.translation[89])[[0, 2]]) < 0.5
+
+
+def test_bad_model_dirs(tiny_run, tmp_path):
+    with pytest.raises(ModelError, match="model directory does not exist"):
+        Poser.load(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ModelError, match="no manifest.json"):
+        Poser.load(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_run["model_dir"], bad)
+    with open(bad / "denoiser.onnx", "ab") as f:
+        f.write(b"tampered")
+    with pytest.raises(ModelError, match=r"denoiser.onnx: sha256 mismatch"):
+        Poser.load(bad)
+    man = json.loads((bad / "manifest.json").read_text())
+    man["format"] = "other"
+    (bad / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError, match="field 'format'"):
+        Poser.load(bad)
+
+
+def test_argument_errors(model):
+    with pytest.raises(ValueError, match="DDPM runs all 50 steps"):
+        Poser(model, steps=5, sampler="ddpm")
+    with pytest.raises(ValueError, match="guidance: DDIM takes a fraction of the Gauss-Newton step"):
+        Poser(model, guidance=500.0)
+    with pytest.raises(ValueError, match="sampler 'euler'"):
+        Poser(model, sampler="euler")
+    with pytest.raises(ValueError, match=r"estimate: expected acc \(T, 6, 3\)"):
+        Poser(model).estimate(np.zeros((5, 6)), np.zeros((5, 6, 3, 3)), np.zeros((5, 6, 6)))

@@ -1,0 +1,113 @@
+"""Loading an exported model directory (manifest + ONNX graphs) into onnxruntime sessions.
+
+Every graph is checked against the sha256 in ``manifest.json`` before a session is created.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .diffusion import Schedule
+
+GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
+DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
+
+
+class ModelError(ValueError):
+    """A model directory that cannot be used (missing file, bad manifest, checksum mismatch)."""
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(model_dir) -> dict:
+    model_dir = Path(model_dir)
+    mf = model_dir / "manifest.json"
+    if not model_dir.is_dir():
+        raise ModelError(f"{model_dir}: model directory does not exist")
+    if not mf.is_file():
+        raise ModelError(f"{model_dir}: no manifest.json (is this an exported udp-edge model?)")
+    try:
+        manifest = json.loads(mf.read_text())
+    except json.JSONDecodeError as e:
+        raise ModelError(f"{mf}: not valid JSON ({e})") from e
+    if manifest.get("format") != "udp-edge-model/1":
+        raise ModelError(f"{mf}: field 'format': expected 'udp-edge-model/1', got {manifest.get('format')!r}")
+    return manifest
+
+
+def verify(model_dir, manifest: dict | None = None) -> dict:
+    """Check every graph's sha256 against the manifest; returns ``{graph: sha256}``."""
+    model_dir = Path(model_dir)
+    manifest = manifest or read_manifest(model_dir)
+    out = {}
+    for g in GRAPHS:
+        path = model_dir / g
+        if not path.is_file():
+            raise ModelError(f"{model_dir}: missing graph {g}")
+        want = manifest.get("graphs", {}).get(g, {}).get("sha256")
+        got = _sha256(path)
+        if want != got:
+            raise ModelError(f"{path}: sha256 mismatch (manifest {str(want)[:12]}…, file {got[:12]}…)")
+        out[g] = got
+    return out
+
+
+@dataclass
+class OrtModel:
+    """The four sessions of an exported model plus its manifest and schedule."""
+
+    manifest: dict
+    schedule: Schedule
+    estimator: object
+    prefix: object
+    denoiser: object
+    fk_jacobian: object
+    model_dir: Path
+
+    @classmethod
+    def load(cls, model_dir=None, threads: int = 2) -> "OrtModel":
+        import onnxruntime as ort
+
+        model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
+        manifest = read_manifest(model_dir)
+        verify(model_dir, manifest)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+
+        def sess(name):
+            return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
+
+        return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(GRAPHS[0]), sess(GRAPHS[1]),
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir)
+
+    @property
+    def config(self) -> dict:
+        return self.manifest["model"]
+
+    def run_estimator(self, feat, X, Xbar, h, c):
+        return self.estimator.run(None, {"feat": feat.astype(np.float32), "X": X.astype(np.float32),
+                                         "Xbar": Xbar.astype(np.float32), "h0": h, "c0": c})
+
+    def run_prefix(self, t, history, ar):
+        return self.prefix.run(None, {"t": np.asarray(t, dtype=np.int64), "history": history.astype(np.float32),
+                                      "ar": np.asarray(ar, dtype=np.float32)})
+
+    def run_denoiser(self, x_t, cond, t, h, c):
+        return self.denoiser.run(None, {"x_t": x_t.astype(np.float32), "cond": cond.astype(np.float32),
+                                        "t": np.asarray(t, dtype=np.int64), "h0": h, "c0": c})
+
+    def run_fk_jacobian(self, pose6d, scale):
+        return self.fk_jacobian.run(None, {"pose6d": pose6d.astype(np.float32), "scale": scale.astype(np.float32)})

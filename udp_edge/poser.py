@@ -1,0 +1,349 @@
+"""The Poser: six tags' readings in, SMPL-24 poses out, causally, on onnxruntime.
+
+Streaming reformulation of the reference (udp_reference_spec.md §10): the Rotation Estimator and the
+denoiser LSTM keep one state per diffusion step and advance one frame at a time, so output frame k is
+ready right after input frame k. ``push`` feeds one frame; ``estimate`` feeds a whole recording in
+chunks of up to one segment through the *same* code path (one LSTM call per chunk instead of per
+frame), so both give the same poses for the same seed.
+
+Segments (``segment`` frames, from the model config) start from the previous ``history`` output frames
+(inpainting with real history content, fixing spec §11.1); the Rotation Estimator is re-warmed over the
+history frames' inputs, as in training. Translation is chained across segments: x, z of a segment are
+relative to the last history frame (or to its first frame when there is no history); y is absolute.
+
+Robustness: NaN or missing tag readings hold the tag's last valid sample; missing pairs are completed in
+the layout and skipped by the guidance; a gap longer than ``gap_s`` (by timestamps) re-primes the stream
+without history. Every pose carries :class:`Quality` flags.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .diffusion import ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_gradient
+from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
+from .layout import LayoutState, forward_fill, spatial_layout
+from .model import OrtModel
+from .rotations import matrix_to_axis_angle
+from .skeleton import Skeleton, forward_kinematics
+from .placement import DEFAULT_PLACEMENT, NUM_SENSORS
+
+
+@dataclass
+class SensorFrame:
+    """One frame of tag readings: ``acc (6, 3)`` m/s² world frame, ``ori (6, 3, 3)``, ``dist (6, 6)`` m,
+    ``mask (6, 6)`` valid pairs (None: every finite pair), ``t`` timestamp in s (None: frame count / fps)."""
+
+    acc: np.ndarray
+    ori: np.ndarray
+    dist: np.ndarray
+    mask: np.ndarray | None = None
+    t: float | None = None
+
+
+@dataclass
+class Quality:
+    """Per-frame quality flags."""
+
+    layout_valid: bool
+    layout_completed: bool
+    pairs_valid: int
+    tags_valid: int
+    segment_start: bool
+    reprimed: bool
+    uwb_residual_m: float
+
+
+@dataclass
+class Pose:
+    local_rot: np.ndarray  # (24, 3, 3)
+    axis_angle: np.ndarray  # (72,)
+    translation: np.ndarray  # (3,) pelvis position
+    joints: np.ndarray  # (24, 3) global
+    sensors: np.ndarray  # (6, 3) predicted sensor positions
+    timestamp: float
+    compute_ms: float
+    frame: int
+    quality: Quality
+
+
+@dataclass
+class PoseSequence:
+    local_rot: np.ndarray  # (T, 24, 3, 3)
+    axis_angle: np.ndarray  # (T, 72)
+    translation: np.ndarray  # (T, 3)
+    joints: np.ndarray  # (T, 24, 3)
+    sensors: np.ndarray  # (T, 6, 3)
+    timestamp: np.ndarray  # (T,)
+    compute_ms: np.ndarray  # (T,)
+    quality: dict = field(default_factory=dict)  # name -> (T,) array
+    fps: float = 60.0
+
+    def __len__(self) -> int:
+        return self.local_rot.shape[0]
+
+    def __getitem__(self, i: int) -> Pose:
+        q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
+        return Pose(self.local_rot[i], self.axis_angle[i], self.translation[i], self.joints[i], self.sensors[i],
+                    float(self.timestamp[i]), float(self.compute_ms[i]), i, q)
+
+    @classmethod
+    def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
+        st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
+        q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
+        return cls(st("local_rot"), st("axis_angle"), st("translation"), st("joints"), st("sensors"),
+                   st("timestamp"), st("compute_ms"), q, fps)
+
+
+class _Stream:
+    """Everything the causal pass carries between frames."""
+
+    def __init__(self, model: OrtModel, K: int):
+        md = model.manifest["dims"]
+        self.re_shape = (md["estimator_layers"], 1, md["estimator_hidden"])
+        self.den_shape = (md["denoiser_layers"], 1, md["denoiser_latent"])
+        self.K = K
+        self.layout = LayoutState.initial()
+        self.n = 0  # position in the current segment
+        self.frame = 0
+        self.hist_out: list[np.ndarray] = []  # world-frame motion vectors
+        self.hist_in: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (feat, X, Xbar)
+        self.origin = np.zeros(3)
+        self.world = np.zeros(3)  # last output translation (world)
+        self.re_h = self.re_c = None
+        self.den_h: list[np.ndarray] = []
+        self.den_c: list[np.ndarray] = []
+        self.last_acc = np.zeros((NUM_SENSORS, 3))
+        self.last_ori = np.broadcast_to(np.eye(3), (NUM_SENSORS, 3, 3)).copy()
+        self.last_t: float | None = None
+        self.reprimed = False
+
+
+class Poser:
+    """Causal UDP pose estimation on onnxruntime. Build with :meth:`load`."""
+
+    def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
+                 guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
+                 fps: float = 60.0):
+        cfg = model.config
+        self.model = model
+        self.T = int(model.schedule.T)
+        if sampler == "ddpm":
+            if steps != self.T:
+                raise ValueError(f"DDPM runs all {self.T} steps; got steps={steps} (use sampler='ddim' to respace)")
+            self.timesteps = np.arange(self.T)[::-1].copy()
+        elif sampler == "ddim":
+            self.timesteps = ddim_timesteps(self.T, steps)
+        else:
+            raise ValueError(f"sampler {sampler!r}: expected 'ddim' or 'ddpm'")
+        self.sampler = sampler
+        g = model.manifest.get("guidance", {})
+        default = g.get("ddim_fraction", 0.5) if sampler == "ddim" else g.get("lambda", 800.0)
+        self.guidance = float(default if guidance is None else guidance)
+        if sampler == "ddim" and not 0.0 <= self.guidance <= 1.0:
+            raise ValueError(f"guidance: DDIM takes a fraction of the Gauss-Newton step in 0..1, got {self.guidance}")
+        self.guidance_start = int(g.get("t_start", 20) if guidance_start is None else guidance_start)
+        self.seed = int(seed)
+        if not 0.5 < scale < 1.5:
+            raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
+        self.scale = float(scale)
+        self.skeleton = Skeleton(Skeleton.neutral().offsets * self.scale)
+        self.H = int(cfg["history"])
+        self.N = int(cfg["segment"])
+        self.gap_s = float(gap_s)
+        self.fps = float(fps)
+        self.reset()
+
+    @classmethod
+    def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
+             threads: int = 2, **kwargs) -> "Poser":
+        """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
+
+        ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
+        0 disables guidance.
+        """
+        return cls(OrtModel.load(model_dir, threads=threads), steps=steps, guidance=guidance, seed=seed, **kwargs)
+
+    def reset(self) -> None:
+        """Forget the stream (new recording)."""
+        self._st = _Stream(self.model, len(self.timesteps))
+
+    # ------------------------------------------------------------------------------------ public API
+
+    def push(self, frame: SensorFrame) -> Pose:
+        """Feed one frame; returns its pose (never raises on missing or NaN readings)."""
+        t0 = time.perf_counter()
+        st = self._st
+        ts = frame.t if frame.t is not None else st.frame / self.fps
+        if st.last_t is not None and ts - st.last_t > self.gap_s:
+            self._reprime()
+        st.last_t = ts
+        seq = self._run(frame.acc[None], frame.ori[None], frame.dist[None],
+                        None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts]))
+        p = seq[0]
+        p.compute_ms = (time.perf_counter() - t0) * 1e3
+        p.frame = st.frame - 1
+        return p
+
+    def run(self, frames):
+        """Generator over :meth:`push` results."""
+        for f in frames:
+            yield self.push(f)
+
+    def estimate(self, acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarray | None = None,
+                 t: np.ndarray | None = None) -> PoseSequence:
+        """Whole recording ``acc (T, 6, 3)``, ``ori (T, 6, 3, 3)``, ``dist (T, 6, 6)`` -> :class:`PoseSequence`.
+
+        Continues the current stream (call :meth:`reset` first for a new recording).
+        """
+        acc, ori, dist = np.asarray(acc, float), np.asarray(ori, float), np.asarray(dist, float)
+        T = acc.shape[0]
+        if acc.shape != (T, 6, 3) or ori.shape != (T, 6, 3, 3) or dist.shape != (T, 6, 6):
+            raise ValueError(f"estimate: expected acc (T, 6, 3), ori (T, 6, 3, 3), dist (T, 6, 6); got "
+                             f"{acc.shape}, {ori.shape}, {dist.shape}")
+        ts = np.arange(T) / self.fps + (0.0 if self._st.last_t is None else self._st.last_t + 1 / self.fps) if t is None else np.asarray(t, float)
+        parts = []
+        i = 0
+        while i < T:
+            # Chunks never cross a segment boundary or a timestamp gap.
+            n = min(T - i, self.N - self._st.n)
+            if self._st.last_t is not None and ts[i] - self._st.last_t > self.gap_s:
+                self._reprime()
+                n = min(T - i, self.N)
+            gaps = np.nonzero(np.diff(ts[i : i + n]) > self.gap_s)[0]
+            if len(gaps):
+                n = int(gaps[0]) + 1
+            parts.append(self._run(acc[i : i + n], ori[i : i + n], dist[i : i + n],
+                                   None if mask is None else np.asarray(mask)[i : i + n], ts[i : i + n]))
+            self._st.last_t = float(ts[i + n - 1])
+            i += n
+        return _concat(parts, self.fps)
+
+    # ------------------------------------------------------------------------------------ internals
+
+    def _reprime(self) -> None:
+        st = self._st
+        world = st.world.copy()
+        frame = st.frame
+        self.reset()
+        self._st.origin = world * [1.0, 0.0, 1.0]
+        self._st.world = world
+        self._st.frame = frame
+        self._st.reprimed = True
+
+    def _inputs(self, acc, ori, dist, mask):
+        """Hold invalid tag samples, build layout and x_imu for ``S`` frames."""
+        st = self._st
+        a_ok = np.all(np.isfinite(acc), -1)
+        o_ok = np.all(np.isfinite(ori), (-1, -2)) & (np.abs(np.linalg.det(np.nan_to_num(ori)) - 1.0) < 0.1)
+        tag_ok = a_ok & o_ok
+        acc = forward_fill(np.where(tag_ok[..., None], acc, 0.0), tag_ok[..., None].repeat(3, -1), st.last_acc)
+        ori = forward_fill(np.where(tag_ok[..., None, None], ori, 0.0),
+                           np.broadcast_to(tag_ok[..., None, None], ori.shape), st.last_ori)
+        st.last_acc, st.last_ori = acc[-1].copy(), ori[-1].copy()
+        m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
+        m = m & tag_ok[:, :, None] & tag_ok[:, None, :] & ~np.eye(NUM_SENSORS, dtype=bool)
+        lay = spatial_layout(dist, m, st.layout)
+        st.layout = lay.state
+        x_imu = imu_features(acc, ori, lay.dist)
+        return x_imu, lay, m, tag_ok
+
+    def _start_segment(self) -> None:
+        st = self._st
+        model, K, H = self.model, len(self.timesteps), self.H
+        ar = len(st.hist_out) >= H
+        if ar:
+            st.origin = st.hist_out[-1][144:147] * [1.0, 0.0, 1.0]
+            hist = np.stack(st.hist_out[-H:]).copy()
+            hist[:, 144:147] -= st.origin
+            feat, X, Xb = (np.stack([h[i] for h in st.hist_in[-H:]]) for i in range(3))
+            z = np.zeros(st.re_shape, np.float32)
+            _, _, st.re_h, st.re_c = model.run_estimator(feat[None], X[None], Xb[None], z, z)
+        else:
+            hist = np.zeros((H, MOTION_DIM))
+            st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
+        h, c = model.run_prefix(self.timesteps, np.broadcast_to(hist, (K, H, MOTION_DIM)), np.full(K, float(ar)))
+        st.den_h = [np.ascontiguousarray(h[:, k : k + 1]) for k in range(K)]
+        st.den_c = [np.ascontiguousarray(c[:, k : k + 1]) for k in range(K)]
+        st.ar = ar
+
+    def _noise(self, frames: np.ndarray) -> np.ndarray:
+        """Per-frame noise that depends only on (seed, frame index): ``(S, K + 1, 147)``."""
+        return np.stack([np.random.default_rng((self.seed, int(f))).standard_normal((len(self.timesteps) + 1, MOTION_DIM))
+                         for f in frames])
+
+    def _guidance(self, x0, dist, mask):
+        """x₀-space correction ``(S, 147)``: Gauss–Newton step (DDIM) or gradient ``g`` (DDPM)."""
+        ps, jac = self.model.run_fk_jacobian(x0[:, :144], np.full((len(x0), 1), self.scale))
+        ps, jac = ps.astype(np.float64), jac.astype(np.float64)
+        if self.sampler == "ddim":
+            return gauss_newton_step(ps, dist, mask, jac, MOTION_DIM)
+        _, gp = distance_loss_grad(ps, dist, mask)
+        return guidance_gradient(jac, gp, MOTION_DIM)
+
+    def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
+        """Frames within one segment -> poses."""
+        t0 = time.perf_counter()
+        st, model, sch = self._st, self.model, self.model.schedule
+        S = acc.shape[0]
+        x_imu, lay, m, tag_ok = self._inputs(acc, ori, dist, mask)
+        seg_start = np.zeros(S, bool)
+        if st.n == 0:
+            self._start_segment()
+            seg_start[0] = True
+        scale = np.float64(self.scale)
+        feat = estimator_input(x_imu, lay.resolved, lay.mirrored, scale)
+        P, Pb, st.re_h, st.re_c = model.run_estimator(feat[None], lay.resolved[None], lay.mirrored[None], st.re_h, st.re_c)
+        cond = condition(x_imu, P[0].astype(np.float64), Pb[0].astype(np.float64), scale)
+        frames = st.frame + np.arange(S)
+        noise = self._noise(frames)
+        x = noise[:, 0]
+        K = len(self.timesteps)
+        for k, t in enumerate(self.timesteps):
+            x0, st.den_h[k], st.den_c[k] = model.run_denoiser(x[None], cond[None], [t], st.den_h[k], st.den_c[k])
+            x0 = x0[0].astype(np.float64)
+            guided = self.guidance > 0 and t <= self.guidance_start
+            t_prev = int(self.timesteps[k + 1]) if k + 1 < K else -1
+            if self.sampler == "ddim":
+                if guided:
+                    x0 = x0 + self.guidance * self._guidance(x0, lay.dist, m)
+                x = ddim_step(sch, x, x0, int(t), t_prev)
+            else:
+                shift = self.guidance * sch.posterior_var[t] * self._guidance(x0, lay.dist, m) if guided else None
+                x = ddpm_step(sch, x, x0, int(t), noise[:, k + 1], shift)
+        local, trans = vector_to_motion(x)
+        trans = trans + st.origin
+        out_vec = np.concatenate([x[:, :144], trans], -1)
+        g, joints = forward_kinematics(local, trans, self.skeleton.offsets)
+        sensors = DEFAULT_PLACEMENT.sensor_positions(g, joints)
+        dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
+        resid = np.where(m & ~np.eye(6, dtype=bool), np.abs(dh - np.nan_to_num(lay.dist)), np.nan)
+        with np.errstate(all="ignore"):
+            resid_m = np.nan_to_num(np.nanmean(resid.reshape(S, -1), axis=1), nan=np.nan)
+        # bookkeeping
+        st.hist_out.extend(out_vec)
+        st.hist_in.extend(zip(feat, lay.resolved, lay.mirrored))
+        del st.hist_out[: -self.H], st.hist_in[: -self.H]
+        st.world = trans[-1].copy()
+        st.frame += S
+        st.n = (st.n + S) % self.N
+        reprimed = np.zeros(S, bool)
+        reprimed[0] = st.reprimed
+        st.reprimed = False
+        dt_ms = (time.perf_counter() - t0) * 1e3 / S
+        q = {"layout_valid": lay.valid, "layout_completed": lay.completed,
+             "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": tag_ok.sum(1).astype(int),
+             "segment_start": seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
+        return PoseSequence(local, matrix_to_axis_angle(local).reshape(S, 72), trans, joints, sensors,
+                            np.asarray(ts, float), np.full(S, dt_ms), q, self.fps)
+
+
+def _concat(parts: list[PoseSequence], fps: float) -> PoseSequence:
+    cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
+    q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
+    return PoseSequence(cat("local_rot"), cat("axis_angle"), cat("translation"), cat("joints"), cat("sensors"),
+                        cat("timestamp"), cat("compute_ms"), q, fps)
+
