@@ -46,6 +46,47 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _cmd_simulate(args) -> int:
+    import os
+    import socket
+    import time
+
+    from .motion import load_motion
+    from .recording import CaptureWriter
+    from .simulator import SimConfig, simulate_bytes
+
+    motion = load_motion(args.motion)
+    cfg = SimConfig(rate_imu=args.rate_imu, rate_uwb=args.rate_uwb, loss=args.loss, jitter_ms=args.jitter_ms,
+                    seconds=args.seconds, seed=args.seed)
+    events = simulate_bytes(motion, cfg)
+    to = args.to
+    if to.startswith("file:"):
+        with CaptureWriter(to[5:]) as w:
+            for t, b in events:
+                w.write(b, int(t * 1e9))
+        print(f"wrote {len(events)} packets ({events[-1][0]:.1f} s) to {to[5:]}")
+        return 0
+    if to == "pty":
+        master, slave = os.openpty()
+        print(f"pty: {os.ttyname(slave)}", flush=True)
+        write = lambda b: os.write(master, b)  # noqa: E731
+    elif to.startswith("udp://"):
+        host, _, port = to[6:].rpartition(":")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        write = lambda b: sock.sendto(b, (host or "127.0.0.1", int(port)))  # noqa: E731
+    else:
+        raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
+    time.sleep(args.start_delay)
+    t0 = time.monotonic()
+    for t, b in events:
+        wait = t - (time.monotonic() - t0)
+        if wait > 0:
+            time.sleep(wait)
+        write(b)
+    print(f"sent {len(events)} packets in {time.monotonic() - t0:.1f} s", flush=True)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udp-edge", description="Full-body pose from six IMU + UWB tags (Ultra Diffusion Poser).")
     p.add_argument("--version", action="version", version=f"udp-edge {__version__}")
@@ -60,6 +101,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--max-frames", type=int, default=120, help="GIF frames at most (subsampled)")
     s.add_argument("--source-fps", type=float, default=None, help="override the file's frame rate")
     s.set_defaults(func=_cmd_render)
+    s = sub.add_parser("simulate", help="simulated tags: a motion file -> protocol bytes (pty, UDP or capture file)")
+    s.add_argument("motion")
+    s.add_argument("--to", required=True, help="pty | udp://127.0.0.1:PORT | file:PATH")
+    s.add_argument("--seconds", type=float, default=None)
+    s.add_argument("--rate-imu", type=float, default=100.0)
+    s.add_argument("--rate-uwb", type=float, default=20.0)
+    s.add_argument("--loss", type=float, default=0.0, help="packet loss probability")
+    s.add_argument("--jitter-ms", type=float, default=3.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--start-delay", type=float, default=0.0, help="wait before sending (s), to let a reader connect")
+    s.set_defaults(func=_cmd_simulate)
     return p
 
 

@@ -1,0 +1,179 @@
+"""Simulator -> transport (pty, UDP loopback, capture file) -> ingest -> 60 Hz frames."""
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from udp_edge.assembler import FrameAssembler
+from udp_edge.ingest import Ingest, IngestError, ReplaySource, SerialSource, UdpSource
+from udp_edge.procedural import generate
+from udp_edge.recording import CaptureWriter
+from udp_edge.rotations import angle_between_rotations
+from udp_edge.simulator import SimConfig, simulate_bytes
+from udp_edge.synthesis import synthesize
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return generate("walk", seconds=4.0, seed=8)  # smooth: interpolation error is measurable
+
+
+def _capture(tmp_path, motion, **kw):
+    f = tmp_path / "sim.udpcap"
+    with CaptureWriter(f) as w:
+        for t, b in simulate_bytes(motion, SimConfig(**kw)):
+            w.write(b, int(t * 1e9))
+    return f
+
+
+def _replay(path):
+    ing = Ingest(ReplaySource(path), FrameAssembler(t0=0.0))
+    frames = []
+    while not ing.source.done:
+        frames += ing.poll()
+    frames += ing.poll()
+    return frames, ing
+
+
+def test_replay_at_zero_loss_reproduces_synthesized_frames(tmp_path, motion):
+    frames, ing = _replay(_capture(tmp_path, motion, loss=0.0, seed=1))
+    truth = synthesize(motion)
+    assert len(frames) == len(motion)  # one frame per 1/60 s of motion, no more, no less
+    ori = np.stack([f.ori for f in frames])
+    dist = np.stack([f.dist for f in frames])
+    mask = np.stack([f.mask for f in frames])
+    assert all(f.tag_valid.all() for f in frames)
+    deg = np.degrees(angle_between_rotations(ori, truth.ori))
+    # within interpolation tolerance (the procedural mix has pose jumps where its parts join)
+    assert np.median(deg) < 0.2 and np.percentile(deg, 99) < 1.0
+    assert mask[3:][:, ~np.eye(6, dtype=bool)].all()  # every pair fresh once the first ranges are in
+    err = np.abs(dist - truth.dist)[mask]
+    assert np.median(err) < 0.005 and np.percentile(err, 99) < 0.06  # 20 Hz hold (<= 50 ms) against 60 Hz truth
+    acc = np.stack([f.acc for f in frames])
+    assert np.median(np.abs(acc - truth.acc)) < 0.2
+    assert ing.decoder.stats.lost() == 0 and ing.decoder.stats.bad_crc == 0
+
+
+def test_five_percent_loss_still_emits_every_frame_with_masks_and_ages(tmp_path, motion):
+    frames, ing = _replay(_capture(tmp_path, motion, loss=0.05, seed=2))
+    assert len(frames) == len(motion)
+    lost = ing.decoder.stats.lost()
+    assert lost > 50
+    asm = ing.assembler
+    for f in frames[5:]:
+        fresh = (f.age <= asm.stale_uwb_s) & f.tag_valid[:, None] & f.tag_valid[None, :]
+        np.fill_diagonal(fresh, False)
+        np.testing.assert_array_equal(f.mask, fresh & np.isfinite(np.where(f.mask, f.dist, 0)))
+        assert np.all(np.isnan(f.dist[~f.mask & ~np.eye(6, dtype=bool)]))
+    ages = np.stack([f.age for f in frames[5:]])[:, ~np.eye(6, dtype=bool)]
+    assert ages.max() > 1 / 20 and np.isfinite(ages).all()
+    assert np.stack([f.mask for f in frames[5:]])[:, ~np.eye(6, dtype=bool)].mean() > 0.95
+
+
+def test_clock_offset_and_drift_are_estimated(tmp_path, motion):
+    frames, ing = _replay(_capture(tmp_path, motion, loss=0.0, seed=3, drift_ppm=200.0, jitter_ms=5.0))
+    clocks = ing.assembler.clocks
+    assert len(clocks) == 6 and all(abs(c.drift) < 1e-3 for c in clocks.values())
+
+
+def _pump(write, events, stop_at=None):
+    t0 = time.monotonic()
+    for i, (t, b) in enumerate(events):
+        if stop_at is not None and t > stop_at:
+            return i
+        w = t - (time.monotonic() - t0)
+        if w > 0:
+            time.sleep(w)
+        write(b)
+    return len(events)
+
+
+def _collect(ing, seconds):
+    frames, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        frames += ing.poll()
+    return frames
+
+
+def test_pty_serial_ingest(motion):
+    master, slave = os.openpty()
+    events = simulate_bytes(motion.slice(0, 90), SimConfig(loss=0.0, seed=4))
+    src = SerialSource(os.ttyname(slave), 921600)
+    ing = Ingest(src)
+    th = threading.Thread(target=_pump, args=(lambda b: os.write(master, b), events))
+    th.start()
+    frames = _collect(ing, 2.2)
+    th.join()
+    ing.close()
+    os.close(master)
+    os.close(slave)
+    assert 70 <= len(frames) <= 140
+    truth = synthesize(motion.slice(0, 90))
+    valid = [f for f in frames if f.tag_valid.all()]
+    assert len(valid) > 60
+    # frames are on the host clock: find the grid shift that lines them up with the motion
+    ori = np.stack([f.ori for f in valid])
+    best = min(np.median(np.degrees(angle_between_rotations(ori[:40], truth.ori[k : k + 40]))) for k in range(0, 40))
+    assert best < 3.0
+    assert ing.decoder.stats.packets == len(events)
+
+
+def test_pty_closed_mid_stream_reports_loss_and_resumes(tmp_path, motion):
+    link = tmp_path / "ttyTAGS"
+    m1, s1 = os.openpty()
+    link.symlink_to(os.ttyname(s1))
+    src = SerialSource(str(link), 921600, reopen_s=0.05)
+    ing = Ingest(src)
+    events = simulate_bytes(motion.slice(0, 120), SimConfig(seed=5))
+    n = _pump(lambda b: os.write(m1, b), events, stop_at=0.7)
+    before = _collect(ing, 0.3)
+    os.close(m1)  # the hub vanishes
+    os.close(s1)
+    _collect(ing, 0.3)
+    assert src.disconnects >= 1
+    m2, s2 = os.openpty()  # ... and comes back under the same name
+    link.unlink()
+    link.symlink_to(os.ttyname(s2))
+    time.sleep(0.2)
+    _collect(ing, 0.2)
+    rest = [(t - events[n][0], b) for t, b in events[n:]]
+    th = threading.Thread(target=_pump, args=(lambda b: os.write(m2, b), rest))
+    th.start()
+    after = _collect(ing, 1.5)
+    th.join()
+    ing.close()
+    os.close(m2)
+    os.close(s2)
+    assert before and after
+    assert sum(f.tag_valid.all() for f in after) > 30
+    gap = [f for f in after if not f.tag_valid.any()]
+    assert gap  # frames during the outage are emitted, marked invalid, not dropped
+
+
+def test_udp_loopback_ingest(motion):
+    src = UdpSource("127.0.0.1", 0)
+    addr = src.address
+    ing = Ingest(src)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    events = simulate_bytes(motion.slice(0, 60), SimConfig(seed=6))
+    th = threading.Thread(target=_pump, args=(lambda b: sock.sendto(b, addr), events))
+    th.start()
+    frames = _collect(ing, 1.5)
+    th.join()
+    ing.close()
+    assert len(frames) > 50 and sum(f.tag_valid.all() for f in frames) > 40
+    assert ing.decoder.stats.packets == len(events)
+
+
+def test_ingest_errors(tmp_path):
+    with pytest.raises(IngestError, match=r"serial port /dev/ttyNOPE0: no such device"):
+        SerialSource("/dev/ttyNOPE0")
+    a = UdpSource("127.0.0.1", 0)
+    with pytest.raises(IngestError, match=r"UDP 127.0.0.1:\d+: port busy"):
+        UdpSource("127.0.0.1", a.address[1])
+    a.close()
+    with pytest.raises(IngestError, match="no such capture file"):
+        ReplaySource(tmp_path / "none.udpcap")

@@ -1,0 +1,226 @@
+"""Asynchronous tag packets -> synchronous 60 Hz :class:`~udp_edge.poser.SensorFrame` s.
+
+* **Clocks**: each tag's 32-bit µs timestamp is unwrapped and mapped to host time by an online fit of
+  ``host = offset + (1 + drift) · tag`` through the *lower envelope* of arrival − tag time (transport delay
+  only ever adds), over 0.5 s windows. A jump of more than ``reconnect_s`` re-starts the fit (a rebooted
+  or reconnected tag).
+* **IMU**: samples are interpolated onto the frame grid (slerp for orientation, linear for acceleration);
+  past the newest sample the last one is held for up to ``stale_imu_s``, then the tag is invalid.
+* **UWB**: each pair is sample-and-hold with its age; older than ``stale_uwb_s`` or flagged invalid by the
+  tag -> masked.
+* Frames are emitted ``latency_s`` behind the newest arrival so that late packets still count; packets
+  older than an emitted frame are counted as ``late`` and ignored.
+"""
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware_protocol import codec as pc
+
+from .placement import NUM_SENSORS
+from .rotations import quaternion_to_matrix, slerp_quaternion
+
+
+@dataclass
+class AssembledFrame:
+    """A 60 Hz frame of tag readings plus what the assembler knows about its freshness."""
+
+    acc: np.ndarray  # (6, 3) m/s², NaN where the tag is invalid
+    ori: np.ndarray  # (6, 3, 3)
+    dist: np.ndarray  # (6, 6) m, NaN where masked
+    mask: np.ndarray  # (6, 6) valid pairs
+    age: np.ndarray  # (6, 6) s since each pair's sample (inf: never)
+    tag_age: np.ndarray  # (6,) s since each tag's newest IMU sample (inf: never)
+    tag_valid: np.ndarray  # (6,)
+    t: float  # host time, s
+
+
+class TagClock:
+    """Online tag -> host clock model (offset + drift) from (tag time, arrival time) pairs."""
+
+    def __init__(self, window_s: float = 0.5, windows: int = 40, reconnect_s: float = 0.5):
+        self.window_s, self.reconnect_s = window_s, reconnect_s
+        self.mins: deque = deque(maxlen=windows)  # (tag_t, min delay) per window
+        self._wstart = None
+        self._wmin = None
+        self._last_raw = None
+        self._wraps = 0
+        self.resets = 0
+        self._fit = (0.0, 0.0)
+        self.ready = False
+
+    def unwrap(self, t_us: int) -> float:
+        if self._last_raw is not None and t_us < self._last_raw and self._last_raw - t_us > 1 << 31:
+            self._wraps += 1
+        self._last_raw = t_us
+        return (t_us + (self._wraps << 32)) * 1e-6
+
+    def update(self, tag_t: float, arrival: float) -> None:
+        d = arrival - tag_t
+        if self.ready and abs(d - self._delay(tag_t)) > self.reconnect_s:
+            self.mins.clear()
+            self._wstart = None
+            self.ready = False
+            self.resets += 1
+        if self._wstart is None or tag_t - self._wstart > self.window_s:
+            if self._wmin is not None:
+                self.mins.append(self._wmin)
+            self._wstart, self._wmin = tag_t, (tag_t, d)
+        elif d < self._wmin[1]:
+            self._wmin = (tag_t, d)
+        pts = list(self.mins) + [self._wmin]
+        if len(pts) >= 3:
+            t = np.array([p[0] for p in pts])
+            y = np.array([p[1] for p in pts])
+            b, a = np.polyfit(t - t[-1], y, 1)
+            self._fit = (a - b * t[-1], b)
+        else:
+            self._fit = (min(p[1] for p in pts), 0.0)
+        self.ready = True
+
+    def _delay(self, tag_t: float) -> float:
+        a, b = self._fit
+        return a + b * tag_t
+
+    def to_host(self, tag_t: float) -> float:
+        return tag_t + self._delay(tag_t)
+
+    @property
+    def drift(self) -> float:
+        return self._fit[1]
+
+
+@dataclass
+class AssemblerStats:
+    frames: int = 0
+    late_packets: int = 0
+    unknown_tags: int = 0
+    invalid_tag_frames: np.ndarray = field(default_factory=lambda: np.zeros(NUM_SENSORS, int))
+    stale_pair_frames: int = 0
+    battery_pct: dict = field(default_factory=dict)  # sensor index -> %
+
+
+class FrameAssembler:
+    """Feed packets with their arrival time; collect frames with :meth:`frames`."""
+
+    def __init__(self, fps: float = 60.0, latency_s: float = 0.05, stale_imu_s: float = 0.1,
+                 stale_uwb_s: float = 0.25, roles: dict | None = None, t0: float | None = None):
+        self.fps, self.latency_s = fps, latency_s
+        self.stale_imu_s, self.stale_uwb_s = stale_imu_s, stale_uwb_s
+        self.roles = dict(roles) if roles else {i: i for i in range(NUM_SENSORS)}  # tag id -> sensor index
+        self.clocks: dict[int, TagClock] = {}
+        self.imu = [deque(maxlen=256) for _ in range(NUM_SENSORS)]  # (host_t, quat (4,), acc (3,))
+        # Per pair, the last few samples (host_t, metres or NaN): frames lag the newest arrival, so a
+        # frame must use the newest sample taken at or before its own time.
+        self.uwb = {(i, j): deque(maxlen=8) for i in range(NUM_SENSORS) for j in range(i + 1, NUM_SENSORS)}
+        self.next_t = t0
+        self.newest = -np.inf
+        self.last_sample = -np.inf  # host time of the newest IMU/UWB sample
+        self.stats = AssemblerStats()
+
+    def _clock(self, tag: int) -> TagClock:
+        return self.clocks.setdefault(tag, TagClock())
+
+    def feed(self, packet, arrival: float) -> None:
+        clk = self._clock(packet.tag)
+        tag_t = clk.unwrap(packet.t_us)
+        clk.update(tag_t, arrival)
+        self.newest = max(self.newest, arrival)
+        if isinstance(packet, pc.Hello):
+            if 0 <= packet.role < NUM_SENSORS:
+                self.roles = {k: v for k, v in self.roles.items() if v != packet.role}
+                self.roles[packet.tag] = packet.role
+            return
+        if isinstance(packet, pc.Status):
+            if packet.tag in self.roles:
+                self.stats.battery_pct[self.roles[packet.tag]] = packet.battery_pct
+            return
+        samples = packet.samples if isinstance(packet, pc.Batch) else [packet]
+        for s in samples:
+            host = clk.to_host(tag_t + (s.t_us - packet.t_us) * 1e-6)
+            if self.next_t is not None and host < self.next_t - 1.0 / self.fps - self.stale_imu_s:
+                self.stats.late_packets += 1
+                continue
+            if isinstance(s, pc.Imu):
+                k = self.roles.get(s.tag)
+                if k is None:
+                    self.stats.unknown_tags += 1
+                    continue
+                buf = self.imu[k]
+                if buf and host <= buf[-1][0]:
+                    continue  # duplicate or out of order: keep the buffer sorted
+                buf.append((host, np.asarray(s.quat, float), np.asarray(s.acc, float)))
+                self.last_sample = max(self.last_sample, host)
+            elif isinstance(s, pc.UwbRange):
+                i, j = self.roles.get(s.tag), self.roles.get(s.responder)
+                if i is None or j is None or i == j:
+                    self.stats.unknown_tags += 1
+                    continue
+                buf = self.uwb[(min(i, j), max(i, j))]
+                if not buf or host > buf[-1][0]:
+                    buf.append((host, np.nan if s.invalid else s.distance_mm * 1e-3))
+                    self.last_sample = max(self.last_sample, host)
+
+    def frames(self, now: float | None = None) -> list[AssembledFrame]:
+        """Frames whose grid time is at least ``latency_s`` older than ``now`` (default: newest arrival)."""
+        now = self.newest if now is None else now
+        if self.next_t is None:
+            if not np.isfinite(self.newest):
+                return []
+            self.next_t = np.ceil((self.newest - self.latency_s) * self.fps) / self.fps
+        out = []
+        while self.next_t <= now - self.latency_s:
+            out.append(self._frame(self.next_t))
+            self.next_t = round((self.next_t + 1.0 / self.fps) * self.fps) / self.fps
+        return out
+
+    def flush(self) -> list[AssembledFrame]:
+        """At the end of a stream: the remaining frames up to one frame period past the newest sample."""
+        end = self.last_sample + 1.0 / self.fps - 1e-9
+        return self.frames(end + self.latency_s) if np.isfinite(self.last_sample) else []
+
+    def _frame(self, t: float) -> AssembledFrame:
+        acc = np.full((NUM_SENSORS, 3), np.nan)
+        ori = np.full((NUM_SENSORS, 3, 3), np.nan)
+        tag_age = np.full(NUM_SENSORS, np.inf)
+        for k, buf in enumerate(self.imu):
+            if not buf:
+                continue
+            times = np.fromiter((b[0] for b in buf), float, len(buf))
+            i = int(np.searchsorted(times, t))
+            if i == 0:
+                if times[0] - t > 1.0 / self.fps:
+                    continue
+                q, a, age = buf[0][1], buf[0][2], 0.0
+            elif i == len(buf):
+                q, a, age = buf[-1][1], buf[-1][2], t - times[-1]
+            else:
+                w = (t - times[i - 1]) / max(times[i] - times[i - 1], 1e-9)
+                q = slerp_quaternion(buf[i - 1][1], buf[i][1], w)
+                a = (1 - w) * buf[i - 1][2] + w * buf[i][2]
+                age = 0.0
+            tag_age[k] = age
+            if age <= self.stale_imu_s:
+                acc[k], ori[k] = a, quaternion_to_matrix(q)
+        tag_valid = np.all(np.isfinite(acc), -1)
+        val = np.full((NUM_SENSORS, NUM_SENSORS), np.nan)
+        age = np.full((NUM_SENSORS, NUM_SENSORS), np.inf)
+        for (i, j), buf in self.uwb.items():
+            for ht, v in reversed(buf):
+                if ht <= t + 1e-3:
+                    val[i, j] = val[j, i] = v
+                    age[i, j] = age[j, i] = max(t - ht, 0.0)
+                    break
+        mask = np.isfinite(val) & (age <= self.stale_uwb_s)
+        mask &= tag_valid[:, None] & tag_valid[None, :]
+        np.fill_diagonal(mask, False)
+        dist = np.where(mask, val, np.nan)
+        np.fill_diagonal(dist, 0.0)
+        self.stats.frames += 1
+        self.stats.invalid_tag_frames += ~tag_valid
+        self.stats.stale_pair_frames += int(15 - mask.sum() // 2)
+        np.fill_diagonal(age, 0.0)
+        return AssembledFrame(acc, ori, dist, mask, age, tag_age, tag_valid, float(t))

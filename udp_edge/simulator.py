@@ -1,0 +1,89 @@
+"""Simulated tags: motion -> protocol bytes with realistic timing.
+
+Each tag has its own clock (offset and drift against host time); IMU packets come at ``rate_imu``,
+each UWB pair is ranged at ``rate_uwb`` (staggered over the period, initiator = lower sensor index);
+arrival times get transport latency plus jitter, packets are lost at random with ``loss``. HELLO and
+STATUS go out once a second.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_protocol import codec as pc
+
+from .motion import Motion
+from .placement import NUM_SENSORS, PAIRS
+from .rotations import matrix_to_quaternion
+from .synthesis import NoiseModel, clean_readings
+
+
+@dataclass
+class SimConfig:
+    rate_imu: float = 100.0
+    rate_uwb: float = 20.0
+    loss: float = 0.0
+    jitter_ms: float = 3.0
+    latency_ms: float = 2.0
+    seconds: float | None = None
+    seed: int = 0
+    clock_offset_s: float = 5.0  # spread of tag clock offsets
+    drift_ppm: float = 50.0
+    uwb_noise: NoiseModel | str | float | None = None
+
+
+def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
+    """``[(arrival_s, packet)]`` sorted by arrival (host time 0 = motion frame 0)."""
+    rng = np.random.default_rng(cfg.seed)
+    m = motion.resample(cfg.rate_imu)
+    if cfg.seconds is not None:
+        m = m.slice(0, max(2, int(round(cfg.seconds * cfg.rate_imu)) + 1))
+    pos, ori, acc = clean_readings(m)
+    quat = matrix_to_quaternion(ori)
+    T = len(m)
+    dur = (T - 1) / cfg.rate_imu
+    off = rng.uniform(0, cfg.clock_offset_s, NUM_SENSORS) + 1.0
+    drift = rng.uniform(-cfg.drift_ppm, cfg.drift_ppm, NUM_SENSORS) * 1e-6
+    tag_us = lambda k, h: int(round((h + off[k]) * (1 + drift[k]) * 1e6)) & 0xFFFFFFFF  # noqa: E731
+    seq = [0] * NUM_SENSORS
+    events = []
+
+    def emit(k, host, make):
+        s = seq[k]
+        seq[k] = (s + 1) & 0xFFFF
+        if rng.random() < cfg.loss:
+            return
+        arr = host + cfg.latency_ms * 1e-3 + abs(rng.normal(0, cfg.jitter_ms * 1e-3))
+        events.append((arr, make(s, tag_us(k, host))))
+
+    for sec in np.arange(0.0, dur + 1e-9, 1.0):
+        for k in range(NUM_SENSORS):
+            emit(k, sec, lambda s, t, k=k: pc.Hello(k, s, t, role=k, capabilities=pc.CAP_IMU | pc.CAP_UWB,
+                                                    imu_rate_hz=int(cfg.rate_imu), uwb_rate_hz=int(cfg.rate_uwb)))
+            emit(k, sec + 1e-4, lambda s, t, k=k: pc.Status(k, s, t, battery_mv=3900, battery_pct=90 - k))
+    for i in range(T):
+        h = i / cfg.rate_imu
+        for k in range(NUM_SENSORS):
+            emit(k, h, lambda s, t, k=k, i=i: pc.Imu(k, s, t, tuple(quat[i, k]), tuple(acc[i, k])))
+    noise = NoiseModel.preset(cfg.uwb_noise) if isinstance(cfg.uwb_noise, (str, float, int)) else cfg.uwb_noise
+    period = 1.0 / cfg.rate_uwb
+    for n, (a, b) in enumerate(PAIRS):
+        phase = n * period / len(PAIRS)
+        for h in np.arange(phase, dur + 1e-9, period):
+            x = h * cfg.rate_imu
+            i0 = min(int(np.floor(x)), T - 1)
+            i1 = min(i0 + 1, T - 1)
+            w = x - i0
+            p = (1 - w) * pos[i0] + w * pos[i1]
+            d = float(np.linalg.norm(p[a] - p[b]))
+            if noise is not None:
+                d = max(0.0, d + rng.normal(0, noise.uwb_std[a, b] * noise.uwb_scale))
+            emit(a, h, lambda s, t, a=a, b=b, d=d: pc.UwbRange(a, s, t, responder=b, distance_mm=int(round(d * 1000))))
+    events.sort(key=lambda e: e[0])
+    return events
+
+
+def simulate_bytes(motion: Motion, cfg: SimConfig = SimConfig()):
+    """``[(arrival_s, framed bytes)]``."""
+    return [(t, pc.encode(p)) for t, p in simulate_packets(motion, cfg)]
