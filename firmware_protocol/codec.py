@@ -6,6 +6,7 @@ garbage, rejects bad CRCs and counts everything in ``Decoder.stats``.
 """
 from __future__ import annotations
 
+import binascii
 import struct
 import zlib
 from collections import deque
@@ -35,14 +36,9 @@ def crc16_ccitt_false(data: bytes, crc: int = 0xFFFF) -> int:
     return crc
 
 
-_CRC_TABLE = [crc16_ccitt_false(bytes([i]), 0) for i in range(256)]
-
-
 def crc16(data: bytes) -> int:
-    crc = 0xFFFF
-    for b in data:
-        crc = ((crc << 8) & 0xFFFF) ^ _CRC_TABLE[(crc >> 8) ^ b]
-    return crc
+    """Fast path: binascii's CRC-CCITT (poly 0x1021, unreflected) with init 0xFFFF is CCITT-FALSE."""
+    return binascii.crc_hqx(data, 0xFFFF)
 
 
 def cobs_encode(data: bytes) -> bytes:

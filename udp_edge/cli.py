@@ -5,6 +5,8 @@ import argparse
 import json
 import platform
 import sys
+
+import numpy as np
 from pathlib import Path
 
 from . import __version__
@@ -17,6 +19,8 @@ class CliError(Exception):
 def _cmd_info(args) -> int:
     import numpy as np
 
+    from .model import DEFAULT_MODEL_DIR, read_manifest, verify
+
     info = {"udp_edge": __version__, "python": platform.python_version(), "numpy": np.__version__}
     try:
         import onnxruntime as ort
@@ -24,13 +28,81 @@ def _cmd_info(args) -> int:
         info["onnxruntime"] = ort.__version__
     except ImportError:
         info["onnxruntime"] = None
-    models = Path(__file__).parent / "models"
-    info["packaged_models"] = sorted(p.name for p in models.iterdir() if (p / "manifest.json").is_file()) if models.is_dir() else []
+    model_dir = Path(args.model) if args.model else DEFAULT_MODEL_DIR
+    man = read_manifest(model_dir)
+    sums = verify(model_dir, man)  # raises on a mismatch
+    cfg = man["model"]
+    tr = man.get("training", {})
+    info["model"] = {"dir": str(model_dir), "config": cfg["name"], "latent": cfg["latent"], "layers": cfg["layers"],
+                     "segment": cfg["segment"], "history": cfg["history"], "diffusion_steps": cfg["diffusion_steps"],
+                     "trained_steps": tr.get("step"), "sha256_ok": {g: h[:12] for g, h in sums.items()}}
     if args.json:
         print(json.dumps(info, indent=2))
     else:
         for k, v in info.items():
-            print(f"{k:16s} {v if v not in (None, []) else '(none)'}")
+            if isinstance(v, dict):
+                print(k)
+                for kk, vv in v.items():
+                    print(f"  {kk:16s} {vv}")
+            else:
+                print(f"{k:16s} {v if v is not None else '(none)'}")
+    return 0
+
+
+def _cmd_demo(args) -> int:
+    from .demo import run_demo
+
+    s = run_demo(args.out, args.model, steps=args.steps, seed=args.seed, render=not args.no_render)
+    a = s["accuracy_vs_truth"]
+    print(f"{s['frames']} frames in {s['wall_s']} s ({s['rate_frames_per_s']:.0f} frames/s); per-frame compute "
+          f"p50 {s['latency_ms']['p50']:.2f} ms, p99 {s['latency_ms']['p99']:.2f} ms")
+    print(f"vs simulated truth: JPE {a['JPE_cm']:.1f} cm, SIP {a['SIP_deg']:.1f} deg, UWB residual "
+          f"{a['uwb_residual_cm']:.1f} cm; outputs in {args.out}: {', '.join(s['outputs'])}, summary.json")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from tqdm import tqdm
+
+    from .metrics import combine, pose_metrics, uwb_residual_cm
+    from .motion import load_motion
+    from .poser import Poser
+    from .synthesis import synthesize
+
+    noise = None if args.uwb_noise == "clean" else args.uwb_noise
+    poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
+                       seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim")
+    clips = {}
+    for path in tqdm(args.motion, desc="clips", disable=len(args.motion) < 2):
+        m = load_motion(path)
+        s = synthesize(m, noise=noise, seed=args.seed)
+        poser.reset()
+        out = poser.estimate(s.acc, s.ori, s.dist, s.mask)
+        r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
+        r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
+        r["ms_per_frame"] = float(np.mean(out.compute_ms))
+        clips[Path(path).name] = r
+    overall = combine(clips)
+    cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"]
+    print(f"{'clip':28s} " + " ".join(f"{c:>14s}" for c in cols))
+    for name, r in list(clips.items()) + [("OVERALL", overall)]:
+        print(f"{name[:28]:28s} " + " ".join(f"{r[c]:14.3f}" if c != "frames" else f"{r[c]:14d}" for c in cols))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"overall": overall, "clips": clips, "settings": {
+            "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise, "seed": args.seed,
+            "model": str(poser.model.model_dir)}}, indent=1) + "\n")
+    return 0
+
+
+def _cmd_bench(args) -> int:
+    import runpy
+    import sys as _sys
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_poser.py"
+    if not script.is_file():
+        raise CliError("udp-edge bench runs benchmarks/bench_poser.py from a source checkout")
+    _sys.argv = [str(script)] + (["--model", args.model] if args.model else []) + ["--frames", str(args.frames)]
+    runpy.run_path(str(script), run_name="__main__")
     return 0
 
 
@@ -91,9 +163,32 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udp-edge", description="Full-body pose from six IMU + UWB tags (Ultra Diffusion Poser).")
     p.add_argument("--version", action="version", version=f"udp-edge {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    s = sub.add_parser("info", help="versions and packaged models")
+    s = sub.add_parser("info", help="versions, model manifest and sha256 check")
     s.add_argument("--json", action="store_true", help="print JSON")
+    s.add_argument("--model", default=None, help="model directory (default: the packaged model)")
     s.set_defaults(func=_cmd_info)
+    s = sub.add_parser("demo", help="simulated tags -> protocol -> ingest -> Poser -> npz, BVH, GIF, summary.json")
+    s.add_argument("--out", default="demo_out")
+    s.add_argument("--model", default=None)
+    s.add_argument("--steps", type=int, default=5)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-render", action="store_true")
+    s.set_defaults(func=_cmd_demo)
+    s = sub.add_parser("evaluate", help="paper metrics on motion files with synthesized sensors")
+    s.add_argument("motion", nargs="+")
+    s.add_argument("--model", default=None)
+    s.add_argument("--steps", type=int, default=5)
+    s.add_argument("--ddpm", action="store_true", help="with --steps 50: ancestral DDPM instead of DDIM")
+    s.add_argument("--guidance", type=float, default=None)
+    s.add_argument("--no-guidance", action="store_true")
+    s.add_argument("--uwb-noise", default="clean", help="clean | uip | FLOAT (scale of the UIP table)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--json", default=None)
+    s.set_defaults(func=_cmd_evaluate)
+    s = sub.add_parser("bench", help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
+    s.add_argument("--model", default=None)
+    s.add_argument("--frames", type=int, default=300)
+    s.set_defaults(func=_cmd_bench)
     s = sub.add_parser("render", help="render a motion file (skeleton + sensors) to GIF or PNG")
     s.add_argument("motion", help="motion file (.bvh[.xz], .npz, DeepMimic/exp-map .txt[.xz])")
     s.add_argument("--out", required=True, help="output .gif or .png")
@@ -123,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"udp-edge {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (CliError, ValueError, FileNotFoundError, PermissionError, RuntimeError) as e:
         print(f"udp-edge {args.command}: error: {e}", file=sys.stderr)
         return 2

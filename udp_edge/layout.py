@@ -71,6 +71,18 @@ def normalize_layout(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(np.isfinite(out), out, 0.0), valid
 
 
+def canonical_layouts(D: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """MDS + normalization of ``(T, 6, 6)`` distances, split over ``threads`` (LAPACK releases the GIL)."""
+    if threads <= 1 or len(D) < 2048:
+        return normalize_layout(classical_mds(D))
+    from concurrent.futures import ThreadPoolExecutor
+
+    parts = np.array_split(D, threads)
+    with ThreadPoolExecutor(threads) as ex:
+        res = list(ex.map(lambda d: normalize_layout(classical_mds(d)), parts))
+    return np.concatenate([r[0] for r in res]), np.concatenate([r[1] for r in res])
+
+
 def _skew(v):
     z = np.zeros(v.shape[:-1])
     return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),

@@ -1,0 +1,80 @@
+"""Command-line paths: demo, evaluate, simulate, info; one-line errors with non-zero exits."""
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from conftest import MOCAP, ROOT
+from udp_edge.ingest import Ingest, ReplaySource, SerialSource
+from udp_edge.assembler import FrameAssembler
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=timeout)
+
+
+def test_demo_writes_all_outputs(tmp_path):
+    out = tmp_path / "demo"
+    t = time.monotonic()
+    r = _cli("demo", "--out", str(out))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert time.monotonic() - t < 120
+    for f in ("poses.npz", "poses.bvh", "preview.gif", "capture.udpcap", "summary.json"):
+        assert (out / f).stat().st_size > 100, f
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] >= 590 and s["latency_ms"]["p50"] > 0
+    acc = s["accuracy_vs_truth"]
+    assert np.isfinite(acc["JPE_cm"]) and acc["JPE_cm"] < 30 and np.isfinite(acc["uwb_residual_cm"])
+    d = np.load(out / "poses.npz")
+    assert d["poses"].shape == (s["frames"], 72) and float(d["mocap_framerate"]) == 60.0
+
+
+def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
+    j = tmp_path / "eval.json"
+    clip = MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"
+    r = _cli("evaluate", str(clip), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "uip", "--json", str(j))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "OVERALL" in r.stdout and "JPE_cm" in r.stdout
+    res = json.loads(j.read_text())
+    keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"}
+    assert keys <= set(res["overall"]) and "08_01.bvh.xz" in res["clips"]
+    assert res["overall"]["frames"] == 139
+
+
+def test_simulate_to_file_and_pty(tiny_run, tmp_path):
+    cap = tmp_path / "sim.udpcap"
+    motion = ROOT / "udp_edge" / "data" / "sample_motion.npz"
+    r = _cli("simulate", str(motion), "--to", f"file:{cap}", "--seconds", "2", "--loss", "0.05")
+    assert r.returncode == 0, r.stderr
+    ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
+    frames = []
+    while not ing.source.done:
+        frames += ing.poll()
+    frames += ing.poll()
+    assert 118 <= len(frames) <= 122 and ing.decoder.stats.lost() > 0  # 2 s at 60 Hz
+    p = subprocess.Popen([sys.executable, "-m", "udp_edge", "simulate", str(motion), "--to", "pty", "--seconds", "1.5",
+                          "--start-delay", "0.5"], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    line = p.stdout.readline().strip()
+    assert line.startswith("pty: /dev/")
+    src = SerialSource(line[5:])
+    ing = Ingest(src)
+    got, end = [], time.monotonic() + 3.0
+    while time.monotonic() < end:
+        got += ing.poll()
+    p.wait(timeout=10)
+    ing.close()
+    assert len(got) > 60 and sum(f.tag_valid.all() for f in got) > 50
+
+
+def test_cli_errors(tmp_path):
+    r = _cli("info", "--model", str(tmp_path / "nope"))
+    assert r.returncode == 2 and r.stderr.strip().endswith("model directory does not exist")
+    assert len(r.stderr.strip().splitlines()) == 1
+    r = _cli("simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "tcp://x")
+    assert r.returncode == 2 and "expected pty, udp://HOST:PORT or file:PATH" in r.stderr
+    r = _cli("info")
+    assert r.returncode == 0 and "sha256_ok" in r.stdout

@@ -1,0 +1,98 @@
+"""The end-to-end demo: simulated tags -> wire protocol -> ingest -> Poser -> outputs.
+
+Runs on the packaged sample motion (a procedural clip the project generates, ``udp_edge/data``) and the
+packaged default model. Writes ``poses.npz`` (SMPL, AMASS keys), ``poses.bvh``, ``preview.gif``,
+``capture.udpcap`` (the raw bytes) and ``summary.json`` (frames, rate, latency, accuracy vs ground truth).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .assembler import FrameAssembler
+from .bvh import write_bvh
+from .ingest import Ingest, ReplaySource
+from .metrics import pose_metrics, uwb_residual_cm
+from .motion import Motion, load_motion, save_motion
+from .poser import Poser, PoseSequence, SensorFrame
+from .recording import CaptureWriter
+from .simulator import SimConfig, simulate_bytes
+
+SAMPLE_MOTION = Path(__file__).parent / "data" / "sample_motion.npz"
+
+
+def make_sample_motion(path: Path = SAMPLE_MOTION) -> Motion:
+    """(Re)generate the packaged sample clip: 10 s of procedural walk, arm swings, squats and turns."""
+    from .procedural import generate
+
+    m = generate("mix", seconds=10.0, seed=2026)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_motion(path, m)
+    return m
+
+
+def sequence_to_motion(seq: PoseSequence, name: str = "udp_edge") -> Motion:
+    return Motion(seq.local_rot, seq.translation, seq.fps, name)
+
+
+def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: float = 0.02, seed: int = 0,
+             render: bool = True, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    motion = load_motion(motion_path or SAMPLE_MOTION)
+    t_start = time.perf_counter()
+    cap = out / "capture.udpcap"
+    cap.unlink(missing_ok=True)
+    events = simulate_bytes(motion, SimConfig(loss=loss, jitter_ms=3.0, seed=seed))
+    with CaptureWriter(cap) as w:
+        for t, b in events:
+            w.write(b, int(t * 1e9))
+    ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
+    poser = Poser.load(model_dir, steps=steps, seed=seed)
+    poses, frames_in = [], []
+    bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
+    while True:
+        ready = ing.poll()
+        for f in ready:
+            poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
+            frames_in.append(f)
+            bar.update(1)
+        if ing.source.done and not ready:
+            break
+    bar.close()
+    wall = time.perf_counter() - t_start
+    seq = PoseSequence.from_poses(poses)
+    n = min(len(seq), len(motion))
+    acc = pose_metrics(seq.local_rot[:n], seq.translation[:n], motion.local_rot[:n], motion.root_pos[:n])
+    dist = np.stack([f.dist for f in frames_in])
+    mask = np.stack([f.mask for f in frames_in])
+    acc["uwb_residual_cm"] = uwb_residual_cm(seq.sensors, dist, mask)
+    pred = sequence_to_motion(seq, "demo")
+    save_motion(out / "poses.npz", pred)
+    write_bvh(out / "poses.bvh", pred.local_rot, pred.root_pos, pred.fps)
+    if render:
+        from .render import render_joints
+        from .skeleton import forward_kinematics
+
+        _, gt_j = forward_kinematics(motion.local_rot[:n], motion.root_pos[:n])
+        render_joints(seq.joints[:n], out / "preview.gif", seq.sensors[:n], 60.0, max_frames=60,
+                      title="udp-edge (colour) vs truth (grey)", compare=gt_j)
+    ms = seq.compute_ms
+    st = ing.decoder.stats
+    summary = {
+        "frames": len(seq), "motion_frames": len(motion), "seconds_of_motion": len(motion) / motion.fps,
+        "wall_s": round(wall, 2), "rate_frames_per_s": len(seq) / wall,
+        "latency_ms": {"p50": float(np.percentile(ms, 50)), "p95": float(np.percentile(ms, 95)),
+                       "p99": float(np.percentile(ms, 99)), "max": float(ms.max())},
+        "accuracy_vs_truth": acc,
+        "transport": {"packets": st.packets, "lost": st.lost(), "bad_crc": st.bad_crc, "loss_setting": loss},
+        "model": str(poser.model.model_dir), "steps": steps,
+        "outputs": ["poses.npz", "poses.bvh", "capture.udpcap"] + (["preview.gif"] if render else []),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary
