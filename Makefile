@@ -14,8 +14,7 @@ $(BIN)/.installed: pyproject.toml
 setup: $(BIN)/.installed
 
 demo: setup
-	$(BIN)/udp-edge info
-	$(BIN)/udp-edge render ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz --seconds 2 --out demo_out/walk.gif
+	$(BIN)/udp-edge demo --out demo_out
 
 test: setup
 	$(BIN)/python -m pytest -q

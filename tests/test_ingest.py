@@ -177,3 +177,19 @@ def test_ingest_errors(tmp_path):
     a.close()
     with pytest.raises(IngestError, match="no such capture file"):
         ReplaySource(tmp_path / "none.udpcap")
+
+
+def test_frames_npz_and_replay_at_recorded_speed(tmp_path, motion):
+    from udp_edge.recording import save_frames
+
+    cap = _capture(tmp_path, motion.slice(0, 30), loss=0.0, seed=9)
+    frames, _ = _replay(cap)
+    save_frames(tmp_path / "frames.npz", frames)
+    d = np.load(tmp_path / "frames.npz")
+    assert d["acc"].shape == (len(frames), 6, 3) and d["mask"].dtype == bool
+    np.testing.assert_allclose(d["t"], [f.t for f in frames])
+    ing = Ingest(ReplaySource(cap, speed=1.0), FrameAssembler(t0=0.0))
+    t = time.monotonic()
+    while not ing.source.done:
+        ing.poll()
+    assert time.monotonic() - t >= 0.4  # 0.5 s of recording replayed in real time, not instantly

@@ -206,3 +206,14 @@ def test_guidance_gradient_vs_exact_autograd(tiny_run, rng):
     cos = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
     print(f"cosine(x0-space guidance, exact gradient through the denoiser) = {cos:.3f}")
     assert -1.0 <= cos <= 1.0 and np.isfinite(cos)
+
+
+def test_fk_jacobian_onnx_matches_torch(tiny_run, rng):
+    s = _sess(tiny_run["model_dir"] / "fk_jacobian.onnx")
+    x = rng.normal(size=(5, 144)).astype(np.float32)
+    sc = rng.uniform(0.9, 1.1, (5, 1)).astype(np.float32)
+    got = s.run(None, {"pose6d": x, "scale": sc})
+    with torch.no_grad():
+        ref = FKJacobian()(torch.as_tensor(x), torch.as_tensor(sc))
+    for g, r in zip(got, ref):
+        assert np.abs(g - r.numpy()).max() <= 1e-4

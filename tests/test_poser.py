@@ -129,3 +129,38 @@ def test_argument_errors(model):
         Poser(model, sampler="euler")
     with pytest.raises(ValueError, match=r"estimate: expected acc \(T, 6, 3\)"):
         Poser(model).estimate(np.zeros((5, 6)), np.zeros((5, 6, 3, 3)), np.zeros((5, 6, 6)))
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "causal"])
+def test_smoothing_same_in_push_and_estimate(model, seq, kind):
+    from udp_edge.rotations import matrix_to_rotation_6d
+
+    p = Poser(model, steps=5, seed=4, smoothing=kind)
+    est = p.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    assert len(est) == len(seq)
+    p.reset()
+    poses = [p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])) for i in range(len(seq))]
+    delay = 8 if kind == "gaussian" else 0
+    assert p.delay_frames == delay and all(x is None for x in poses[:delay])
+    got = [x for x in poses if x is not None] + p.flush()
+    pushed = PoseSequence.from_poses(got)
+    assert len(pushed) == len(seq) and [x.frame for x in got[:3]] == [0, 1, 2]
+    assert np.abs(pushed.local_rot - est.local_rot).max() <= 1e-4
+    raw = Poser(model, steps=5, seed=4).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    if kind == "gaussian":  # equals gaussian_filter1d(sigma=2, mode='nearest', truncate=4) then Gram-Schmidt
+        v = _gauss_nearest(raw.translation)
+        np.testing.assert_allclose(est.translation, v, atol=1e-9)
+        d6 = _gauss_nearest(matrix_to_rotation_6d(raw.local_rot).reshape(len(raw), -1))
+        np.testing.assert_allclose(matrix_to_rotation_6d(est.local_rot).reshape(len(raw), -1)[:, :3],
+                                   d6[:, :3] / np.linalg.norm(d6[:, :3], axis=-1, keepdims=True), atol=1e-6)
+    jerk = lambda s: np.abs(np.diff(s.joints, 3, axis=0)).mean()  # noqa: E731
+    assert jerk(est) < jerk(raw)
+
+
+def _gauss_nearest(x, sigma=2.0):
+    from udp_edge.smoothing import gaussian_kernel
+
+    k = gaussian_kernel(sigma)
+    r = len(k) // 2
+    pad = np.concatenate([np.repeat(x[:1], r, 0), x, np.repeat(x[-1:], r, 0)])
+    return np.stack([pad[i : i + 2 * r + 1].T @ k for i in range(len(x))])

@@ -29,6 +29,7 @@ from .layout import LayoutState, forward_fill, spatial_layout
 from .model import OrtModel
 from .rotations import matrix_to_axis_angle
 from .skeleton import Skeleton, forward_kinematics
+from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, NUM_SENSORS
 
 
@@ -127,7 +128,7 @@ class Poser:
 
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
-                 fps: float = 60.0):
+                 fps: float = 60.0, smoothing: str | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -155,6 +156,7 @@ class Poser:
         self.N = int(cfg["segment"])
         self.gap_s = float(gap_s)
         self.fps = float(fps)
+        self.smoothing = smoothing
         self.reset()
 
     @classmethod
@@ -170,22 +172,42 @@ class Poser:
     def reset(self) -> None:
         """Forget the stream (new recording)."""
         self._st = _Stream(self.model, len(self.timesteps))
+        self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps)
+
+    @property
+    def delay_frames(self) -> int:
+        """Frames between an input and its pose: 8 with ``smoothing='gaussian'``, else 0."""
+        return 0 if self._smoother is None else self._smoother.delay
+
+    def _smooth(self, seq: PoseSequence) -> PoseSequence | None:
+        return seq if self._smoother is None else self._smoother(seq)
+
+    def flush(self) -> list[Pose]:
+        """End of stream: the poses still held back by look-ahead smoothing."""
+        rest = self._smoother.flush() if self._smoother is not None else None
+        return [] if rest is None else [rest[i] for i in range(len(rest))]
 
     # ------------------------------------------------------------------------------------ public API
 
-    def push(self, frame: SensorFrame) -> Pose:
-        """Feed one frame; returns its pose (never raises on missing or NaN readings)."""
+    def push(self, frame: SensorFrame) -> Pose | None:
+        """Feed one frame; returns its pose (never raises on missing or NaN readings).
+
+        With ``smoothing='gaussian'`` the pose returned is the one of the frame :attr:`delay_frames`
+        earlier (None while the first ones fill the window; :meth:`flush` returns the rest).
+        """
         t0 = time.perf_counter()
         st = self._st
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
             self._reprime()
         st.last_t = ts
-        seq = self._run(frame.acc[None], frame.ori[None], frame.dist[None],
-                        None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts]))
+        seq = self._smooth(self._run(frame.acc[None], frame.ori[None], frame.dist[None],
+                                     None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts])))
+        if seq is None:
+            return None
         p = seq[0]
         p.compute_ms = (time.perf_counter() - t0) * 1e3
-        p.frame = st.frame - 1
+        p.frame = st.frame - 1 - self.delay_frames
         return p
 
     def run(self, frames):
@@ -216,11 +238,13 @@ class Poser:
             gaps = np.nonzero(np.diff(ts[i : i + n]) > self.gap_s)[0]
             if len(gaps):
                 n = int(gaps[0]) + 1
-            parts.append(self._run(acc[i : i + n], ori[i : i + n], dist[i : i + n],
-                                   None if mask is None else np.asarray(mask)[i : i + n], ts[i : i + n]))
+            parts.append(self._smooth(self._run(acc[i : i + n], ori[i : i + n], dist[i : i + n],
+                                                None if mask is None else np.asarray(mask)[i : i + n], ts[i : i + n])))
             self._st.last_t = float(ts[i + n - 1])
             i += n
-        return _concat(parts, self.fps)
+        if self._smoother is not None:
+            parts.append(self._smoother.flush())
+        return _concat([p for p in parts if p is not None], self.fps)
 
     # ------------------------------------------------------------------------------------ internals
 
