@@ -159,6 +159,16 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
+def _cmd_stream(args) -> int:
+    from .stream import run_stream
+
+    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
+        raise CliError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
+    if args.calibration:
+        raise CliError("--calibration: calibration files are not supported yet (see the issue tracker)")
+    return run_stream(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udp-edge", description="Full-body pose from six IMU + UWB tags (Ultra Diffusion Poser).")
     p.add_argument("--version", action="version", version=f"udp-edge {__version__}")
@@ -185,6 +195,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None)
     s.set_defaults(func=_cmd_evaluate)
+    s = sub.add_parser("stream", help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
+    s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")
+    s.add_argument("--baud", type=int, default=921600)
+    s.add_argument("--udp", help="listen for tag packets on HOST:PORT (default host 127.0.0.1)")
+    s.add_argument("--replay", help="a capture file (udp-edge stream --record / simulate --to file:)")
+    s.add_argument("--replay-speed", type=float, default=None, help="1 = recorded timing; default as fast as possible")
+    s.add_argument("--vmc", help="send VMC/OSC to HOST:PORT (e.g. 127.0.0.1:39539)")
+    s.add_argument("--jsonl", help="JSON lines per frame to PATH, or - for stdout")
+    s.add_argument("--npz", help="SMPL npz (AMASS keys) at the end")
+    s.add_argument("--bvh", help="BVH at the end")
+    s.add_argument("--record", help="raw capture of the incoming bytes")
+    s.add_argument("--model", default=None)
+    s.add_argument("--steps", type=int, default=5)
+    s.add_argument("--guidance", type=float, default=None)
+    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None)
+    s.add_argument("--calibration", default=None)
+    s.add_argument("--seconds", type=float, default=None)
+    s.add_argument("--frames", type=int, default=None)
+    s.add_argument("--quiet", action="store_true", help="no live status line")
+    s.set_defaults(func=_cmd_stream)
     s = sub.add_parser("bench", help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
     s.add_argument("--model", default=None)
     s.add_argument("--frames", type=int, default=300)

@@ -344,9 +344,9 @@ class Poser:
         g, joints = forward_kinematics(local, trans, self.skeleton.offsets)
         sensors = DEFAULT_PLACEMENT.sensor_positions(g, joints)
         dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
-        resid = np.where(m & ~np.eye(6, dtype=bool), np.abs(dh - np.nan_to_num(lay.dist)), np.nan)
-        with np.errstate(all="ignore"):
-            resid_m = np.nan_to_num(np.nanmean(resid.reshape(S, -1), axis=1), nan=np.nan)
+        n_valid = m.sum((1, 2))
+        resid_sum = np.where(m, np.abs(dh - np.nan_to_num(lay.dist)), 0.0).sum((1, 2))
+        resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
         # bookkeeping
         st.hist_out.extend(out_vec)
         st.hist_in.extend(zip(feat, lay.resolved, lay.mirrored))

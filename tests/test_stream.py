@@ -1,0 +1,122 @@
+"""udp-edge stream: each input path, every output's round trip, one-line errors."""
+import json
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from udp_edge.motion import load_motion
+
+SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
+
+
+def _cli(*args, timeout=120, **kw):
+    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=timeout, **kw)
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    f = tmp_path_factory.mktemp("cap") / "sim.udpcap"
+    r = _cli("simulate", str(SAMPLE), "--to", f"file:{f}", "--seconds", "2")
+    assert r.returncode == 0, r.stderr
+    return f
+
+
+def test_stream_replay_all_outputs_and_vmc(tiny_run, capture, tmp_path):
+    from pythonosc.dispatcher import Dispatcher
+    from pythonosc.osc_server import ThreadingOSCUDPServer
+
+    bones, roots, oks = [], [], []
+    disp = Dispatcher()
+    disp.map("/VMC/Ext/Bone/Pos", lambda a, *v: bones.append(v))
+    disp.map("/VMC/Ext/Root/Pos", lambda a, *v: roots.append(v))
+    disp.map("/VMC/Ext/OK", lambda a, *v: oks.append(v))
+    server = ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
+    port = server.server_address[1]
+    th = threading.Thread(target=server.serve_forever, daemon=True)
+    th.start()
+    out = {k: tmp_path / f"o.{k}" for k in ("jsonl", "npz", "bvh", "udpcap")}
+    r = _cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]),
+             "--npz", str(out["npz"]), "--bvh", str(out["bvh"]), "--record", str(out["udpcap"]), "--vmc",
+             f"127.0.0.1:{port}")
+    time.sleep(0.3)
+    server.shutdown()
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(x) for x in out["jsonl"].read_text().splitlines()]
+    n = len(lines)
+    assert 115 <= n <= 121
+    assert {"t", "frame", "translation", "local_rot_quat_wxyz", "joints", "quality"} <= set(lines[0])
+    assert len(lines[0]["local_rot_quat_wxyz"]) == 24 and len(lines[0]["joints"]) == 24
+    d = np.load(out["npz"])
+    assert d["poses"].shape == (n, 72) and d["trans"].shape == (n, 3) and str(d["gender"]) == "neutral"
+    assert float(d["mocap_framerate"]) == 60.0 and d["betas"].shape == (10,)
+    # BVH read back reproduces the npz poses
+    a, b = load_motion(out["npz"]), load_motion(out["bvh"])
+    from udp_edge.rotations import angle_between_rotations
+    assert np.degrees(angle_between_rotations(a.local_rot, b.local_rot)).max() < 0.01
+    np.testing.assert_allclose(a.root_pos, b.root_pos, atol=1e-5)
+    # the raw bytes were recorded losslessly
+    from udp_edge.recording import read_capture_file
+    assert b"".join(x for _, x in read_capture_file(out["udpcap"])[0]) == b"".join(x for _, x in read_capture_file(capture)[0])
+    # VMC: every humanoid bone of every frame decoded, root position left-handed (x mirrored)
+    names = {v[0] for v in bones}
+    assert len(names) == 21 and {"LeftUpperArm", "RightLowerLeg", "Head", "UpperChest"} <= names
+    assert len(bones) == 21 * n and len(roots) == n and len(oks) == n
+    np.testing.assert_allclose(roots[-1][1], -lines[-1]["translation"][0], atol=1e-4)
+    q = np.array([v[4:8] for v in bones])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-4)
+
+
+def test_stream_udp_loopback(tiny_run, tmp_path):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    j = tmp_path / "u.jsonl"
+    p = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--udp", f"127.0.0.1:{port}", "--model",
+                          str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60", "--quiet"], cwd=ROOT,
+                         stderr=subprocess.PIPE, text=True)
+    time.sleep(1.5)
+    r = _cli("simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", "2")
+    assert r.returncode == 0
+    p.wait(timeout=60)
+    assert p.returncode == 0, p.stderr.read()
+    assert len(j.read_text().splitlines()) == 60
+
+
+def test_stream_serial_port_on_pty(tiny_run, tmp_path):
+    sim = subprocess.Popen([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", "pty", "--seconds", "2",
+                            "--start-delay", "2.0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    path = sim.stdout.readline().strip()[5:]
+    j = tmp_path / "p.jsonl"
+    r = _cli("stream", "--port", path, "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60",
+             "--quiet")
+    sim.wait(timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert len(j.read_text().splitlines()) == 60
+
+
+def test_stream_errors(tiny_run, capture, tmp_path):
+    r = _cli("stream", "--port", "/dev/ttyNOPE9")
+    assert r.returncode == 2 and r.stderr.strip() == "udp-edge stream: error: serial port /dev/ttyNOPE9: no such device (is the hub plugged in?)"
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    r = _cli("stream", "--udp", f"127.0.0.1:{busy.getsockname()[1]}")
+    busy.close()
+    assert r.returncode == 2 and "port busy" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = _cli("stream", "--replay", str(capture), "--model", str(tmp_path / "nomodel"))
+    assert r.returncode == 2 and r.stderr.strip().endswith("model directory does not exist")
+    cut = tmp_path / "cut.udpcap"
+    cut.write_bytes(capture.read_bytes()[:-7])
+    j = tmp_path / "cut.jsonl"
+    r = _cli("stream", "--replay", str(cut), "--model", str(tiny_run["model_dir"]), "--jsonl", str(j))
+    assert r.returncode == 2 and "capture is truncated after" in r.stderr and "replayed up to the cut" in r.stderr
+    assert len(j.read_text().splitlines()) > 100  # everything before the cut was still processed
+    r = _cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
+    assert r.returncode == 2 and "exactly one input" in r.stderr

@@ -1,0 +1,106 @@
+"""``udp-edge stream``: tags (serial, UDP or a capture) -> Poser -> any combination of outputs."""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from .assembler import FrameAssembler
+from .ingest import Ingest, ReplaySource, SerialSource, UdpSource
+from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender
+from .poser import Poser, SensorFrame
+
+
+def _hostport(s: str, what: str):
+    host, sep, port = s.rpartition(":")
+    if not sep or not port.isdigit():
+        raise ValueError(f"{what} {s!r}: expected HOST:PORT")
+    return host or "127.0.0.1", int(port)
+
+
+class Status:
+    """A one-line live status on stderr (frame rate, latency, per-tag loss and battery, stale pairs)."""
+
+    def __init__(self, ing: Ingest, enabled: bool, every_s: float = 0.5):
+        self.ing, self.enabled, self.every = ing, enabled and sys.stderr.isatty(), every_s
+        self.t0 = self.last = time.monotonic()
+        self.frames = 0
+        self.ms: list[float] = []
+
+    def update(self, pose) -> None:
+        self.frames += 1
+        self.ms.append(pose.compute_ms)
+        now = time.monotonic()
+        if self.enabled and now - self.last > self.every:
+            self.last = now
+            sys.stderr.write("\r" + self.line() + "   ")
+            sys.stderr.flush()
+
+    def line(self) -> str:
+        st = self.ing.decoder.stats
+        rate = self.frames / max(time.monotonic() - self.t0, 1e-9)
+        ms = np.array(self.ms[-300:]) if self.ms else np.zeros(1)
+        loss = " ".join(f"{t}:{100 * c.lost / max(c.received + c.lost, 1):.0f}%" for t, c in sorted(st.tags.items()))
+        bat = " ".join(f"{k}:{v}%" for k, v in sorted(self.ing.assembler.stats.battery_pct.items()))
+        return (f"{self.frames} frames {rate:5.1f} fps | compute p50 {np.percentile(ms, 50):.1f} ms p99 "
+                f"{np.percentile(ms, 99):.1f} ms | loss {loss or '-'} | battery {bat or '-'} | stale pair-frames "
+                f"{self.ing.assembler.stats.stale_pair_frames}")
+
+
+def run_stream(args) -> int:
+    if args.port:
+        source = SerialSource(args.port, args.baud)
+    elif args.udp:
+        source = UdpSource(*_hostport(args.udp, "--udp"))
+    else:
+        source = ReplaySource(args.replay, speed=args.replay_speed)
+    poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing)
+    outputs = []
+    if args.jsonl:
+        outputs.append(JsonlWriter(args.jsonl))
+    if args.npz:
+        outputs.append(NpzWriter(args.npz))
+    if args.bvh:
+        outputs.append(BvhWriter(args.bvh))
+    if args.vmc:
+        outputs.append(VmcSender(*_hostport(args.vmc, "--vmc")))
+    ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None), record=args.record)
+    status = Status(ing, not args.quiet)
+    max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
+    n = 0
+    interrupted = False
+
+    def emit(pose):
+        for o in outputs:
+            o.write(pose)
+        status.update(pose)
+
+    try:
+        while max_frames is None or n < max_frames:
+            frames = ing.poll()
+            for f in frames:
+                pose = poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t))
+                n += 1
+                if pose is not None:
+                    emit(pose)
+                if max_frames is not None and n >= max_frames:
+                    break
+            if isinstance(source, ReplaySource) and source.done and not frames:
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        for pose in poser.flush():
+            emit(pose)
+        for o in outputs:
+            o.close()
+        ing.close()
+        if status.enabled:
+            sys.stderr.write("\n")
+    print(status.line(), file=sys.stderr)
+    if isinstance(source, ReplaySource) and not source.complete:
+        print(f"udp-edge stream: error: {source.path}: capture is truncated after {len(source.records)} records "
+              f"(replayed up to the cut)", file=sys.stderr)
+        return 2
+    return 130 if interrupted else 0
