@@ -164,9 +164,15 @@ def _cmd_stream(args) -> int:
 
     if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
         raise CliError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
-    if args.calibration:
-        raise CliError("--calibration: calibration files are not supported yet (see the issue tracker)")
     return run_stream(args)
+
+
+def _cmd_calibrate(args) -> int:
+    from .stream import run_calibrate
+
+    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
+        raise CliError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
+    return run_calibrate(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -215,6 +221,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--frames", type=int, default=None)
     s.add_argument("--quiet", action="store_true", help="no live status line")
     s.set_defaults(func=_cmd_stream)
+    s = sub.add_parser("calibrate", help="tag mounting, heading, UWB bias and body scale from a still T- or N-pose")
+    s.add_argument("--port")
+    s.add_argument("--baud", type=int, default=921600)
+    s.add_argument("--udp")
+    s.add_argument("--replay")
+    s.add_argument("--pose", choices=["tpose", "npose"], default="tpose")
+    s.add_argument("--seconds", type=float, default=3.0)
+    s.add_argument("--out", required=True)
+    s.set_defaults(func=_cmd_calibrate)
     s = sub.add_parser("bench", help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
     s.add_argument("--model", default=None)
     s.add_argument("--frames", type=int, default=300)

@@ -30,7 +30,7 @@ from .model import OrtModel
 from .rotations import matrix_to_axis_angle
 from .skeleton import Skeleton, forward_kinematics
 from .smoothing import Smoother
-from .placement import DEFAULT_PLACEMENT, NUM_SENSORS
+from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, Placement
 
 
 @dataclass
@@ -151,7 +151,9 @@ class Poser:
         if not 0.5 < scale < 1.5:
             raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
         self.scale = float(scale)
+        # Body scale is uniform, as in training: bones and tag offsets grow together.
         self.skeleton = Skeleton(Skeleton.neutral().offsets * self.scale)
+        self.placement = Placement(offsets=DEFAULT_PLACEMENT.offsets * self.scale)
         self.H = int(cfg["history"])
         self.N = int(cfg["segment"])
         self.gap_s = float(gap_s)
@@ -172,7 +174,8 @@ class Poser:
     def reset(self) -> None:
         """Forget the stream (new recording)."""
         self._st = _Stream(self.model, len(self.timesteps))
-        self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps)
+        self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps,
+                                                                        placement=self.placement)
 
     @property
     def delay_frames(self) -> int:
@@ -342,7 +345,7 @@ class Poser:
         trans = trans + st.origin
         out_vec = np.concatenate([x[:, :144], trans], -1)
         g, joints = forward_kinematics(local, trans, self.skeleton.offsets)
-        sensors = DEFAULT_PLACEMENT.sensor_positions(g, joints)
+        sensors = self.placement.sensor_positions(g, joints)
         dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
         n_valid = m.sum((1, 2))
         resid_sum = np.where(m, np.abs(dh - np.nan_to_num(lay.dist)), 0.0).sum((1, 2))

@@ -15,7 +15,7 @@ from firmware_protocol import codec as pc
 
 from .motion import Motion
 from .placement import NUM_SENSORS, PAIRS
-from .rotations import matrix_to_quaternion
+from .rotations import axis_angle_to_matrix, matrix_to_quaternion
 from .synthesis import NoiseModel, clean_readings
 
 
@@ -31,6 +31,11 @@ class SimConfig:
     clock_offset_s: float = 5.0  # spread of tag clock offsets
     drift_ppm: float = 50.0
     uwb_noise: NoiseModel | str | float | None = None
+    # Real-world imperfections that calibration removes: tag mounting on its segment (6, 3, 3), the tags'
+    # world-frame heading (deg, about y) and per-tag UWB ranging bias (6,) m.
+    mounting: np.ndarray | None = None
+    heading_deg: float = 0.0
+    tag_bias_m: np.ndarray | None = None
 
 
 def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
@@ -40,6 +45,10 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     if cfg.seconds is not None:
         m = m.slice(0, max(2, int(round(cfg.seconds * cfg.rate_imu)) + 1))
     pos, ori, acc = clean_readings(m)
+    W = axis_angle_to_matrix(np.array([0.0, np.deg2rad(cfg.heading_deg), 0.0]))
+    ori = W @ ori @ (np.eye(3) if cfg.mounting is None else cfg.mounting)
+    acc = acc @ W.T
+    bias = np.zeros(NUM_SENSORS) if cfg.tag_bias_m is None else np.asarray(cfg.tag_bias_m, float)
     quat = matrix_to_quaternion(ori)
     T = len(m)
     dur = (T - 1) / cfg.rate_imu
@@ -76,7 +85,7 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
             i1 = min(i0 + 1, T - 1)
             w = x - i0
             p = (1 - w) * pos[i0] + w * pos[i1]
-            d = float(np.linalg.norm(p[a] - p[b]))
+            d = float(np.linalg.norm(p[a] - p[b])) + bias[a] + bias[b]
             if noise is not None:
                 d = max(0.0, d + rng.normal(0, noise.uwb_std[a, b] * noise.uwb_scale))
             emit(a, h, lambda s, t, a=a, b=b, d=d: pc.UwbRange(a, s, t, responder=b, distance_mm=int(round(d * 1000))))

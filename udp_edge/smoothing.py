@@ -25,10 +25,11 @@ def gaussian_kernel(sigma: float = 2.0, truncate: float = 4.0) -> np.ndarray:
 
 
 class Smoother:
-    def __init__(self, kind: str, offsets: np.ndarray, sigma: float = 2.0, fps: float = 60.0):
+    def __init__(self, kind: str, offsets: np.ndarray, sigma: float = 2.0, fps: float = 60.0, placement=None):
         if kind not in ("gaussian", "causal"):
             raise ValueError(f"smoothing {kind!r}: expected None, 'gaussian' or 'causal'")
         self.kind, self.offsets, self.fps = kind, offsets, fps
+        self.placement = placement or DEFAULT_PLACEMENT
         self.kernel = gaussian_kernel(sigma)
         self.r = len(self.kernel) // 2
         self.alpha = 1.0 - np.exp(-1.0 / sigma)
@@ -44,7 +45,7 @@ class Smoother:
         local = rotation_6d_to_matrix(vec[:, :144].reshape(-1, 24, 6))
         trans = vec[:, 144:147]
         g, joints = forward_kinematics(local, trans, self.offsets)
-        sensors = DEFAULT_PLACEMENT.sensor_positions(g, joints)
+        sensors = self.placement.sensor_positions(g, joints)
         q = {k: v[idx] for k, v in seq.quality.items()}
         return PoseSequence(local, matrix_to_axis_angle(local).reshape(-1, 72), trans, joints, sensors,
                             seq.timestamp[idx], seq.compute_ms[idx], q, seq.fps)

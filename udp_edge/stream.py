@@ -48,14 +48,48 @@ class Status:
                 f"{self.ing.assembler.stats.stale_pair_frames}")
 
 
-def run_stream(args) -> int:
+def open_source(args):
     if args.port:
-        source = SerialSource(args.port, args.baud)
-    elif args.udp:
-        source = UdpSource(*_hostport(args.udp, "--udp"))
-    else:
-        source = ReplaySource(args.replay, speed=args.replay_speed)
-    poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing)
+        return SerialSource(args.port, args.baud)
+    if args.udp:
+        return UdpSource(*_hostport(args.udp, "--udp"))
+    return ReplaySource(args.replay, speed=getattr(args, "replay_speed", None))
+
+
+def run_calibrate(args) -> int:
+    from .calibration import calibrate
+
+    source = open_source(args)
+    ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None))
+    frames, need = [], int(args.seconds * 60)
+    try:
+        while len(frames) < need:
+            got = ing.poll()
+            frames += got
+            if isinstance(source, ReplaySource) and source.done and not got:
+                break
+    finally:
+        ing.close()
+    frames = frames[:need]
+    if len(frames) < need:
+        raise ValueError(f"calibration needs {args.seconds:g} s of frames, the input gave {len(frames) / 60:.1f} s")
+    st = lambda k: np.stack([getattr(f, k) for f in frames])  # noqa: E731
+    cal = calibrate(st("acc"), st("ori"), st("dist"), st("mask"), pose=args.pose)
+    cal.save(args.out)
+    print(f"wrote {args.out}: body scale {cal.scale:.3f}, UWB tag biases (cm) "
+          f"{' '.join(f'{100 * b:+.1f}' for b in cal.tag_bias_m)}, distance fit RMS {cal.residual_cm:.1f} cm")
+    return 0
+
+
+def run_stream(args) -> int:
+    source = open_source(args)
+    cal = None
+    if args.calibration:
+        from .calibration import Calibration
+
+        cal = Calibration.load(args.calibration)
+    poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
+                       scale=cal.scale if cal else 1.0)
     outputs = []
     if args.jsonl:
         outputs.append(JsonlWriter(args.jsonl))
@@ -80,7 +114,8 @@ def run_stream(args) -> int:
         while max_frames is None or n < max_frames:
             frames = ing.poll()
             for f in frames:
-                pose = poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t))
+                acc, ori, dist = cal.apply(f.acc, f.ori, f.dist) if cal else (f.acc, f.ori, f.dist)
+                pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
                 n += 1
                 if pose is not None:
                     emit(pose)

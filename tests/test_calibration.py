@@ -1,0 +1,109 @@
+"""Calibration recovers mounting, heading, UWB biases and body scale from a simulated still pose."""
+import numpy as np
+import pytest
+
+from udp_edge.calibration import Calibration, CalibrationError, calibrate, pose_rotations
+from udp_edge.motion import Motion
+from udp_edge.placement import DEFAULT_PLACEMENT, Placement
+from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix
+from udp_edge.skeleton import REST_OFFSETS, Skeleton
+from udp_edge.synthesis import NoiseModel, apply_noise, clean_readings
+
+
+def _still(pose, rng, scale=1.07, heading_deg=40.0, T=180, moving=False):
+    local = np.broadcast_to(pose_rotations(pose), (T, 24, 3, 3)).copy()
+    local[:, 0] = axis_angle_to_matrix(np.array([0.0, np.deg2rad(25.0), 0.0]))  # the body faces 25° off
+    if moving:
+        local[:, 18] = axis_angle_to_matrix(np.stack([np.zeros(T), np.linspace(0, 1.2, T), np.zeros(T)], -1))
+    m = Motion(local, np.broadcast_to([0.0, 0.95, 0.0], (T, 3)), skeleton=Skeleton(REST_OFFSETS * scale))
+    # a uniformly larger body: bones and tag offsets scale together (as in training's scale augmentation)
+    pos, ori, acc = clean_readings(m, Placement(offsets=DEFAULT_PLACEMENT.offsets * scale))
+    W = axis_angle_to_matrix(np.array([0.0, np.deg2rad(heading_deg), 0.0]))  # tags' world frame heading
+    mount = axis_angle_to_matrix(rng.normal(0, 0.6, (6, 3)))
+    mount[5] = axis_angle_to_matrix(np.array([0.3, 0.0, -0.2]))  # pelvis tag: tilted, no yaw
+    bias = rng.uniform(-0.05, 0.08, 6)
+    seq = apply_noise(pos, W @ ori @ mount, acc @ W.T, noise=NoiseModel(uwb_std=np.full((6, 6), 0.01)),
+                      rng=np.random.default_rng(1))
+    dist = seq.dist + bias[:, None] + bias[None, :] - 2 * np.diag(bias)
+    return seq.acc, seq.ori, dist, seq.mask, mount, bias, m
+
+
+@pytest.mark.parametrize("pose", ["tpose", "npose"])
+def test_recovers_mounting_heading_bias_scale(pose, rng):
+    acc, ori, dist, mask, mount, bias, m = _still(pose, rng)
+    cal = calibrate(acc, ori, dist, mask, pose=pose)
+    # mounting recovered (the body's own 25° yaw and the world's 40° are one common heading)
+    assert np.degrees(angle_between_rotations(cal.mounting, mount)).max() < 2.0
+    assert np.abs(cal.tag_bias_m - bias).max() < 0.01
+    assert cal.scale == pytest.approx(1.07, abs=0.01)
+    # applying it gives the segment orientations of the pose, heading-aligned
+    a, o, d = cal.apply(acc, ori, dist)
+    g, _ = m.fk()
+    want = DEFAULT_PLACEMENT.sensor_orientations(g)
+    yaw0 = axis_angle_to_matrix(np.array([0.0, np.deg2rad(25.0), 0.0]))
+    assert np.degrees(angle_between_rotations(o[0], yaw0.T @ want[0])).max() < 2.0
+
+
+def test_json_round_trip(rng, tmp_path):
+    acc, ori, dist, mask, *_ = _still("tpose", rng)
+    cal = calibrate(acc, ori, dist, mask)
+    cal.save(tmp_path / "c.json")
+    back = Calibration.load(tmp_path / "c.json")
+    np.testing.assert_allclose(back.mounting, cal.mounting)
+    assert back.scale == cal.scale
+
+
+def test_rejects_moving_and_incomplete(rng):
+    acc, ori, dist, mask, *_ = _still("tpose", rng, moving=True)
+    with pytest.raises(CalibrationError, match=r"moving during calibration: tag lw turned"):
+        calibrate(acc, ori, dist, mask)
+    acc, ori, dist, mask, *_ = _still("tpose", rng)
+    acc[:100, 3] = np.nan
+    with pytest.raises(CalibrationError, match=r"incomplete calibration: tags \['rk'\] were missing"):
+        calibrate(acc, ori, dist, mask)
+    acc, ori, dist, mask, *_ = _still("tpose", rng)
+    mask[:, 0, 4] = mask[:, 4, 0] = False
+    with pytest.raises(CalibrationError, match=r"no distance for pairs \['lw-head'\]"):
+        calibrate(acc, ori, dist, mask)
+    acc, ori, dist, mask, *_ = _still("tpose", rng)
+    with pytest.raises(CalibrationError, match="expected 'tpose' or 'npose'"):
+        calibrate(acc, ori, dist, mask, pose="apose")
+
+
+def test_cli_calibrate_and_stream_with_calibration(tiny_run, tmp_path, rng):
+    import json
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+    from udp_edge.recording import CaptureWriter
+    from udp_edge.simulator import SimConfig, simulate_bytes
+
+    T = 4 * 60
+    local = np.broadcast_to(pose_rotations("tpose"), (T, 24, 3, 3)).copy()
+    still = Motion(local, np.broadcast_to([0.0, 0.95, 0.0], (T, 3)))
+    mount = axis_angle_to_matrix(rng.normal(0, 0.5, (6, 3)))
+    mount[5] = axis_angle_to_matrix(np.array([0.2, 0.0, 0.1]))
+    bias = rng.uniform(-0.04, 0.06, 6)
+    cap = tmp_path / "calib.udpcap"
+    with CaptureWriter(cap) as w:
+        for t, b in simulate_bytes(still, SimConfig(mounting=mount, heading_deg=-70.0, tag_bias_m=bias, seed=3)):
+            w.write(b, int(t * 1e9))
+    out = tmp_path / "calib.json"
+    r = subprocess.run([sys.executable, "-m", "udp_edge", "calibrate", "--replay", str(cap), "--pose", "tpose",
+                        "--seconds", "3", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    cal = Calibration.load(out)
+    assert np.degrees(angle_between_rotations(cal.mounting, mount)).max() < 2.0
+    assert np.abs(cal.tag_bias_m - bias).max() < 0.01 and cal.scale == pytest.approx(1.0, abs=0.01)
+    j = tmp_path / "s.jsonl"
+    r = subprocess.run([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--calibration", str(out),
+                        "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "30", "--quiet"],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert len(j.read_text().splitlines()) == 30
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "x"}))
+    r = subprocess.run([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--calibration", str(bad)],
+                       capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 2 and "field 'format'" in r.stderr

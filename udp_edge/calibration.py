@@ -1,0 +1,142 @@
+"""Calibration from a few seconds standing still in a known pose (T-pose or N-pose).
+
+Model of what the tags report while the body is in the known pose with segment orientations ``G_s``::
+
+    R_meas_s = H · G_s · M_s        a_meas = H · a        d_ij = scale · d_pose_ij + b_i + b_j
+
+* ``M_s``: each tag's mounting on its segment (recovered per tag);
+* ``H``: the common heading between the tags' world frame and the body (a yaw). Heading is not
+  observable from orientations alone, so, as in the TransPose/PIP live demos where a reference IMU defines
+  it, it is taken from the **pelvis tag**: wear it with its x axis level (any tilt is absorbed into its
+  mounting, its yaw defines "forward");
+* ``scale``: body size relative to the neutral SMPL body; ``b_i``: per-tag UWB ranging bias (antenna
+  delay), so each pair's bias is ``b_i + b_j``. 7 unknowns from 15 pair distances, least squares.
+
+Applying a calibration: ``R = Hᵀ R_meas M_sᵀ`` (the segment's orientation), ``a = Hᵀ a_meas``,
+``d_ij −= b_i + b_j``, and the Poser runs with ``scale``.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, ROOT
+from .rotations import angle_between_rotations, axis_angle_to_matrix, project_to_rotation
+from .skeleton import REST_OFFSETS, forward_kinematics
+from .synthesis import pairwise_distances
+
+NPOSE_SHOULDER_DEG = 75.0
+
+
+class CalibrationError(ValueError):
+    pass
+
+
+def pose_rotations(pose: str) -> np.ndarray:
+    """Local rotations ``(24, 3, 3)`` of the calibration pose (``tpose`` or ``npose``, arms down by 75°)."""
+    R = np.broadcast_to(np.eye(3), (24, 3, 3)).copy()
+    if pose == "npose":
+        a = np.deg2rad(NPOSE_SHOULDER_DEG)
+        R[16] = axis_angle_to_matrix(np.array([0.0, 0.0, -a]))
+        R[17] = axis_angle_to_matrix(np.array([0.0, 0.0, a]))
+    elif pose != "tpose":
+        raise CalibrationError(f"--pose {pose!r}: expected 'tpose' or 'npose'")
+    return R
+
+
+def _yaw(R: np.ndarray) -> np.ndarray:
+    """Rotation about y that best matches ``R``'s heading (its x axis projected on the ground)."""
+    x = R[:, 0]
+    ang = np.arctan2(-x[2], x[0])
+    return axis_angle_to_matrix(np.array([0.0, ang, 0.0]))
+
+
+@dataclass
+class Calibration:
+    heading: np.ndarray  # (3, 3) H
+    mounting: np.ndarray  # (6, 3, 3) M_s
+    tag_bias_m: np.ndarray  # (6,) b_i
+    scale: float
+    pose: str
+    residual_cm: float  # RMS of the distance fit
+
+    @property
+    def pair_bias_m(self) -> np.ndarray:
+        b = self.tag_bias_m[:, None] + self.tag_bias_m[None, :]
+        np.fill_diagonal(b, 0.0)
+        return b
+
+    def apply(self, acc: np.ndarray, ori: np.ndarray, dist: np.ndarray):
+        """Correct ``acc (..., 6, 3)``, ``ori (..., 6, 3, 3)``, ``dist (..., 6, 6)`` readings."""
+        Ht = self.heading.T
+        ori_c = Ht @ ori @ np.swapaxes(self.mounting, -1, -2)
+        acc_c = acc @ self.heading  # (Hᵀ a) as row vectors
+        return acc_c, ori_c, dist - self.pair_bias_m
+
+    def to_dict(self) -> dict:
+        return {"format": "udp-edge-calibration/1", "pose": self.pose, "scale": self.scale,
+                "heading": self.heading.tolist(), "mounting": self.mounting.tolist(),
+                "tag_bias_m": self.tag_bias_m.tolist(), "residual_cm": self.residual_cm}
+
+    def save(self, path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path) -> "Calibration":
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CalibrationError(f"{path}: cannot read calibration ({e})") from e
+        if d.get("format") != "udp-edge-calibration/1":
+            raise CalibrationError(f"{path}: field 'format': expected 'udp-edge-calibration/1', got {d.get('format')!r}")
+        return cls(np.array(d["heading"]), np.array(d["mounting"]), np.array(d["tag_bias_m"]), float(d["scale"]),
+                   d["pose"], float(d["residual_cm"]))
+
+
+def calibrate(acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarray | None = None, pose: str = "tpose",
+              max_rot_std_deg: float = 3.0, max_dist_std_m: float = 0.05, min_valid: float = 0.8) -> Calibration:
+    """Estimate a :class:`Calibration` from ``(T, ...)`` readings of a still, known pose."""
+    T = acc.shape[0]
+    if T < 30:
+        raise CalibrationError(f"calibration needs at least 0.5 s of frames, got {T}")
+    tag_ok = np.all(np.isfinite(acc), -1) & np.all(np.isfinite(ori), (-1, -2))
+    frac = tag_ok.mean(0)
+    if np.any(frac < min_valid):
+        bad = [DEFAULT_PLACEMENT.names[i] for i in np.nonzero(frac < min_valid)[0]]
+        raise CalibrationError(f"incomplete calibration: tags {bad} were missing in more than "
+                               f"{100 * (1 - min_valid):.0f}% of the frames")
+    m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
+    pair_frac = m[:, PAIRS[:, 0], PAIRS[:, 1]].mean(0)
+    if np.any(pair_frac < 0.5):
+        bad = [f"{DEFAULT_PLACEMENT.names[a]}-{DEFAULT_PLACEMENT.names[b]}" for (a, b), f in zip(PAIRS, pair_frac) if f < 0.5]
+        raise CalibrationError(f"incomplete calibration: no distance for pairs {bad} in most frames")
+    # mean orientation per tag (chordal mean) and stillness
+    R_mean = np.stack([project_to_rotation(np.nanmean(ori[tag_ok[:, s], s], 0)) for s in range(NUM_SENSORS)])
+    spread = np.array([np.degrees(angle_between_rotations(ori[tag_ok[:, s], s], R_mean[s])).std() for s in range(NUM_SENSORS)])
+    d_mean = np.array([np.nanmean(np.where(m[:, a, b], dist[:, a, b], np.nan)) for a, b in PAIRS])
+    d_std = np.array([np.nanstd(np.where(m[:, a, b], dist[:, a, b], np.nan)) for a, b in PAIRS])
+    if spread.max() > max_rot_std_deg or d_std.max() > max_dist_std_m:
+        worst = DEFAULT_PLACEMENT.names[int(spread.argmax())]
+        raise CalibrationError(f"moving during calibration: tag {worst} turned {spread.max():.1f}° (std) and "
+                               f"distances varied {100 * d_std.max():.1f} cm; stand still in the {pose} for the whole time")
+    local = pose_rotations(pose)
+    G, J = forward_kinematics(local, np.zeros(3), REST_OFFSETS)
+    G_s = DEFAULT_PLACEMENT.sensor_orientations(G)
+    H = _yaw(R_mean[ROOT] @ G_s[ROOT].T)  # heading from the pelvis tag
+    M = np.swapaxes(G_s, -1, -2) @ H.T @ R_mean
+    # distances: d = scale * d_pose + b_i + b_j
+    d_pose = pairwise_distances(DEFAULT_PLACEMENT.sensor_positions(G, J))[PAIRS[:, 0], PAIRS[:, 1]]
+    A = np.zeros((len(PAIRS), 1 + NUM_SENSORS))
+    A[:, 0] = d_pose
+    A[np.arange(len(PAIRS)), 1 + PAIRS[:, 0]] = 1.0
+    A[np.arange(len(PAIRS)), 1 + PAIRS[:, 1]] = 1.0
+    x, *_ = np.linalg.lstsq(A, d_mean, rcond=None)
+    resid = float(np.sqrt(np.mean((A @ x - d_mean) ** 2)) * 100)
+    scale = float(x[0])
+    if not 0.6 < scale < 1.4:
+        raise CalibrationError(f"calibration distances imply a body scale of {scale:.2f}; is the pose really a {pose}?")
+    return Calibration(H, M, x[1:], scale, pose, resid)
