@@ -34,6 +34,7 @@ class ModelConfig:
     segment: int = 120
     guidance_lambda: float = 800.0
     guidance_t_start: int = 20
+    inputs: str = "full"  # ablations: "no_spl" (layouts zeroed), "imu_only" (layouts and UWB zeroed)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -47,6 +48,20 @@ CONFIGS = {
     # tests and smoke runs only.
     "tiny": ModelConfig("tiny", 32, 1, 0.0, 16, 1, 0.0, segment=40, history=10),
 }
+
+
+def input_masks(inputs: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(estimator-input mask (145,), condition mask (145,)) for an ablation; baked into the graphs."""
+    re_m, c_m = torch.ones(RE_DIM), torch.ones(COND_DIM)
+    if inputs in ("no_spl", "imu_only"):
+        re_m[108:144] = 0.0
+        c_m[108:144] = 0.0
+    if inputs == "imu_only":
+        re_m[72:108] = 0.0
+        c_m[72:108] = 0.0
+    elif inputs not in ("full", "no_spl"):
+        raise ValueError(f"inputs {inputs!r}: expected 'full', 'no_spl' or 'imu_only'")
+    return re_m, c_m
 
 
 def sinusoidal_table(length: int, dim: int) -> torch.Tensor:
@@ -69,6 +84,7 @@ class RotationEstimator(nn.Module):
                             dropout=cfg.re_dropout if cfg.re_layers > 1 else 0.0)
         self.out = nn.Linear(cfg.re_hidden, 24)
         self.layers, self.hidden = cfg.re_layers, cfg.re_hidden
+        self.register_buffer("feat_mask", input_masks(cfg.inputs)[0], persistent=False)
 
     def zero_state(self, B: int):
         z = torch.zeros(self.layers, B, self.hidden)
@@ -76,7 +92,7 @@ class RotationEstimator(nn.Module):
 
     def forward(self, feat, X, Xbar, h0, c0):
         """feat (B, S, 145), X/Xbar (B, S, 6, 3), h0/c0 (layers, B, H) -> P, Pbar (B, S, 6, 3), hN, cN."""
-        y, (h, c) = self.lstm(self.drop(torch.relu(self.inp(feat))), (h0, c0))
+        y, (h, c) = self.lstm(self.drop(torch.relu(self.inp(feat * self.feat_mask))), (h0, c0))
         y = self.out(y)
         R = rotation_6d_to_matrix(y[..., :6])
         res = y[..., 6:].reshape(y.shape[:-1] + (3, 6)).transpose(-1, -2)
@@ -100,6 +116,7 @@ class Denoiser(nn.Module):
         self.lstm = nn.LSTM(L, L, cfg.layers, batch_first=True, dropout=cfg.dropout if cfg.layers > 1 else 0.0)
         self.out = nn.Linear(L, MOTION_DIM)
         self.layers, self.latent = cfg.layers, L
+        self.register_buffer("cond_mask", input_masks(cfg.inputs)[1], persistent=False)
 
     def embed_t(self, t: torch.Tensor) -> torch.Tensor:
         return self.t_mlp(self.pe[t])
@@ -118,7 +135,7 @@ class Denoiser(nn.Module):
 
     def step(self, x_t, cond, t, h0, c0):
         """Frames (B, S, 147) and (B, S, 145) from a carried state -> x̂₀ (B, S, 147), hN, cN."""
-        z = self.in_x(x_t) + self.in_c(cond) + self.embed_t(t)[:, None, :]
+        z = self.in_x(x_t) + self.in_c(cond * self.cond_mask) + self.embed_t(t)[:, None, :]
         y, (h, c) = self.lstm(z, (h0, c0))
         return self.out(y), h, c
 

@@ -148,10 +148,12 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=17)
     p.add_argument("--val-every", type=int, default=200)
     p.add_argument("--segment", type=int, default=None, help="override the config's segment length")
+    p.add_argument("--inputs", choices=["full", "no_spl", "imu_only"], default="full", help="input ablation")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
     a = p.parse_args(argv)
     cfg = CONFIGS[a.config] if a.segment is None else replace(CONFIGS[a.config], segment=a.segment)
+    cfg = replace(cfg, inputs=a.inputs, name=cfg.name if a.inputs == "full" else f"{cfg.name}_{a.inputs}")
     rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
                 threads=a.threads)
     print(json.dumps(rec))

@@ -217,3 +217,29 @@ def test_fk_jacobian_onnx_matches_torch(tiny_run, rng):
         ref = FKJacobian()(torch.as_tensor(x), torch.as_tensor(sc))
     for g, r in zip(got, ref):
         assert np.abs(g - r.numpy()).max() <= 1e-4
+
+
+def test_input_ablations_ignore_masked_channels(rng):
+    from dataclasses import replace
+
+    from export.models import CONFIGS, UDPModel
+
+    for inputs, masked in (("no_spl", slice(108, 144)), ("imu_only", slice(72, 144))):
+        m = UDPModel(replace(CONFIGS["tiny"], inputs=inputs)).eval()
+        B, S = 2, 5
+        feat = torch.as_tensor(rng.normal(size=(B, S, RE_DIM)), dtype=torch.float32)
+        cond = torch.as_tensor(rng.normal(size=(B, S, COND_DIM)), dtype=torch.float32)
+        feat2, cond2 = feat.clone(), cond.clone()
+        feat2[..., masked] += 5.0
+        cond2[..., masked] -= 3.0
+        X = torch.zeros(B, S, 6, 3)
+        h = torch.zeros(m.estimator.layers, B, m.estimator.hidden)
+        hd = torch.zeros(m.denoiser.layers, B, m.denoiser.latent)
+        x = torch.randn(B, S, MOTION_DIM)
+        t = torch.tensor([1, 2])
+        with torch.no_grad():
+            assert torch.equal(m.estimator(feat, X, X, h, h)[2], m.estimator(feat2, X, X, h, h)[2])
+            assert torch.equal(m.denoiser.step(x, cond, t, hd, hd)[0], m.denoiser.step(x, cond2, t, hd, hd)[0])
+            cond3 = cond.clone()
+            cond3[..., 0:18] += 1.0  # IMU channels still count
+            assert not torch.equal(m.denoiser.step(x, cond, t, hd, hd)[0], m.denoiser.step(x, cond3, t, hd, hd)[0])
