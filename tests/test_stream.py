@@ -82,7 +82,17 @@ def test_stream_udp_loopback(tiny_run, tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--udp", f"127.0.0.1:{port}", "--model",
                           str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60", "--quiet"], cwd=ROOT,
                          stderr=subprocess.PIPE, text=True)
-    time.sleep(1.5)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # wait until the stream process has bound the port
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            break
+        finally:
+            probe.close()
+        time.sleep(0.1)
+    time.sleep(0.3)
     r = _cli("simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", "2")
     assert r.returncode == 0
     p.wait(timeout=60)
@@ -92,7 +102,7 @@ def test_stream_udp_loopback(tiny_run, tmp_path):
 
 def test_stream_serial_port_on_pty(tiny_run, tmp_path):
     sim = subprocess.Popen([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", "pty", "--seconds", "2",
-                            "--start-delay", "2.0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+                            "--start-delay", "4.0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     path = sim.stdout.readline().strip()[5:]
     j = tmp_path / "p.jsonl"
     r = _cli("stream", "--port", path, "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60",

@@ -138,10 +138,18 @@ def _cmd_simulate(args) -> int:
                 w.write(b, int(t * 1e9))
         print(f"wrote {len(events)} packets ({events[-1][0]:.1f} s) to {to[5:]}")
         return 0
+    dropped = [0]
     if to == "pty":
         master, slave = os.openpty()
+        os.set_blocking(master, False)
         print(f"pty: {os.ttyname(slave)}", flush=True)
-        write = lambda b: os.write(master, b)  # noqa: E731
+
+        def write(b):
+            # Like a UART with nobody reading: bytes that do not fit are lost, the sender never blocks.
+            try:
+                os.write(master, b)
+            except (BlockingIOError, OSError):
+                dropped[0] += len(b)
     elif to.startswith("udp://"):
         host, _, port = to[6:].rpartition(":")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -155,7 +163,8 @@ def _cmd_simulate(args) -> int:
         if wait > 0:
             time.sleep(wait)
         write(b)
-    print(f"sent {len(events)} packets in {time.monotonic() - t0:.1f} s", flush=True)
+    print(f"sent {len(events)} packets in {time.monotonic() - t0:.1f} s"
+          + (f" ({dropped[0]} bytes dropped: nobody was reading)" if dropped[0] else ""), flush=True)
     return 0
 
 
