@@ -193,3 +193,43 @@ def test_frames_npz_and_replay_at_recorded_speed(tmp_path, motion):
     while not ing.source.done:
         ing.poll()
     assert time.monotonic() - t >= 0.4  # 0.5 s of recording replayed in real time, not instantly
+
+
+def test_reconnecting_tag_restarts_its_clock_and_comes_back(motion):
+    from firmware_protocol.codec import Decoder, encode
+    from udp_edge.simulator import simulate_packets
+
+    events = simulate_packets(motion, SimConfig(seed=10))
+    out = []
+    for t, p in events:
+        if p.tag == 2 and 1.5 < t < 1.8:
+            continue  # tag 2 drops out ...
+        if p.tag == 2 and t >= 1.8:
+            p.t_us = (p.t_us - 7_000_000) & 0xFFFFFFFF  # ... and comes back rebooted: its clock restarted
+        out.append((t, encode(p)))
+    dec, asm, frames = Decoder(), FrameAssembler(t0=0.0), []
+    for t, b in out:
+        for p in dec.feed(b):
+            asm.feed(p, t)
+        frames += asm.frames()
+    frames += asm.flush()
+    assert asm.clocks[2].resets == 1
+    by_t = {round(f.t * 60): f for f in frames}
+    assert not by_t[100].tag_valid[2] and by_t[100].tag_valid[[0, 1, 3, 4, 5]].all()  # 1.67 s: missing, flagged
+    assert all(by_t[k].tag_valid.all() for k in range(130, 230))  # back and on the right clock
+    truth = synthesize(motion)
+    deg = np.degrees(angle_between_rotations(np.stack([by_t[k].ori[2] for k in range(130, 230)]), truth.ori[130:230, 2]))
+    assert np.median(deg) < 0.5
+
+
+def test_permission_denied_is_one_clear_line(monkeypatch):
+    import errno
+
+    import serial
+
+    def deny(*a, **k):
+        raise serial.SerialException(errno.EACCES, "could not open port /dev/ttyUSB0: [Errno 13] Permission denied")
+
+    monkeypatch.setattr(serial, "Serial", deny)
+    with pytest.raises(IngestError, match=r"^serial port /dev/ttyUSB0: permission denied \(add yourself to the 'dialout' group\)$"):
+        SerialSource("/dev/ttyUSB0")

@@ -130,3 +130,24 @@ def test_stream_errors(tiny_run, capture, tmp_path):
     assert len(j.read_text().splitlines()) > 100  # everything before the cut was still processed
     r = _cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
     assert r.returncode == 2 and "exactly one input" in r.stderr
+
+
+def test_vmc_bundles_stay_under_the_mtu():
+    from udp_edge.outputs import VmcSender
+    from udp_edge.poser import Pose, Quality
+
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(1.0)
+    s = VmcSender("127.0.0.1", rx.getsockname()[1], mtu=1400)
+    q = Quality(True, False, 15, 6, False, False, 0.0)
+    pose = Pose(np.broadcast_to(np.eye(3), (24, 3, 3)), np.zeros(72), np.array([0.1, 0.9, 0.2]), np.zeros((24, 3)),
+                np.zeros((6, 3)), 1.0, 1.0, 0, q)
+    s.write(pose)
+    sizes = []
+    try:
+        while True:
+            sizes.append(len(rx.recv(65535)))
+    except socket.timeout:
+        pass
+    assert len(sizes) == s.sent_bundles >= 2 and max(sizes) <= 1400

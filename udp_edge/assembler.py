@@ -62,7 +62,7 @@ class TagClock:
         d = arrival - tag_t
         if self.ready and abs(d - self._delay(tag_t)) > self.reconnect_s:
             self.mins.clear()
-            self._wstart = None
+            self._wstart = self._wmin = None
             self.ready = False
             self.resets += 1
         if self._wstart is None or tag_t - self._wstart > self.window_s:
