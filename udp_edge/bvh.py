@@ -6,7 +6,6 @@ useful bone ends for retargeting.
 """
 from __future__ import annotations
 
-import lzma
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,18 +64,11 @@ class BvhData:
         return rot, trans
 
 
-def _read_text(path: Path) -> str:
-    opener = lzma.open if path.suffix == ".xz" else open
-    try:
-        with opener(path, "rt") as f:
-            return f.read()
-    except (lzma.LZMAError, EOFError) as e:
-        raise ValueError(f"{path}: corrupt or truncated xz stream ({e})") from e
-
-
 def read_bvh(path) -> BvhData:
+    from .mocap_formats import read_text
+
     path = Path(path)
-    return parse_bvh(_read_text(path), str(path))
+    return parse_bvh(read_text(path), str(path))
 
 
 def parse_bvh(text: str, source: str = "<bvh>") -> BvhData:
