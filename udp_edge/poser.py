@@ -163,9 +163,11 @@ class Poser:
 
     @classmethod
     def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
-             threads: int = 2, **kwargs) -> "Poser":
+             threads: int = 1, **kwargs) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
+        ``threads`` is onnxruntime's intra-op thread count: 1 gives the lowest per-frame latency for
+        streaming (the per-frame graphs are tiny; BENCHMARKS.md), 2 helps long offline ``estimate`` calls.
         ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
         0 disables guidance.
         """
