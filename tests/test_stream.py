@@ -151,3 +151,23 @@ def test_vmc_bundles_stay_under_the_mtu():
     except socket.timeout:
         pass
     assert len(sizes) == s.sent_bundles >= 2 and max(sizes) <= 1400
+
+
+def test_ctrl_c_flushes_every_output(tiny_run, capture, tmp_path):
+    import signal
+
+    out = {k: tmp_path / f"c.{k}" for k in ("jsonl", "npz", "bvh")}
+    p = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(capture), "--replay-speed", "1",
+                          "--model", str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]), "--npz", str(out["npz"]),
+                          "--bvh", str(out["bvh"]), "--quiet"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not out["jsonl"].exists() or out["jsonl"].stat().st_size < 2000):
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    p.wait(timeout=30)
+    assert p.returncode == 130, p.stderr.read()
+    n = len(out["jsonl"].read_text().splitlines())
+    assert 0 < n < 118  # stopped early ...
+    d = np.load(out["npz"])
+    assert d["poses"].shape == (n, 72)  # ... and every output holds all frames seen
+    assert len(load_motion(out["bvh"], fps=None)) == n
