@@ -56,7 +56,7 @@ def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2):
 
     from export.fk_jacobian import FKJacobian
     from udp_edge.diffusion import Schedule
-    from udp_edge.features import condition, estimator_input, imu_features
+    from udp_edge.features import estimator_input, imu_features
     from udp_edge.layout import spatial_layout
 
     torch.set_num_threads(2)

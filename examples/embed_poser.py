@@ -4,7 +4,6 @@
 Here the frames come from synthesized tags; in an app they come from your transport (see udp_edge.ingest).
 """
 import argparse
-import time
 
 from udp_edge import Poser, SensorFrame
 from udp_edge.demo import SAMPLE_MOTION

@@ -15,7 +15,7 @@ from torch import nn
 from udp_edge.placement import DEFAULT_PLACEMENT, Placement
 from udp_edge.skeleton import PARENTS, REST_OFFSETS
 
-from .torch_math import cross, forward_kinematics, rotation_6d_to_matrix
+from .torch_math import forward_kinematics, rotation_6d_to_matrix
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:

@@ -22,7 +22,6 @@ import torch.distributed as dist
 from torch import nn
 
 from udp_edge.diffusion import Schedule
-from udp_edge.features import COND_DIM
 
 from .data import Batch, WindowSampler
 from .models import CONFIGS, ModelConfig, UDPModel

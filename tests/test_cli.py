@@ -1,6 +1,5 @@
 """Command-line paths: demo, evaluate, simulate, info; one-line errors with non-zero exits."""
 import json
-import os
 import subprocess
 import sys
 import time

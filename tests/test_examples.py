@@ -2,8 +2,6 @@
 import subprocess
 import sys
 
-import pytest
-
 from conftest import ROOT
 
 

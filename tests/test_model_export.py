@@ -5,7 +5,6 @@ import sys
 
 import numpy as np
 import onnxruntime as ort
-import pytest
 import torch
 
 from conftest import ROOT, random_rotations

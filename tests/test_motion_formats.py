@@ -4,11 +4,10 @@ import lzma
 import numpy as np
 import pytest
 
-from conftest import random_rotations
 from udp_edge.bvh import parse_bvh, write_bvh
 from udp_edge.motion import Motion, load_motion, save_motion
 from udp_edge.procedural import generate
-from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_euler
+from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix, matrix_to_euler
 from udp_edge.skeleton import REST_JOINTS, REST_OFFSETS
 
 ZUP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
