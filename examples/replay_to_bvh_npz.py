@@ -27,12 +27,7 @@ if not a.capture:
             w.write(b, int(t * 1e9))
 ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
 poser = Poser.load(a.model)
-poses = []
-while not ing.source.done:
-    for f in ing.poll():
-        poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
-for f in ing.poll():
-    poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
+poses = [poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)) for f in ing.frames()]
 m = sequence_to_motion(PoseSequence.from_poses(poses), Path(a.out).name)
 save_motion(a.out + ".npz", m)
 write_bvh(a.out + ".bvh", m.local_rot, m.root_pos, m.fps)

@@ -50,10 +50,7 @@ def test_simulate_to_file_and_pty(tiny_run, tmp_path):
     r = _cli("simulate", str(motion), "--to", f"file:{cap}", "--seconds", "2", "--loss", "0.05")
     assert r.returncode == 0, r.stderr
     ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
-    frames = []
-    while not ing.source.done:
-        frames += ing.poll()
-    frames += ing.poll()
+    frames = list(ing.frames())
     assert 118 <= len(frames) <= 122 and ing.decoder.stats.lost() > 0  # 2 s at 60 Hz
     p = subprocess.Popen([sys.executable, "-m", "udp_edge", "simulate", str(motion), "--to", "pty", "--seconds", "1.5",
                           "--start-delay", "0.5"], stdout=subprocess.PIPE, text=True, cwd=ROOT)

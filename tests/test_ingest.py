@@ -31,11 +31,7 @@ def _capture(tmp_path, motion, **kw):
 
 def _replay(path):
     ing = Ingest(ReplaySource(path), FrameAssembler(t0=0.0))
-    frames = []
-    while not ing.source.done:
-        frames += ing.poll()
-    frames += ing.poll()
-    return frames, ing
+    return list(ing.frames()), ing
 
 
 def test_replay_at_zero_loss_reproduces_synthesized_frames(tmp_path, motion):

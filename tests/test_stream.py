@@ -134,7 +134,7 @@ def test_stream_errors(tiny_run, capture, tmp_path):
 
 def test_vmc_bundles_stay_under_the_mtu():
     from udp_edge.outputs import VmcSender
-    from udp_edge.poser import Pose, Quality
+    from udp_edge.pose import Pose, Quality
 
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))

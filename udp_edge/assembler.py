@@ -178,8 +178,9 @@ class FrameAssembler:
         return out
 
     def flush(self) -> list[AssembledFrame]:
-        """At the end of a stream: the remaining frames up to one frame period past the newest sample."""
-        end = self.last_sample + 1.0 / self.fps - 1e-9
+        """At the end of a stream: the remaining frames up to half a frame period past the newest sample
+        (the clock fit may place the last sample a little before its frame; a whole period would invent one)."""
+        end = self.last_sample + 0.5 / self.fps
         return self.frames(end + self.latency_s) if np.isfinite(self.last_sample) else []
 
     def _frame(self, t: float) -> AssembledFrame:

@@ -151,9 +151,11 @@ def _cmd_simulate(args) -> int:
             except (BlockingIOError, OSError):
                 dropped[0] += len(b)
     elif to.startswith("udp://"):
-        host, _, port = to[6:].rpartition(":")
+        from .stream import parse_hostport
+
+        addr = parse_hostport(to[6:], "--to udp://")
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        write = lambda b: sock.sendto(b, (host or "127.0.0.1", int(port)))  # noqa: E731
+        write = lambda b: sock.sendto(b, addr)  # noqa: E731
     else:
         raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
     time.sleep(args.start_delay)
@@ -171,16 +173,12 @@ def _cmd_simulate(args) -> int:
 def _cmd_stream(args) -> int:
     from .stream import run_stream
 
-    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
-        raise CliError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
     return run_stream(args)
 
 
 def _cmd_calibrate(args) -> int:
     from .stream import run_calibrate
 
-    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
-        raise CliError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
     return run_calibrate(args)
 
 

@@ -17,7 +17,8 @@ from .bvh import write_bvh
 from .ingest import Ingest, ReplaySource
 from .metrics import pose_metrics, uwb_residual_cm
 from .motion import Motion, load_motion, save_motion
-from .poser import Poser, PoseSequence, SensorFrame
+from .pose import PoseSequence
+from .poser import Poser, SensorFrame
 from .recording import CaptureWriter
 from .simulator import SimConfig, simulate_bytes
 
@@ -56,14 +57,10 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     poser = Poser.load(model_dir, steps=steps, seed=seed)
     poses, frames_in = [], []
     bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
-    while True:
-        ready = ing.poll()
-        for f in ready:
-            poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
-            frames_in.append(f)
-            bar.update(1)
-        if ing.source.done and not ready:
-            break
+    for f in ing.frames():
+        poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
+        frames_in.append(f)
+        bar.update(1)
     bar.close()
     wall = time.perf_counter() - t_start
     seq = PoseSequence.from_poses(poses)

@@ -158,6 +158,14 @@ class Ingest:
             self._consume(data, now)
         return self.assembler.frames(now) if self.assembler.next_t is not None or data else []
 
+    def frames(self):
+        """Frames as they become ready; for a replay, ends after the last one (live sources never end)."""
+        replay = isinstance(self.source, ReplaySource)
+        while not (replay and self.source.done):
+            yield from self.poll()
+        if replay:
+            yield from self.assembler.flush()
+
     def close(self):
         self.source.close() if hasattr(self.source, "close") else None
         if self.recorder:

@@ -18,7 +18,7 @@ without history. Every pose carries :class:`Quality` flags.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,8 +26,8 @@ from .diffusion import ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad,
 from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
 from .layout import LayoutState, forward_fill, spatial_layout
 from .model import OrtModel
-from .rotations import matrix_to_axis_angle
-from .skeleton import Skeleton, forward_kinematics
+from .pose import Pose, PoseSequence, pose_sequence
+from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, Placement
 
@@ -42,60 +42,6 @@ class SensorFrame:
     dist: np.ndarray
     mask: np.ndarray | None = None
     t: float | None = None
-
-
-@dataclass
-class Quality:
-    """Per-frame quality flags."""
-
-    layout_valid: bool
-    layout_completed: bool
-    pairs_valid: int
-    tags_valid: int
-    segment_start: bool
-    reprimed: bool
-    uwb_residual_m: float
-
-
-@dataclass
-class Pose:
-    local_rot: np.ndarray  # (24, 3, 3)
-    axis_angle: np.ndarray  # (72,)
-    translation: np.ndarray  # (3,) pelvis position
-    joints: np.ndarray  # (24, 3) global
-    sensors: np.ndarray  # (6, 3) predicted sensor positions
-    timestamp: float
-    compute_ms: float
-    frame: int
-    quality: Quality
-
-
-@dataclass
-class PoseSequence:
-    local_rot: np.ndarray  # (T, 24, 3, 3)
-    axis_angle: np.ndarray  # (T, 72)
-    translation: np.ndarray  # (T, 3)
-    joints: np.ndarray  # (T, 24, 3)
-    sensors: np.ndarray  # (T, 6, 3)
-    timestamp: np.ndarray  # (T,)
-    compute_ms: np.ndarray  # (T,)
-    quality: dict = field(default_factory=dict)  # name -> (T,) array
-    fps: float = 60.0
-
-    def __len__(self) -> int:
-        return self.local_rot.shape[0]
-
-    def __getitem__(self, i: int) -> Pose:
-        q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
-        return Pose(self.local_rot[i], self.axis_angle[i], self.translation[i], self.joints[i], self.sensors[i],
-                    float(self.timestamp[i]), float(self.compute_ms[i]), i, q)
-
-    @classmethod
-    def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
-        st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
-        q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
-        return cls(st("local_rot"), st("axis_angle"), st("translation"), st("joints"), st("sensors"),
-                   st("timestamp"), st("compute_ms"), q, fps)
 
 
 class _Stream:
@@ -248,7 +194,7 @@ class Poser:
             i += n
         if self._smoother is not None:
             parts.append(self._smoother.flush())
-        return _concat([p for p in parts if p is not None], self.fps)
+        return PoseSequence.concat([p for p in parts if p is not None], self.fps)
 
     # ------------------------------------------------------------------------------------ internals
 
@@ -345,8 +291,8 @@ class Poser:
         local, trans = vector_to_motion(x)
         trans = trans + st.origin
         out_vec = np.concatenate([x[:, :144], trans], -1)
-        g, joints = forward_kinematics(local, trans, self.skeleton.offsets)
-        sensors = self.placement.sensor_positions(g, joints)
+        out = pose_sequence(local, trans, self.skeleton.offsets, self.placement)
+        sensors = out.sensors
         dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
         n_valid = m.sum((1, 2))
         resid_sum = np.where(m, np.abs(dh - np.nan_to_num(lay.dist)), 0.0).sum((1, 2))
@@ -362,16 +308,9 @@ class Poser:
         reprimed[0] = st.reprimed
         st.reprimed = False
         dt_ms = (time.perf_counter() - t0) * 1e3 / S
-        q = {"layout_valid": lay.valid, "layout_completed": lay.completed,
-             "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": tag_ok.sum(1).astype(int),
-             "segment_start": seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
-        return PoseSequence(local, matrix_to_axis_angle(local).reshape(S, 72), trans, joints, sensors,
-                            np.asarray(ts, float), np.full(S, dt_ms), q, self.fps)
-
-
-def _concat(parts: list[PoseSequence], fps: float) -> PoseSequence:
-    cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
-    q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
-    return PoseSequence(cat("local_rot"), cat("axis_angle"), cat("translation"), cat("joints"), cat("sensors"),
-                        cat("timestamp"), cat("compute_ms"), q, fps)
+        out.quality = {"layout_valid": lay.valid, "layout_completed": lay.completed,
+                       "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": tag_ok.sum(1).astype(int),
+                       "segment_start": seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
+        out.timestamp, out.compute_ms, out.fps = np.asarray(ts, float), np.full(S, dt_ms), self.fps
+        return out
 

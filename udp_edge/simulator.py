@@ -75,7 +75,7 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
         h = i / cfg.rate_imu
         for k in range(NUM_SENSORS):
             emit(k, h, lambda s, t, k=k, i=i: pc.Imu(k, s, t, tuple(quat[i, k]), tuple(acc[i, k])))
-    noise = NoiseModel.preset(cfg.uwb_noise) if isinstance(cfg.uwb_noise, (str, float, int)) else cfg.uwb_noise
+    noise = None if cfg.uwb_noise is None else NoiseModel.coerce(cfg.uwb_noise)
     period = 1.0 / cfg.rate_uwb
     for n, (a, b) in enumerate(PAIRS):
         phase = n * period / len(PAIRS)

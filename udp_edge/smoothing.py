@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 
 from .placement import DEFAULT_PLACEMENT
-from .rotations import matrix_to_axis_angle, matrix_to_rotation_6d, rotation_6d_to_matrix
-from .skeleton import forward_kinematics
+from .pose import PoseSequence, pose_sequence
+from .rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
 
 
 def gaussian_kernel(sigma: float = 2.0, truncate: float = 4.0) -> np.ndarray:
@@ -34,24 +34,18 @@ class Smoother:
         self.r = len(self.kernel) // 2
         self.alpha = 1.0 - np.exp(-1.0 / sigma)
         self.delay = self.r if kind == "gaussian" else 0
-        self._rows: list = []  # raw PoseSequence chunks not emitted yet
+        self._pending: PoseSequence | None = None  # raw frames not emitted yet
         self._buf: np.ndarray | None = None  # 6D+translation of the window: r past frames + pending ones
         self._ema = None
 
-    def _finish(self, vec: np.ndarray, seq, idx: np.ndarray):
-        """Rebuild a PoseSequence from smoothed vectors ``(S, 147)`` and the raw rows ``idx`` of ``seq``."""
-        from .poser import PoseSequence
-
+    def _finish(self, vec: np.ndarray, raw: PoseSequence) -> PoseSequence:
+        """Smoothed vectors ``(S, 147)`` with the timestamps and flags of the raw frames ``raw``."""
         local = rotation_6d_to_matrix(vec[:, :144].reshape(-1, 24, 6))
-        trans = vec[:, 144:147]
-        g, joints = forward_kinematics(local, trans, self.offsets)
-        sensors = self.placement.sensor_positions(g, joints)
-        q = {k: v[idx] for k, v in seq.quality.items()}
-        return PoseSequence(local, matrix_to_axis_angle(local).reshape(-1, 72), trans, joints, sensors,
-                            seq.timestamp[idx], seq.compute_ms[idx], q, seq.fps)
+        return pose_sequence(local, vec[:, 144:147], self.offsets, self.placement, raw.timestamp, raw.compute_ms,
+                             raw.quality, raw.fps)
 
-    def __call__(self, seq):
-        """Raw chunk -> smoothed chunk (possibly shorter by the delay)."""
+    def __call__(self, seq: PoseSequence) -> PoseSequence | None:
+        """Raw chunk -> smoothed chunk (shorter by the delay while the window fills)."""
         vec = np.concatenate([matrix_to_rotation_6d(seq.local_rot).reshape(len(seq), 144), seq.translation], -1)
         if self.kind == "causal":
             out = np.empty_like(vec)
@@ -60,39 +54,27 @@ class Smoother:
                 e = e + self.alpha * (v - e)
                 out[i] = e
             self._ema = e
-            return self._finish(out, seq, np.arange(len(seq)))
-        from .poser import _concat
-
+            return self._finish(out, seq)
         if self._buf is None:  # 'nearest' padding: the first frame repeated into the past
             self._buf = np.repeat(vec[:1], self.r, 0)
-        self._rows.append(seq)
         self._buf = np.concatenate([self._buf, vec])
-        return self._drain(_concat(self._rows, seq.fps), final=False)
+        self._pending = seq if self._pending is None else PoseSequence.concat([self._pending, seq], seq.fps)
+        return self._drain(final=False)
 
-    def _drain(self, pending, final: bool):
+    def _drain(self, final: bool) -> PoseSequence | None:
         r = self.r
-        buf = self._buf
-        if final:
-            buf = np.concatenate([buf, np.repeat(buf[-1:], r, 0)])
+        buf = np.concatenate([self._buf, np.repeat(self._buf[-1:], r, 0)]) if final else self._buf
         n_out = len(buf) - 2 * r
         if n_out <= 0:
             return None
         win = np.lib.stride_tricks.sliding_window_view(buf, 2 * r + 1, axis=0)[:n_out]  # (n, 147, 17)
-        sm = win @ self.kernel
-        res = self._finish(sm, pending, np.arange(n_out))
-        from .poser import PoseSequence
-
-        keep = np.arange(n_out, len(pending))
-        self._rows = [PoseSequence(*(getattr(pending, k)[keep] for k in ("local_rot", "axis_angle", "translation",
-                                                                           "joints", "sensors", "timestamp",
-                                                                           "compute_ms")),
-                                   {k: v[keep] for k, v in pending.quality.items()}, pending.fps)] if len(keep) else []
+        res = self._finish(win @ self.kernel, self._pending.take(slice(0, n_out)))
+        rest = self._pending.take(slice(n_out, None))
+        self._pending = rest if len(rest) else None
         self._buf = self._buf[n_out:]
         return res
 
-    def flush(self):
-        if self.kind != "gaussian" or not self._rows:
+    def flush(self) -> PoseSequence | None:
+        if self.kind != "gaussian" or self._pending is None:
             return None
-        from .poser import _concat
-
-        return self._drain(_concat(self._rows, self._rows[0].fps), final=True)
+        return self._drain(final=True)

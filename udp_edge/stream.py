@@ -12,7 +12,7 @@ from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender
 from .poser import Poser, SensorFrame
 
 
-def _hostport(s: str, what: str):
+def parse_hostport(s: str, what: str) -> tuple[str, int]:
     host, sep, port = s.rpartition(":")
     if not sep or not port.isdigit():
         raise ValueError(f"{what} {s!r}: expected HOST:PORT")
@@ -49,10 +49,13 @@ class Status:
 
 
 def open_source(args):
+    """The one input of ``stream`` / ``calibrate``: serial port, UDP listener or capture replay."""
+    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
+        raise ValueError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
     if args.port:
         return SerialSource(args.port, args.baud)
     if args.udp:
-        return UdpSource(*_hostport(args.udp, "--udp"))
+        return UdpSource(*parse_hostport(args.udp, "--udp"))
     return ReplaySource(args.replay, speed=getattr(args, "replay_speed", None))
 
 
@@ -63,10 +66,9 @@ def run_calibrate(args) -> int:
     ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None))
     frames, need = [], int(args.seconds * 60)
     try:
-        while len(frames) < need:
-            got = ing.poll()
-            frames += got
-            if isinstance(source, ReplaySource) and source.done and not got:
+        for f in ing.frames():
+            frames.append(f)
+            if len(frames) >= need:
                 break
     finally:
         ing.close()
@@ -98,7 +100,7 @@ def run_stream(args) -> int:
     if args.bvh:
         outputs.append(BvhWriter(args.bvh))
     if args.vmc:
-        outputs.append(VmcSender(*_hostport(args.vmc, "--vmc")))
+        outputs.append(VmcSender(*parse_hostport(args.vmc, "--vmc")))
     ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None), record=args.record)
     status = Status(ing, not args.quiet)
     max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
@@ -111,17 +113,13 @@ def run_stream(args) -> int:
         status.update(pose)
 
     try:
-        while max_frames is None or n < max_frames:
-            frames = ing.poll()
-            for f in frames:
-                acc, ori, dist = cal.apply(f.acc, f.ori, f.dist) if cal else (f.acc, f.ori, f.dist)
-                pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
-                n += 1
-                if pose is not None:
-                    emit(pose)
-                if max_frames is not None and n >= max_frames:
-                    break
-            if isinstance(source, ReplaySource) and source.done and not frames:
+        for f in ing.frames():
+            acc, ori, dist = cal.apply(f.acc, f.ori, f.dist) if cal else (f.acc, f.ori, f.dist)
+            pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
+            n += 1
+            if pose is not None:
+                emit(pose)
+            if max_frames is not None and n >= max_frames:
                 break
     except KeyboardInterrupt:
         interrupted = True

@@ -54,6 +54,11 @@ class NoiseModel:
     tag_dropout: float = 0.0
 
     @classmethod
+    def coerce(cls, noise: "NoiseModel | str | float | None") -> "NoiseModel":
+        """A NoiseModel from a model, a preset name / scale, or None (clean)."""
+        return cls.preset(noise) if isinstance(noise, (str, int, float)) else (noise or cls())
+
+    @classmethod
     def preset(cls, name: str | float) -> "NoiseModel":
         """``clean``; ``uip`` (UIP-DB per-pair table only); a float scales the ``uip`` table;
         ``realistic`` (UIP table, IMU noise, NLOS, 20 Hz hold and dropouts, for training augmentation)."""
@@ -138,7 +143,7 @@ def synthesize(motion: Motion, placement: Placement | None = None, noise: NoiseM
 def apply_noise(pos: np.ndarray, ori: np.ndarray, acc: np.ndarray, fps: float = 60.0,
                 noise: NoiseModel | str | float | None = None, rng: np.random.Generator | None = None) -> SensorSequence:
     """Turn clean ``pos (T, 6, 3)``, ``ori (T, 6, 3, 3)``, ``acc (T, 6, 3)`` into noisy tag readings."""
-    noise = NoiseModel.preset(noise) if isinstance(noise, (str, int, float)) else (noise or NoiseModel())
+    noise = NoiseModel.coerce(noise)
     rng = rng or np.random.default_rng(0)
     T = pos.shape[0]
     ori = ori.copy()

@@ -1,0 +1,88 @@
+"""Pose outputs of the Poser: one frame (:class:`Pose`) or a sequence (:class:`PoseSequence`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .placement import Placement
+from .rotations import matrix_to_axis_angle
+from .skeleton import forward_kinematics
+
+
+@dataclass
+class Quality:
+    """Per-frame quality flags."""
+
+    layout_valid: bool
+    layout_completed: bool
+    pairs_valid: int
+    tags_valid: int
+    segment_start: bool
+    reprimed: bool
+    uwb_residual_m: float
+
+
+@dataclass
+class Pose:
+    local_rot: np.ndarray  # (24, 3, 3)
+    axis_angle: np.ndarray  # (72,)
+    translation: np.ndarray  # (3,) pelvis position
+    joints: np.ndarray  # (24, 3) global
+    sensors: np.ndarray  # (6, 3) predicted sensor positions
+    timestamp: float
+    compute_ms: float
+    frame: int
+    quality: Quality
+
+
+@dataclass
+class PoseSequence:
+    local_rot: np.ndarray  # (T, 24, 3, 3)
+    axis_angle: np.ndarray  # (T, 72)
+    translation: np.ndarray  # (T, 3)
+    joints: np.ndarray  # (T, 24, 3)
+    sensors: np.ndarray  # (T, 6, 3)
+    timestamp: np.ndarray  # (T,)
+    compute_ms: np.ndarray  # (T,)
+    quality: dict = field(default_factory=dict)  # name -> (T,) array
+    fps: float = 60.0
+
+    def __len__(self) -> int:
+        return self.local_rot.shape[0]
+
+    def __getitem__(self, i: int) -> Pose:
+        q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
+        return Pose(self.local_rot[i], self.axis_angle[i], self.translation[i], self.joints[i], self.sensors[i],
+                    float(self.timestamp[i]), float(self.compute_ms[i]), i, q)
+
+    @classmethod
+    def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
+        st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
+        q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
+        return cls(st("local_rot"), st("axis_angle"), st("translation"), st("joints"), st("sensors"),
+                   st("timestamp"), st("compute_ms"), q, fps)
+
+    def take(self, idx) -> "PoseSequence":
+        """Rows ``idx`` (an index array or slice) as a new sequence."""
+        return PoseSequence(self.local_rot[idx], self.axis_angle[idx], self.translation[idx], self.joints[idx],
+                            self.sensors[idx], self.timestamp[idx], self.compute_ms[idx],
+                            {k: v[idx] for k, v in self.quality.items()}, self.fps)
+
+    @classmethod
+    def concat(cls, parts: list["PoseSequence"], fps: float = 60.0) -> "PoseSequence":
+        cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
+        q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
+        return cls(cat("local_rot"), cat("axis_angle"), cat("translation"), cat("joints"), cat("sensors"),
+                   cat("timestamp"), cat("compute_ms"), q, fps)
+
+
+def pose_sequence(local_rot: np.ndarray, trans: np.ndarray, offsets: np.ndarray, placement: Placement,
+                  timestamp: np.ndarray | None = None, compute_ms: np.ndarray | None = None,
+                  quality: dict | None = None, fps: float = 60.0) -> PoseSequence:
+    """FK and sensor points for ``local_rot (T, 24, 3, 3)``, ``trans (T, 3)`` -> :class:`PoseSequence`."""
+    T = len(local_rot)
+    g, joints = forward_kinematics(local_rot, trans, offsets)
+    return PoseSequence(local_rot, matrix_to_axis_angle(local_rot).reshape(T, 72), trans, joints,
+                        placement.sensor_positions(g, joints), np.zeros(T) if timestamp is None else timestamp,
+                        np.zeros(T) if compute_ms is None else compute_ms, quality or {}, fps)
