@@ -133,11 +133,18 @@ class Denoiser(nn.Module):
         _, (h, c) = self.lstm(self.prefix_tokens(t, history, ar))
         return h, c
 
+    def cond_tokens(self, cond):
+        """(B, S, 145) -> (B, S, L): the condition's share of the frame tokens (the same at every step)."""
+        return self.in_c(cond * self.cond_mask)
+
+    def step_tokens(self, x_t, ctok, e, h0, c0):
+        """:meth:`step` from precomputed condition tokens ``ctok`` and step embedding ``e (B or 1, L)``."""
+        y, (h, c) = self.lstm(self.in_x(x_t) + ctok + e[:, None, :], (h0, c0))
+        return self.out(y), h, c
+
     def step(self, x_t, cond, t, h0, c0):
         """Frames (B, S, 147) and (B, S, 145) from a carried state -> x̂₀ (B, S, 147), hN, cN."""
-        z = self.in_x(x_t) + self.in_c(cond * self.cond_mask) + self.embed_t(t)[:, None, :]
-        y, (h, c) = self.lstm(z, (h0, c0))
-        return self.out(y), h, c
+        return self.step_tokens(x_t, self.cond_tokens(cond), self.embed_t(t), h0, c0)
 
     def forward(self, x_t, cond, t, history, ar):
         h, c = self.prefix_state(t, history, ar)

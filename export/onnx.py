@@ -8,6 +8,8 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
 * ``denoiser_prefix.onnx``: (t (B,), history (B,H,147), ar (B,)) -> (h, c) after [e_t ; history]
 * ``denoiser.onnx``: (x_t (B,S,147), cond (B,S,145), t (B,), h0, c0) -> (x0 (B,S,147), h, c)
 * ``fk_jacobian.onnx``: (pose6d (B,144), scale (B,1)) -> (sensors (B,6,3), jac (B,18,144))
+* ``sampler_ddim<K>.onnx`` (one per ``--fused-steps`` entry, default 5): the fused per-frame DDIM sampler
+  with Gauss–Newton guidance of ``export/sampler_graph.py``
 
 ``manifest.json`` records dims, schedule, config, placement, skeleton, provenance and each graph's sha256.
 """
@@ -30,6 +32,7 @@ from udp_edge.skeleton import Skeleton
 from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
 from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
+from .sampler_graph import export_sampler
 
 OPSET = 17
 
@@ -56,7 +59,7 @@ def _export(module, args, path, inputs, outputs, dynamic):
                           opset_version=OPSET, dynamo=False)
 
 
-def export_model(model: UDPModel, out: Path, provenance: dict | None = None) -> dict:
+def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fused_steps=(5,)) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
@@ -79,6 +82,11 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None) -> 
     _export(FKJacobian(), (torch.randn(B, 144), torch.ones(B, 1)), out / "fk_jacobian.onnx", ["pose6d", "scale"],
             ["sensors", "jac"], {"pose6d": {0: "batch"}, "scale": {0: "batch"}, "sensors": {0: "batch"}, "jac": {0: "batch"}})
     graphs = ["rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx"]
+    samplers = []
+    for k in fused_steps:
+        name = f"sampler_ddim{k}.onnx"
+        samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps, OPSET)})
+        graphs.append(name)
     manifest = {
         "format": "udp-edge-model/1",
         "udp_edge_version": __version__,
@@ -92,6 +100,7 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None) -> 
         "placement": DEFAULT_PLACEMENT.to_dict(),
         "skeleton": Skeleton.neutral().to_dict(),
         "training": provenance or {},
+        "samplers": samplers,
         "graphs": {g: {"sha256": sha256(out / g)} for g in graphs},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
@@ -103,7 +112,13 @@ def main(argv=None) -> int:
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--checkpoint", choices=["best", "last"], default="best")
+    p.add_argument("--fused-steps", default="5",
+                   help="comma-separated DDIM step counts to export fused per-frame samplers for ('' for none)")
     a = p.parse_args(argv)
+    try:
+        fused = tuple(int(k) for k in a.fused_steps.split(",") if k.strip())
+    except ValueError:
+        p.error(f"--fused-steps: expected comma-separated integers, got {a.fused_steps!r}")
     model, ck = load_run(a.run_dir, a.checkpoint)
     cfg_path = a.run_dir / "config.json"
     run_cfg = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
@@ -115,7 +130,7 @@ def main(argv=None) -> int:
                      "val_frames": sum(c["frames"] for c in clips if c["split"] == "val"),
                      "val_takes": sorted({c["take"] for c in clips if c["split"] == "val"})}
     prov = {**ck, "run": run_cfg, "data": data_meta, "licence": CMU_LICENCE, "attribution": ATTRIBUTION}
-    m = export_model(model, a.out, prov)
+    m = export_model(model, a.out, prov, fused)
     print(f"wrote {len(m['graphs'])} graphs and manifest.json to {a.out}")
     return 0
 

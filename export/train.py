@@ -66,6 +66,9 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
     rank, world = _ddp()
     if threads:
         torch.set_num_threads(threads)
+    # Ablations zero whole input blocks: the weights behind them get no gradient, only weight decay, and
+    # their Adam moments sink into denormal floats, which made CPU steps ~9x slower after ~800 steps.
+    torch.set_flush_denormal(True)
     device = torch.device(f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -242,3 +242,71 @@ def test_input_ablations_ignore_masked_channels(rng):
             cond3 = cond.clone()
             cond3[..., 0:18] += 1.0  # IMU channels still count
             assert not torch.equal(m.denoiser.step(x, cond, t, hd, hd)[0], m.denoiser.step(x, cond3, t, hd, hd)[0])
+
+
+def test_sensor_pair_jacobian_matches_fk_jacobian_without_root_columns(rng):
+    from export.sampler_graph import SensorPairJacobian
+
+    x = torch.as_tensor(rng.normal(size=(2, 3, 144)))
+    sc = torch.as_tensor(rng.uniform(0.85, 1.15, (2, 3)))
+    pj = SensorPairJacobian().double()
+    ps, Jp = pj(x, sc)
+    J = pj.dense(Jp)
+    ref_p, ref_j = FKJacobian().double()(x.reshape(6, 144), sc.reshape(6, 1))
+    ref_j = ref_j.reshape(6, 18, 144).clone()
+    ref_j[..., :6] = 0.0  # guidance never rotates the root
+    assert ps.shape == (2, 3, 6, 3) and J.shape == (2, 3, 18, 144)
+    assert (ps.reshape(6, 6, 3) - ref_p).abs().max() <= 1e-6
+    assert (J.reshape(6, 18, 144) - ref_j).abs().max() <= 1e-6 and J.abs().max() > 0.1
+    # pair-distance rows against the chain rule on the dense Jacobian
+    dh, Jd = pj.distance_jacobian(ps, Jp)
+    iu = np.triu_indices(6, 1)
+    diff = ps[..., iu[0], :] - ps[..., iu[1], :]
+    u = diff / diff.norm(dim=-1, keepdim=True)
+    Jr = J.reshape(2, 3, 6, 3, 144)
+    ref_d = (u[..., None] * (Jr[..., iu[0], :, :] - Jr[..., iu[1], :, :])).sum(-2)  # (2, 3, 15, 144)
+    assert torch.allclose(dh, diff.norm(dim=-1), atol=1e-9)
+    assert (Jd @ pj.scatter - ref_d).abs().max() <= 1e-9
+
+
+def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_run, rng):
+    """The fused graph = K calls of denoiser.onnx with numpy Gauss-Newton guidance in between."""
+    from udp_edge.diffusion import ddim_step, gauss_newton_step
+    from udp_edge.placement import PAIRS
+
+    man = json.loads((tiny_run["model_dir"] / "manifest.json").read_text())
+    (entry,) = man["samplers"]
+    assert entry["graph"] == "sampler_ddim5.onnx" and entry["timesteps"] == [40, 30, 20, 10, 0]
+    assert entry["graph"] in verify(tiny_run["model_dir"])
+    tiny = OrtModel.load(tiny_run["model_dir"], threads=1)
+    assert tiny.fused_sampler(entry["timesteps"], entry["t_start"]) is not None
+    assert tiny.fused_sampler([45, 35, 25, 15, 5], 20) is None and tiny.fused_sampler(entry["timesteps"], 10) is None
+    # Guided on the packaged (trained) model; the untrained tiny model only unguided: its near-zero 6D
+    # outputs make the Gauss-Newton step too ill-conditioned to compare float32 with float64.
+    for m, frac, tol in ((tiny, 0.0, 1e-4), (OrtModel.load(None, threads=1), 0.5, 5e-4)):
+        sess = m.fused_sampler(entry["timesteps"], entry["t_start"])
+        L, layers, S, K = m.manifest["dims"]["denoiser_latent"], m.manifest["dims"]["denoiser_layers"], 6, 5
+        x_T = rng.normal(size=(1, S, 147))
+        cond = rng.normal(size=(1, S, 145)) * 0.5
+        h0 = (rng.normal(size=(K, layers, 1, L)) * 0.1).astype(np.float32)
+        c0 = (rng.normal(size=(K, layers, 1, L)) * 0.1).astype(np.float32)
+        d = np.zeros((S, 6, 6))
+        d[:, PAIRS[:, 0], PAIRS[:, 1]] = rng.uniform(0.3, 1.2, (S, 15))
+        d = d + np.swapaxes(d, 1, 2)
+        mask = np.ones((S, 6, 6), bool)
+        mask[2, 0, 3] = mask[2, 3, 0] = False  # one missing pair
+        pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
+        got, gh, gc = m.run_sampler(sess, x_T, cond, h0, c0, d[None, :, PAIRS[:, 0], PAIRS[:, 1]], pm[None], frac, [1.0])
+        x, hs, cs = x_T[0], [], []
+        for k, t in enumerate(entry["timesteps"]):
+            x0, h, c = m.run_denoiser(x[None], cond, [t], h0[k], c0[k])
+            hs.append(h)
+            cs.append(c)
+            x0 = x0[0].astype(np.float64)
+            if t <= entry["t_start"] and frac > 0:
+                ps, jac = m.run_fk_jacobian(x0[:, :144], np.ones((S, 1)))
+                x0 = x0 + frac * gauss_newton_step(ps.astype(np.float64), d, mask, jac.astype(np.float64), 147)
+            x = ddim_step(m.schedule, x, x0, t, entry["timesteps"][k + 1] if k + 1 < K else -1)
+        assert got.shape == (1, S, 147) and gh.shape == (K, layers, 1, L)
+        assert np.abs(got[0] - x).max() <= tol, frac
+        assert np.abs(gh - np.stack(hs)).max() <= 1e-4 and np.abs(gc - np.stack(cs)).max() <= 1e-4

@@ -164,3 +164,45 @@ def _gauss_nearest(x, sigma=2.0):
     r = len(k) // 2
     pad = np.concatenate([np.repeat(x[:1], r, 0), x, np.repeat(x[-1:], r, 0)])
     return np.stack([pad[i : i + 2 * r + 1].T @ k for i in range(len(x))])
+
+
+def test_fused_sampler_gives_the_step_loop_poses(model, seq):
+    """Packaged model, guided (float32 Gauss-Newton in the graph vs float64 numpy), and the tiny model
+    unguided (same arithmetic). The untrained tiny model's near-zero 6D outputs make the guided step too
+    ill-conditioned for a float32/float64 comparison."""
+    default = OrtModel.load(None, threads=1)
+    for m, guidance, tol in ((default, None, 1e-3), (model, 0.0, 1e-4)):
+        fused = Poser(m, steps=5, guidance=guidance, seed=4)
+        loop = Poser(m, steps=5, guidance=guidance, seed=4, fused=False)
+        assert fused._fused is not None and loop._fused is None
+        a = fused.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+        b = loop.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+        assert np.abs(a.joints - b.joints).max() <= tol
+        fused.reset()
+        assert np.abs(_push_all(fused, seq).joints - a.joints).max() <= 1e-4
+    assert Poser(model, steps=10)._fused is None and Poser(model, steps=5, guidance_start=10)._fused is None
+
+
+@pytest.mark.parametrize("smoothing", [None, "gaussian"])
+def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing):
+    short = synthesize(generate("walk", seconds=1.2, seed=5), noise="uip", seed=2)
+    dist = seq.dist.copy()
+    dist[10:14, 0, 3] = dist[10:14, 3, 0] = np.nan  # a missing pair in one recording
+    recs = [(seq.acc, seq.ori, dist, seq.mask), (short.acc, short.ori, short.dist), (seq.acc[:97], seq.ori[:97], seq.dist[:97], None)]
+    p = Poser(model, steps=5, seed=7, smoothing=smoothing)
+    before = p.estimate(seq.acc[:5], seq.ori[:5], seq.dist[:5])
+    got = p.estimate_batch(recs)
+    assert [len(g) for g in got] == [len(seq), len(short), 97]
+    for g, r in zip(got, recs):
+        q = Poser(model, steps=5, seed=7, smoothing=smoothing)
+        ref = q.estimate(*r)
+        assert np.abs(g.joints - ref.joints).max() <= 1e-4
+        assert np.abs(g.translation - ref.translation).max() <= 1e-4
+        assert np.array_equal(g.quality["segment_start"], ref.quality["segment_start"])
+        assert np.array_equal(g.quality["pairs_valid"], ref.quality["pairs_valid"])
+        assert np.all(g.compute_ms > 0)
+    assert got[0].quality["pairs_valid"][10:14].tolist() == [14] * 4
+    # the Poser's own stream is untouched: it continues where it was
+    assert p._st.frame == len(before)
+    with pytest.raises(ValueError, match=r"recording 1: expected acc \(T, 6, 3\)"):
+        p.estimate_batch([recs[0], (seq.acc[:, :5], seq.ori, seq.dist)])

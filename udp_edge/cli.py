@@ -69,19 +69,26 @@ def _cmd_evaluate(args) -> int:
     from .poser import Poser
     from .synthesis import synthesize
 
+    if args.batch < 1:
+        raise CliError(f"--batch: expected a positive number of clips, got {args.batch}")
     noise = None if args.uwb_noise == "clean" else args.uwb_noise
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim")
     clips = {}
-    for path in tqdm(args.motion, desc="clips", disable=len(args.motion) < 2):
-        m = load_motion(path)
-        s = synthesize(m, noise=noise, seed=args.seed)
-        poser.reset()
-        out = poser.estimate(s.acc, s.ori, s.dist, s.mask)
-        r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
-        r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
-        r["ms_per_frame"] = float(np.mean(out.compute_ms))
-        clips[Path(path).name] = r
+    bar = tqdm(total=len(args.motion), desc="clips", disable=len(args.motion) < 2)
+    for g in range(0, len(args.motion), args.batch):
+        # Clips of a group run through the Poser together (Poser.estimate_batch): the same poses as one
+        # at a time, several times faster.
+        group = [(path, load_motion(path)) for path in args.motion[g : g + args.batch]]
+        sens = [synthesize(m, noise=noise, seed=args.seed) for _, m in group]
+        outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens])
+        for (path, m), s, out in zip(group, sens, outs):
+            r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
+            r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
+            r["ms_per_frame"] = float(np.mean(out.compute_ms))
+            clips[Path(path).name] = r
+        bar.update(len(group))
+    bar.close()
     overall = combine(clips)
     cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"]
     print(f"{'clip':28s} " + " ".join(f"{c:>14s}" for c in cols))
@@ -207,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default="clean", help="clean | uip | FLOAT (scale of the UIP table)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None)
+    s.add_argument("--batch", type=int, default=32, help="clips estimated together (memory vs speed)")
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
     s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")

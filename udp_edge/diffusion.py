@@ -124,8 +124,11 @@ def guidance_gradient(jac: np.ndarray, grad_p: np.ndarray, motion_dim: int) -> n
     return out
 
 
+GN_DAMPING = 1e-3  # μ of the Gauss–Newton guidance step, shared with the fused sampler graphs
+
+
 def gauss_newton_step(p: np.ndarray, d: np.ndarray, mask: np.ndarray, jac: np.ndarray, motion_dim: int,
-                      damping: float = 1e-3) -> np.ndarray:
+                      damping: float = GN_DAMPING) -> np.ndarray:
     """Damped Gauss–Newton correction of x̂₀ toward the measured distances -> ``(..., motion_dim)``.
 
     ``p (..., 6, 3)`` predicted sensors, ``d (..., 6, 6)`` measured, ``mask (..., 6, 6)``,

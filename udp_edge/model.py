@@ -1,17 +1,20 @@
 """Loading an exported model directory (manifest + ONNX graphs) into onnxruntime sessions.
 
-Every graph is checked against the sha256 in ``manifest.json`` before a session is created.
+Every graph is checked against the sha256 in ``manifest.json`` before a session is created. Besides the
+four graphs every model has, a manifest may list fused samplers (``"samplers"``): all K DDIM steps of a
+frame with their UWB guidance in one graph (``export/sampler_graph.py``), which the Poser uses when its
+step count and guidance start match.
 """
 from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from .diffusion import Schedule
+from .diffusion import GN_DAMPING, Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
@@ -50,7 +53,7 @@ def verify(model_dir, manifest: dict | None = None) -> dict:
     model_dir = Path(model_dir)
     manifest = manifest or read_manifest(model_dir)
     out = {}
-    for g in GRAPHS:
+    for g in list(GRAPHS) + [x["graph"] for x in manifest.get("samplers", [])]:
         path = model_dir / g
         if not path.is_file():
             raise ModelError(f"{model_dir}: missing graph {g}")
@@ -73,6 +76,7 @@ class OrtModel:
     denoiser: object
     fk_jacobian: object
     model_dir: Path
+    samplers: list = field(default_factory=list)  # [(manifest entry, session)]
 
     @classmethod
     def load(cls, model_dir=None, threads: int = 2) -> "OrtModel":
@@ -90,8 +94,17 @@ class OrtModel:
         def sess(name):
             return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
 
+        samplers = [(entry, sess(entry["graph"])) for entry in manifest.get("samplers", [])]
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(GRAPHS[0]), sess(GRAPHS[1]),
-                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir)
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers)
+
+    def fused_sampler(self, timesteps, t_start: int, damping: float = GN_DAMPING):
+        """The fused sampler session for exactly these DDIM ``timesteps`` and guidance start, else None."""
+        for entry, s in self.samplers:
+            if (entry.get("sampler") == "ddim" and list(entry["timesteps"]) == [int(t) for t in timesteps]
+                    and int(entry["t_start"]) == int(t_start) and float(entry["damping"]) == damping):
+                return s
+        return None
 
     @property
     def config(self) -> dict:
@@ -111,3 +124,9 @@ class OrtModel:
 
     def run_fk_jacobian(self, pose6d, scale):
         return self.fk_jacobian.run(None, {"pose6d": pose6d.astype(np.float32), "scale": scale.astype(np.float32)})
+
+    @staticmethod
+    def run_sampler(session, x_T, cond, h0, c0, dist, pmask, fraction, scale):
+        return session.run(None, {"x_T": x_T.astype(np.float32), "cond": cond.astype(np.float32), "h0": h0, "c0": c0,
+                                  "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
+                                  "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)})

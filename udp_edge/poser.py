@@ -17,6 +17,7 @@ without history. Every pose carries :class:`Quality` flags.
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass
 
@@ -29,7 +30,7 @@ from .model import OrtModel
 from .pose import Pose, PoseSequence, pose_sequence
 from .skeleton import Skeleton
 from .smoothing import Smoother
-from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, Placement
+from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, Placement
 
 
 @dataclass
@@ -60,8 +61,7 @@ class _Stream:
         self.origin = np.zeros(3)
         self.world = np.zeros(3)  # last output translation (world)
         self.re_h = self.re_c = None
-        self.den_h: list[np.ndarray] = []
-        self.den_c: list[np.ndarray] = []
+        self.den_h = self.den_c = None  # (K, layers, 1, L): one denoiser state per diffusion step
         self.last_acc = np.zeros((NUM_SENSORS, 3))
         self.last_ori = np.broadcast_to(np.eye(3), (NUM_SENSORS, 3, 3)).copy()
         self.last_t: float | None = None
@@ -73,7 +73,7 @@ class Poser:
 
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
-                 fps: float = 60.0, smoothing: str | None = None):
+                 fps: float = 60.0, smoothing: str | None = None, fused: bool = True):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -92,6 +92,8 @@ class Poser:
         if sampler == "ddim" and not 0.0 <= self.guidance <= 1.0:
             raise ValueError(f"guidance: DDIM takes a fraction of the Gauss-Newton step in 0..1, got {self.guidance}")
         self.guidance_start = int(g.get("t_start", 20) if guidance_start is None else guidance_start)
+        # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
+        self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if fused and sampler == "ddim" else None
         self.seed = int(seed)
         if not 0.5 < scale < 1.5:
             raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
@@ -171,11 +173,8 @@ class Poser:
 
         Continues the current stream (call :meth:`reset` first for a new recording).
         """
-        acc, ori, dist = np.asarray(acc, float), np.asarray(ori, float), np.asarray(dist, float)
+        acc, ori, dist = _check_recording(acc, ori, dist, "estimate")
         T = acc.shape[0]
-        if acc.shape != (T, 6, 3) or ori.shape != (T, 6, 3, 3) or dist.shape != (T, 6, 6):
-            raise ValueError(f"estimate: expected acc (T, 6, 3), ori (T, 6, 3, 3), dist (T, 6, 6); got "
-                             f"{acc.shape}, {ori.shape}, {dist.shape}")
         ts = np.arange(T) / self.fps + (0.0 if self._st.last_t is None else self._st.last_t + 1 / self.fps) if t is None else np.asarray(t, float)
         parts = []
         i = 0
@@ -195,6 +194,64 @@ class Poser:
         if self._smoother is not None:
             parts.append(self._smoother.flush())
         return PoseSequence.concat([p for p in parts if p is not None], self.fps)
+
+    def estimate_batch(self, recordings) -> list[PoseSequence]:
+        """Independent recordings ``[(acc, ori, dist[, mask]), ...]`` (fixed frame rate), all at once.
+
+        Each result equals ``reset(); estimate(...)`` on that recording alone (same seed, ≤ 1e-4). With a
+        fused sampler every chunk of every recording goes through one onnxruntime call, so the LSTM runs
+        as a matrix product over the recordings instead of a vector product per recording: this is the
+        fast offline path (``udp-edge evaluate`` uses it). ``compute_ms`` is the batch's time per frame.
+        The Poser's own stream is left as it was.
+        """
+        recs = []
+        for i, r in enumerate(recordings):
+            if len(r) not in (3, 4):
+                raise ValueError(f"estimate_batch: recording {i}: expected (acc, ori, dist[, mask]), got {len(r)} items")
+            acc, ori, dist = _check_recording(*r[:3], f"estimate_batch: recording {i}")
+            mask = None if len(r) == 3 or r[3] is None else np.asarray(r[3], bool)
+            recs.append((acc, ori, dist, mask))
+        streams = []
+        for _ in recs:
+            p = copy.copy(self)
+            p.reset()
+            streams.append(p)
+        if self._fused is None:  # no batched sampler: one recording after another
+            return [p.estimate(*r) for p, r in zip(streams, recs)]
+        lengths = np.array([len(r[0]) for r in recs])
+        parts: list[list[PoseSequence]] = [[] for _ in recs]
+        pos = 0
+        while np.any(lengths > pos):
+            active = np.nonzero(lengths > pos)[0]
+            # every stream started together, so all sit at the same place in their segment
+            S = int(min(self.N - streams[active[0]]._st.n, (lengths[active] - pos).min()))
+            t0 = time.perf_counter()
+            sl = slice(pos, pos + S)
+            ts = np.arange(pos, pos + S) / self.fps
+            chunks = [streams[i]._prepare(recs[i][0][sl], recs[i][1][sl], recs[i][2][sl],
+                                          None if recs[i][3] is None else recs[i][3][sl], ts) for i in active]
+            st = [streams[i]._st for i in active]
+            x, h, c = self.model.run_sampler(
+                self._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
+                np.concatenate([s_.den_h for s_ in st], 2), np.concatenate([s_.den_c for s_ in st], 2),
+                np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), self.guidance,
+                np.full(len(active), self.scale))
+            for j, i in enumerate(active):
+                st[j].den_h, st[j].den_c = np.ascontiguousarray(h[:, :, j : j + 1]), np.ascontiguousarray(c[:, :, j : j + 1])
+                out = streams[i]._finish(chunks[j], x[j].astype(np.float64))
+                streams[i]._st.last_t = float(ts[-1])
+                parts[i].append(streams[i]._smooth(out))
+            dt_ms = (time.perf_counter() - t0) * 1e3 / (S * len(active))
+            for i in active:
+                if parts[i][-1] is not None:
+                    parts[i][-1].compute_ms = np.full(len(parts[i][-1]), dt_ms)
+            pos += S
+        results = []
+        for p, pr in zip(streams, parts):
+            if p._smoother is not None:
+                pr.append(p._smoother.flush())
+            results.append(PoseSequence.concat([q for q in pr if q is not None], self.fps))
+        return results
 
     # ------------------------------------------------------------------------------------ internals
 
@@ -240,8 +297,8 @@ class Poser:
             hist = np.zeros((H, MOTION_DIM))
             st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
         h, c = model.run_prefix(self.timesteps, np.broadcast_to(hist, (K, H, MOTION_DIM)), np.full(K, float(ar)))
-        st.den_h = [np.ascontiguousarray(h[:, k : k + 1]) for k in range(K)]
-        st.den_c = [np.ascontiguousarray(c[:, k : k + 1]) for k in range(K)]
+        st.den_h = np.ascontiguousarray(np.swapaxes(h, 0, 1)[:, :, None])
+        st.den_c = np.ascontiguousarray(np.swapaxes(c, 0, 1)[:, :, None])
         st.ar = ar
 
     def _noise(self, frames: np.ndarray) -> np.ndarray:
@@ -258,10 +315,29 @@ class Poser:
         _, gp = distance_loss_grad(ps, dist, mask)
         return guidance_gradient(jac, gp, MOTION_DIM)
 
-    def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
-        """Frames within one segment -> poses."""
-        t0 = time.perf_counter()
+    def _sample_steps(self, noise, cond, dist, m):
+        """One onnxruntime call per diffusion step, guidance in numpy (any sampler and step count)."""
         st, model, sch = self._st, self.model, self.model.schedule
+        x = noise[:, 0]
+        K = len(self.timesteps)
+        for k, t in enumerate(self.timesteps):
+            x0, st.den_h[k], st.den_c[k] = model.run_denoiser(x[None], cond[None], [t], st.den_h[k], st.den_c[k])
+            x0 = x0[0].astype(np.float64)
+            guided = self.guidance > 0 and t <= self.guidance_start
+            t_prev = int(self.timesteps[k + 1]) if k + 1 < K else -1
+            if self.sampler == "ddim":
+                if guided:
+                    x0 = x0 + self.guidance * self._guidance(x0, dist, m)
+                x = ddim_step(sch, x, x0, int(t), t_prev)
+            else:
+                shift = self.guidance * sch.posterior_var[t] * self._guidance(x0, dist, m) if guided else None
+                x = ddpm_step(sch, x, x0, int(t), noise[:, k + 1], shift)
+        return x
+
+    def _prepare(self, acc, ori, dist, mask, ts) -> "_Chunk":
+        """Everything before the sampler for frames within one segment (advances layout and estimator)."""
+        t0 = time.perf_counter()
+        st, model = self._st, self.model
         S = acc.shape[0]
         x_imu, lay, m, tag_ok = self._inputs(acc, ori, dist, mask)
         seg_start = np.zeros(S, bool)
@@ -272,22 +348,26 @@ class Poser:
         feat = estimator_input(x_imu, lay.resolved, lay.mirrored, scale)
         P, Pb, st.re_h, st.re_c = model.run_estimator(feat[None], lay.resolved[None], lay.mirrored[None], st.re_h, st.re_c)
         cond = condition(x_imu, P[0].astype(np.float64), Pb[0].astype(np.float64), scale)
-        frames = st.frame + np.arange(S)
-        noise = self._noise(frames)
-        x = noise[:, 0]
-        K = len(self.timesteps)
-        for k, t in enumerate(self.timesteps):
-            x0, st.den_h[k], st.den_c[k] = model.run_denoiser(x[None], cond[None], [t], st.den_h[k], st.den_c[k])
-            x0 = x0[0].astype(np.float64)
-            guided = self.guidance > 0 and t <= self.guidance_start
-            t_prev = int(self.timesteps[k + 1]) if k + 1 < K else -1
-            if self.sampler == "ddim":
-                if guided:
-                    x0 = x0 + self.guidance * self._guidance(x0, lay.dist, m)
-                x = ddim_step(sch, x, x0, int(t), t_prev)
-            else:
-                shift = self.guidance * sch.posterior_var[t] * self._guidance(x0, lay.dist, m) if guided else None
-                x = ddpm_step(sch, x, x0, int(t), noise[:, k + 1], shift)
+        pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
+        dp = np.where(pm, np.nan_to_num(lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]]), 0.0)
+        return _Chunk(t0, lay, m, tag_ok, feat, cond, self._noise(st.frame + np.arange(S)), seg_start, ts, pm, dp)
+
+    def _sample(self, c: "_Chunk") -> np.ndarray:
+        st = self._st
+        if self._fused is None:
+            return self._sample_steps(c.noise, c.cond, c.lay.dist, c.m)
+        x, st.den_h, st.den_c = self.model.run_sampler(self._fused, c.noise[None, :, 0], c.cond[None], st.den_h, st.den_c,
+                                                       c.dp[None], c.pm[None], self.guidance, [self.scale])
+        return x[0].astype(np.float64)
+
+    def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
+        """Frames within one segment -> poses."""
+        c = self._prepare(acc, ori, dist, mask, ts)
+        return self._finish(c, self._sample(c))
+
+    def _finish(self, c: "_Chunk", x: np.ndarray) -> PoseSequence:
+        st, lay, m = self._st, c.lay, c.m
+        S = x.shape[0]
         local, trans = vector_to_motion(x)
         trans = trans + st.origin
         out_vec = np.concatenate([x[:, :144], trans], -1)
@@ -299,7 +379,7 @@ class Poser:
         resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
         # bookkeeping
         st.hist_out.extend(out_vec)
-        st.hist_in.extend(zip(feat, lay.resolved, lay.mirrored))
+        st.hist_in.extend(zip(c.feat, lay.resolved, lay.mirrored))
         del st.hist_out[: -self.H], st.hist_in[: -self.H]
         st.world = trans[-1].copy()
         st.frame += S
@@ -307,10 +387,35 @@ class Poser:
         reprimed = np.zeros(S, bool)
         reprimed[0] = st.reprimed
         st.reprimed = False
-        dt_ms = (time.perf_counter() - t0) * 1e3 / S
+        dt_ms = (time.perf_counter() - c.t0) * 1e3 / S
         out.quality = {"layout_valid": lay.valid, "layout_completed": lay.completed,
-                       "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": tag_ok.sum(1).astype(int),
-                       "segment_start": seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
-        out.timestamp, out.compute_ms, out.fps = np.asarray(ts, float), np.full(S, dt_ms), self.fps
+                       "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": c.tag_ok.sum(1).astype(int),
+                       "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
+        out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
         return out
 
+
+def _check_recording(acc, ori, dist, what: str):
+    acc, ori, dist = np.asarray(acc, float), np.asarray(ori, float), np.asarray(dist, float)
+    T = acc.shape[0] if acc.ndim else 0
+    if acc.shape != (T, 6, 3) or ori.shape != (T, 6, 3, 3) or dist.shape != (T, 6, 6):
+        raise ValueError(f"{what}: expected acc (T, 6, 3), ori (T, 6, 3, 3), dist (T, 6, 6); got "
+                         f"{acc.shape}, {ori.shape}, {dist.shape}")
+    return acc, ori, dist
+
+
+@dataclass
+class _Chunk:
+    """One chunk's sampler inputs and what :meth:`Poser._finish` needs afterwards."""
+
+    t0: float
+    lay: object
+    m: np.ndarray
+    tag_ok: np.ndarray
+    feat: np.ndarray
+    cond: np.ndarray
+    noise: np.ndarray
+    seg_start: np.ndarray
+    ts: np.ndarray
+    pm: np.ndarray  # (S, 15) valid pairs
+    dp: np.ndarray  # (S, 15) distances, 0 where invalid

@@ -159,6 +159,16 @@ class Skeleton:
         return cls(off)
 
 
+def _tree_levels() -> list[np.ndarray]:
+    depth = np.zeros(NUM_JOINTS, int)
+    for j in range(1, NUM_JOINTS):
+        depth[j] = depth[PARENTS[j]] + 1
+    return [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+
+
+_LEVELS = _tree_levels()
+
+
 def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None, offsets: np.ndarray = REST_OFFSETS):
     """Batched SMPL-24 forward kinematics.
 
@@ -183,10 +193,13 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None
     p = np.empty(batch + (NUM_JOINTS, 3))
     g[..., 0, :, :] = local_rot[..., 0, :, :]
     p[..., 0, :] = root_pos
-    for j in range(1, NUM_JOINTS):
-        par = PARENTS[j]
-        g[..., j, :, :] = g[..., par, :, :] @ local_rot[..., j, :, :]
-        p[..., j, :] = p[..., par, :] + np.einsum("...ij,...j->...i", g[..., par, :, :], offsets[..., j, :])
+    # One vectorised step per tree level (8) instead of per joint (23): the cost of a single frame is
+    # numpy's per-call overhead, not arithmetic.
+    for lv in _LEVELS:
+        par = PARENTS[lv]
+        gp = g[..., par, :, :]
+        g[..., lv, :, :] = gp @ local_rot[..., lv, :, :]
+        p[..., lv, :] = p[..., par, :] + (gp @ offsets[..., lv, :, None])[..., 0]
     return g, p
 
 
