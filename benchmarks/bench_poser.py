@@ -4,7 +4,8 @@
 
 Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
-* offline ``estimate``: frames/s;
+* offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
+* DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads;
 * reference-style procedure (spec §3.3/§10): 170-frame chunks, DDPM 50, torch eager, batch 1, x̂₀ guidance
   by autograd for t ≤ 20; its latency is the chunk length plus the chunk's compute.
 ``--paper`` adds the ``paper`` config (512 × 2 denoiser, 512 × 3 estimator) with untrained weights.
@@ -27,8 +28,9 @@ from udp_edge.synthesis import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def streaming(model_dir, seq, steps, sampler, guided, frames):
-    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=2)
+def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True):
+    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
+                   fused=fused)
     ms = []
     for i in range(frames):
         t = time.perf_counter()
@@ -39,8 +41,8 @@ def streaming(model_dir, seq, steps, sampler, guided, frames):
             "min_ms": float(ms.min())}
 
 
-def offline(model_dir, seq, steps, sampler, guided, repeats=3):
-    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=2)
+def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True):
+    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=2, fused=fused)
     r = []
     for _ in range(repeats):
         p.reset()
@@ -48,6 +50,20 @@ def offline(model_dir, seq, steps, sampler, guided, repeats=3):
         p.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
         r.append(len(seq) / (time.perf_counter() - t))
     return {"frames_per_s_median": float(np.median(r)), "min": float(min(r)), "max": float(max(r))}
+
+
+def offline_batch(model_dir, seqs, guided, repeats=3):
+    """``estimate_batch`` over independent recordings (what ``udp-edge evaluate`` does)."""
+    p = Poser.load(model_dir, steps=5, guidance=None if guided else 0.0, threads=2)
+    recs = [(s.acc, s.ori, s.dist, s.mask) for s in seqs]
+    n = sum(len(s) for s in seqs)
+    r = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        p.estimate_batch(recs)
+        r.append(n / (time.perf_counter() - t))
+    return {"recordings": len(seqs), "frames": n, "frames_per_s_median": float(np.median(r)), "min": float(min(r)),
+            "max": float(max(r))}
 
 
 def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2):
@@ -156,13 +172,29 @@ def main(argv=None):
                 res[key] = {"streaming": streaming(mdir, seq, steps, sampler, guided, n),
                             "offline": offline(mdir, seq, steps, sampler, guided, repeats=3 if steps <= 10 else 1)}
                 print(name, key, json.dumps(res[key]), flush=True)
+        # the fused per-frame graph against the per-step loop, and 1 vs 2 onnxruntime threads
+        res["ddim5_guided_loop"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, fused=False),
+                                    "offline": offline(mdir, seq, 5, "ddim", True, fused=False)}
+        res["ddim5_guided_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1)}
+        res["ddim5_unguided_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", False, a.frames, threads=1)}
+        batch = [synthesize(generate(k, seconds=12, seed=10 + i), noise="uip", seed=i)
+                 for i, k in enumerate(["walk", "mix", "arms", "squat", "turn", "mix", "walk", "arms"] * 2)]
+        res["ddim5_guided_batch16"] = {"offline": offline_batch(mdir, batch, True)}
+        res["ddim5_unguided_batch16"] = {"offline": offline_batch(mdir, batch, False)}
+        for k in ("ddim5_guided_loop", "ddim5_guided_1thread", "ddim5_unguided_1thread", "ddim5_guided_batch16",
+                  "ddim5_unguided_batch16"):
+            print(name, k, json.dumps(res[k]), flush=True)
         if tmodel is not None:
             ref = reference_style(tmodel, seq)
             res["reference_style_ddpm50_torch_b1"] = ref
             s5 = res["ddim5_guided"]["streaming"]
+            s1 = res["ddim5_guided_1thread"]["streaming"]
             res["ratios_vs_reference"] = {
                 "latency_x": ref["latency_mean_s"] * 1e3 / s5["p50_ms"],
                 "compute_per_frame_x": ref["per_frame_compute_ms"] / s5["p50_ms"],
+                "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["p50_ms"],
+                "compute_per_frame_x_offline_batch": ref["per_frame_compute_ms"]
+                / (1e3 / res["ddim5_guided_batch16"]["offline"]["frames_per_s_median"]),
                 "compute_per_frame_x_same_sampler_ddpm50": ref["per_frame_compute_ms"] / res["ddpm50_guided"]["streaming"]["p50_ms"],
             }
             print(name, "reference", json.dumps(ref), json.dumps(res["ratios_vs_reference"]), flush=True)

@@ -95,7 +95,10 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
                  "denoiser_latent": den.latent, "denoiser_layers": den.layers,
                  "estimator_hidden": est.hidden, "estimator_layers": est.layers},
         "schedule": Schedule.linear_alpha_bar(cfg.diffusion_steps).to_dict(),
-        "guidance": {"lambda": cfg.guidance_lambda, "ddim_fraction": 0.5, "t_start": cfg.guidance_t_start},
+        # DDIM: full MAP Gauss-Newton step (fraction 1) damped by the assumed UWB noise (UIP-DB table) over
+        # the x0 prior std; tuned on the validation split (MODEL_CARD.md).
+        "guidance": {"lambda": cfg.guidance_lambda, "ddim_fraction": 1.0, "t_start": cfg.guidance_t_start,
+                     "prior_std": 0.05, "uwb_noise": "uip"},
         "normalization": {"acc_unit_m_s2": 9.81, "uwb_unit": "m", "layout": "see udp_edge.features"},
         "placement": DEFAULT_PLACEMENT.to_dict(),
         "skeleton": Skeleton.neutral().to_dict(),

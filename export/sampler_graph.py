@@ -6,16 +6,17 @@ frame where the arithmetic needs well under one. This graph unrolls the K DDIM s
 timesteps), runs the denoiser step of each from its own LSTM state, and applies the same x̂₀ correction
 as :func:`udp_edge.diffusion.gauss_newton_step` for t ≤ t_start:
 
-    x̂₀ ← x̂₀ + f · (−J_dᵀ (J_d J_dᵀ + μI)⁻¹ r),   r_ab = (|p_a − p_b| − d_ab)·m_ab,  J_d = ∂|p_a − p_b|/∂θ · m_ab
+    x̂₀ ← x̂₀ + f · (−J_dᵀ (J_d J_dᵀ + diag μ)⁻¹ r),   r_ab = (|p_a − p_b| − d_ab)·m_ab,  J_d = ∂|p_a − p_b|/∂θ · m_ab
 
-with ``f`` the guidance fraction (an input; 0 gives the unguided sampler), the 15 × 15 solve done in
-float64 by onnxruntime's ``com.microsoft::Inverse``. Sensor positions and their Jacobian are computed level by level
+with ``f`` the guidance fraction (an input; 0 gives the unguided sampler), ``μ`` the per-pair damping (an
+input: :func:`udp_edge.diffusion.guidance_damping`), the 15 × 15 solve done in float64 by onnxruntime's
+``com.microsoft::Inverse``. Sensor positions and their Jacobian are computed level by level
 of the kinematic tree, over the 16 joints that carry a sensor only (the root gets no correction), so a
 guided step costs a few dozen graph nodes instead of the ≈ 540 of ``fk_jacobian.onnx``.
 
 Inputs / outputs (B streams, S frames, K steps, layers × L denoiser state):
-``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist (B,S,15), pmask (B,S,15), fraction (1,),
-scale (B,)`` -> ``x0 (B,S,147), h/c (K,layers,B,L)``. Pairs are in ``udp_edge.placement.PAIRS`` order.
+``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist (B,S,15), pmask (B,S,15), damping (B,S,15),
+fraction (1,), scale (B,)`` -> ``x0 (B,S,147), h/c (K,layers,B,L)``. Pairs are in ``udp_edge.placement.PAIRS`` order.
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from udp_edge.diffusion import GN_DAMPING, Schedule, ddim_timesteps
+from udp_edge.diffusion import Schedule, ddim_timesteps
 from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
 from udp_edge.skeleton import PARENTS, REST_OFFSETS
 
@@ -127,8 +128,7 @@ class SensorPairJacobian(nn.Module):
 class GuidedDDIM(nn.Module):
     """K unrolled DDIM steps of ``den`` with the fraction-scaled Gauss–Newton guidance for t ≤ t_start."""
 
-    def __init__(self, den: Denoiser, steps: int, t_start: int, T: int, damping: float = GN_DAMPING,
-                 placement: Placement = DEFAULT_PLACEMENT):
+    def __init__(self, den: Denoiser, steps: int, t_start: int, T: int, placement: Placement = DEFAULT_PLACEMENT):
         super().__init__()
         self.den = den
         sch = Schedule.linear_alpha_bar(T)
@@ -140,11 +140,10 @@ class GuidedDDIM(nn.Module):
             self.coef.append((float(np.sqrt(ab[t])), float(np.sqrt(1 - ab[t])),
                               float(np.sqrt(ab[tp])) if tp >= 0 else None, float(np.sqrt(1 - ab[tp])) if tp >= 0 else None))
         self.guided = [t <= t_start for t in self.timesteps]
-        self.damping = float(damping)
         self.jac = SensorPairJacobian(placement)
         self.pa, self.pb = [int(a) for a in PAIRS[:, 0]], [int(b) for b in PAIRS[:, 1]]
 
-    def correction(self, x0, dist, pmask, scale):
+    def correction(self, x0, dist, pmask, damping, scale):
         """Gauss–Newton x̂₀ step ``(B, S, 147)``; mirrors :func:`udp_edge.diffusion.gauss_newton_step`."""
         ps, Jp = self.jac(x0[..., :144], scale[:, None].expand(x0.shape[:2]))
         dh, Jd = self.jac.distance_jacobian(ps, Jp)
@@ -152,12 +151,12 @@ class GuidedDDIM(nn.Module):
         Jd = Jd * pmask[..., None]
         # The 15 × 15 solve in float64, as the numpy reference: with μ = 1e-3 the system can be
         # ill-conditioned enough for float32 to flip the step on odd poses.
-        A = (Jd @ Jd.transpose(-1, -2)).double() + self.damping * torch.eye(15, dtype=torch.float64)
+        A = (Jd @ Jd.transpose(-1, -2)).double() + damping.double()[..., None] * torch.eye(15, dtype=torch.float64)
         y = (torch.linalg.inv(A) @ r.double()[..., None])[..., 0].to(x0.dtype)
         delta = -(y[..., None, :] @ Jd)[..., 0, :] @ self.jac.scatter
         return torch.cat([delta, torch.zeros_like(x0[..., 144:])], -1)
 
-    def forward(self, x_T, cond, h0, c0, dist, pmask, fraction, scale):
+    def forward(self, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
         x = x_T
         hs, cs = [], []
         ctok = self.den.cond_tokens(cond)  # once for all K steps
@@ -168,7 +167,7 @@ class GuidedDDIM(nn.Module):
             hs.append(h)
             cs.append(c)
             if self.guided[k]:
-                x0 = x0 + fraction * self.correction(x0, dist, pmask, scale)
+                x0 = x0 + fraction * self.correction(x0, dist, pmask, damping, scale)
             sa, s1a, sap, s1ap = self.coef[k]
             x = x0 if sap is None else sap * x0 + s1ap * (x - sa * x0) / s1a
         return x, torch.stack(hs), torch.stack(cs)
@@ -191,14 +190,14 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
     B, S, K = 2, 3, steps
     hd = torch.zeros(K, den.layers, B, den.latent)
     args = (torch.randn(B, S, 147), torch.randn(B, S, 145), hd, hd, torch.rand(B, S, 15) + 0.3, torch.ones(B, S, 15),
-            torch.tensor([0.5]), torch.ones(B))
+            torch.full((B, S, 15), 1e-3), torch.tensor([0.5]), torch.ones(B))
     bs = {0: "batch", 1: "seq"}
     st = {2: "batch"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(g, args, str(path), opset_version=opset, dynamo=False,
-                          input_names=["x_T", "cond", "h0", "c0", "dist", "pmask", "fraction", "scale"],
+                          input_names=["x_T", "cond", "h0", "c0", "dist", "pmask", "damping", "fraction", "scale"],
                           output_names=["x0", "h", "c"], custom_opsets={INVERSE_DOMAIN: 1},
-                          dynamic_axes={"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs,
+                          dynamic_axes={"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs,
                                         "scale": {0: "batch"}, "x0": bs, "h": st, "c": st})
-    return {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "damping": g.damping}
+    return {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "inputs": "udp-edge-sampler/2"}

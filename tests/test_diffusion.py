@@ -1,8 +1,10 @@
 import numpy as np
 import pytest
 
-from udp_edge.diffusion import (Schedule, ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, guidance_gradient,
-                                q_sample)
+from udp_edge.diffusion import (GN_DAMPING, Schedule, ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad,
+                                gauss_newton_step, guidance_damping, guidance_gradient, q_sample)
+from udp_edge.placement import PAIRS
+from udp_edge.synthesis import UIP_UWB_STD
 
 
 def test_schedule_matches_reference_constants():
@@ -86,3 +88,46 @@ def test_guidance_gradient_zeroes_root_and_translation(rng):
     assert g.shape == (2, 147)
     assert np.all(g[:, :6] == 0) and np.all(g[:, 144:] == 0)
     np.testing.assert_allclose(g[:, 6:144], -np.einsum("bki,bk->bi", jac, gp.reshape(2, 18))[:, 6:144])
+
+
+def _linear_sensor_problem(rng):
+    """Sensors linear in the pose, p(θ) = p0 + Jθ, and the distances of sensors moved by ~2 cm (15
+    distances of 6 points have only 12 degrees of freedom: targets must come from a real layout)."""
+    p0 = rng.normal(size=(6, 3)) * 0.5
+    jac = rng.normal(size=(18, 144)) * 0.1
+    target = p0 + rng.normal(size=(6, 3)) * 0.02
+    return p0, jac, np.linalg.norm(target[:, None] - target[None], axis=-1)
+
+def _pair_residuals(p0, jac, d, delta):
+    p = p0 + (jac @ delta[:144]).reshape(6, 3)
+    dh = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    return np.abs(dh - d)[PAIRS[:, 0], PAIRS[:, 1]]
+
+
+def test_gauss_newton_step_per_pair_damping(rng):
+    p0, jac, d = _linear_sensor_problem(rng)
+    mask = np.ones((6, 6), bool)
+    r0 = _pair_residuals(p0, jac, d, np.zeros(147))
+    full = gauss_newton_step(p0, d, mask, jac, 147)
+    assert np.all(full[:6] == 0) and np.all(full[144:] == 0)  # root and translation untouched
+    assert _pair_residuals(p0, jac, d, full).max() < 0.05 * r0.max()
+    # With 6 of the 15 pairs (independent constraints), a pair with a huge damping (a very noisy range)
+    # keeps its residual while the others are still fitted; masked pairs are ignored.
+    valid = np.arange(6)  # sensor 0 to each other sensor, and sensors 1-2
+    few = np.zeros((6, 6), bool)
+    few[PAIRS[valid, 0], PAIRS[valid, 1]] = True
+    damp = np.full(15, GN_DAMPING)
+    damp[4] = 1e6
+    part = _pair_residuals(p0, jac, d, gauss_newton_step(p0, d, few, jac, 147, damp))
+    assert part[4] > 0.8 * r0[4]
+    assert part[[0, 1, 2, 3, 5]].max() < 0.05 * r0.max()
+    # a huge damping on every pair: no step at all
+    assert np.abs(gauss_newton_step(p0, d, mask, jac, 147, np.full(15, 1e9))).max() < 1e-6
+
+
+def test_guidance_damping_is_the_noise_variance_over_the_prior():
+    np.testing.assert_allclose(guidance_damping(None, 0.05), np.full(15, GN_DAMPING))
+    got = guidance_damping(UIP_UWB_STD, 0.05)
+    want = GN_DAMPING + (UIP_UWB_STD[PAIRS[:, 0], PAIRS[:, 1]] / 0.05) ** 2
+    np.testing.assert_allclose(got, want)
+    assert got.max() == pytest.approx(GN_DAMPING + (0.09 / 0.05) ** 2)  # the wrist-wrist pair, 9 cm

@@ -296,7 +296,8 @@ def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_r
         mask = np.ones((S, 6, 6), bool)
         mask[2, 0, 3] = mask[2, 3, 0] = False  # one missing pair
         pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
-        got, gh, gc = m.run_sampler(sess, x_T, cond, h0, c0, d[None, :, PAIRS[:, 0], PAIRS[:, 1]], pm[None], frac, [1.0])
+        damp = np.linspace(1e-3, 0.5, 15)  # per-pair damping, as noise-aware guidance sets it
+        got, gh, gc = m.run_sampler(sess, x_T, cond, h0, c0, d[None, :, PAIRS[:, 0], PAIRS[:, 1]], pm[None], damp, frac, [1.0])
         x, hs, cs = x_T[0], [], []
         for k, t in enumerate(entry["timesteps"]):
             x0, h, c = m.run_denoiser(x[None], cond, [t], h0[k], c0[k])
@@ -305,7 +306,7 @@ def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_r
             x0 = x0[0].astype(np.float64)
             if t <= entry["t_start"] and frac > 0:
                 ps, jac = m.run_fk_jacobian(x0[:, :144], np.ones((S, 1)))
-                x0 = x0 + frac * gauss_newton_step(ps.astype(np.float64), d, mask, jac.astype(np.float64), 147)
+                x0 = x0 + frac * gauss_newton_step(ps.astype(np.float64), d, mask, jac.astype(np.float64), 147, damp)
             x = ddim_step(m.schedule, x, x0, t, entry["timesteps"][k + 1] if k + 1 < K else -1)
         assert got.shape == (1, S, 147) and gh.shape == (K, layers, 1, L)
         assert np.abs(got[0] - x).max() <= tol, frac

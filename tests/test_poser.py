@@ -206,3 +206,20 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing):
     assert p._st.frame == len(before)
     with pytest.raises(ValueError, match=r"recording 1: expected acc \(T, 6, 3\)"):
         p.estimate_batch([recs[0], (seq.acc[:, :5], seq.ori, seq.dist)])
+
+
+def test_noise_aware_guidance_settings(model):
+    from udp_edge.diffusion import guidance_damping
+    from udp_edge.synthesis import UIP_UWB_STD
+
+    assert Poser(model).uwb_noise == "uip"  # the exported manifest's assumption
+    np.testing.assert_allclose(Poser(model, uwb_noise="uip", prior_std=0.1).damping, guidance_damping(UIP_UWB_STD, 0.1))
+    np.testing.assert_allclose(Poser(model, uwb_noise=0.5).damping, guidance_damping(0.5 * UIP_UWB_STD, 0.05))
+    np.testing.assert_allclose(Poser(model, uwb_noise="clean").damping, guidance_damping(None, 0.05))
+    np.testing.assert_allclose(Poser(model, uwb_noise=np.full((6, 6), 0.02)).damping, guidance_damping(np.full((6, 6), 0.02), 0.05))
+    with pytest.raises(ValueError, match=r"uwb_noise: expected a \(6, 6\) array"):
+        Poser(model, uwb_noise=np.full((6, 6), -1.0))
+    with pytest.raises(ValueError, match="noise preset 'loud'"):
+        Poser(model, uwb_noise="loud")
+    with pytest.raises(ValueError, match="prior_std: expected > 0"):
+        Poser(model, prior_std=0.0)

@@ -73,7 +73,9 @@ def _cmd_evaluate(args) -> int:
         raise CliError(f"--batch: expected a positive number of clips, got {args.batch}")
     noise = None if args.uwb_noise == "clean" else args.uwb_noise
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
-                       seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim")
+                       seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
+                       uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
+                       prior_std=args.prior_std, smoothing=args.smoothing)
     clips = {}
     bar = tqdm(total=len(args.motion), desc="clips", disable=len(args.motion) < 2)
     for g in range(0, len(args.motion), args.batch):
@@ -96,7 +98,9 @@ def _cmd_evaluate(args) -> int:
         print(f"{name[:28]:28s} " + " ".join(f"{r[c]:14.3f}" if c != "frames" else f"{r[c]:14d}" for c in cols))
     if args.json:
         Path(args.json).write_text(json.dumps({"overall": overall, "clips": clips, "settings": {
-            "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise, "seed": args.seed,
+            "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
+            "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
+            "seed": args.seed,
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -212,6 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--guidance", type=float, default=None)
     s.add_argument("--no-guidance", action="store_true")
     s.add_argument("--uwb-noise", default="clean", help="clean | uip | FLOAT (scale of the UIP table)")
+    s.add_argument("--guidance-noise", default=None,
+                   help="UWB error the guidance expects (clean | uip | FLOAT); default: the --uwb-noise synthesized")
+    s.add_argument("--prior-std", type=float, default=None, help="guidance prior std (default: the model's)")
+    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None)
     s.add_argument("--batch", type=int, default=32, help="clips estimated together (memory vs speed)")
@@ -230,6 +238,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None)
     s.add_argument("--steps", type=int, default=5)
     s.add_argument("--guidance", type=float, default=None)
+    s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
+                   "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None)
     s.add_argument("--calibration", default=None)
     s.add_argument("--seconds", type=float, default=None)

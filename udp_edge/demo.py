@@ -54,7 +54,8 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
         for t, b in events:
             w.write(b, int(t * 1e9))
     ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
-    poser = Poser.load(model_dir, steps=steps, seed=seed)
+    # the simulated tags range exactly (SimConfig has no UWB noise), so the guidance may trust them fully
+    poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise="clean")
     poses, frames_in = [], []
     bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
     for f in ing.frames():

@@ -124,15 +124,28 @@ def guidance_gradient(jac: np.ndarray, grad_p: np.ndarray, motion_dim: int) -> n
     return out
 
 
-GN_DAMPING = 1e-3  # μ of the Gauss–Newton guidance step, shared with the fused sampler graphs
+GN_DAMPING = 1e-3  # μ: numerical floor of the Gauss–Newton damping, shared with the fused sampler graphs
+
+
+def guidance_damping(uwb_std: np.ndarray | None, prior_std: float) -> np.ndarray:
+    """Per-pair damping ``(15,)`` (``placement.PAIRS`` order) of the noise-aware Gauss–Newton step.
+
+    With x̂₀ ~ N(θ, σ_p² I) and distances d = h(θ) + n, n ~ N(0, diag σ²), the MAP correction is
+    ``Δ = −J_dᵀ (J_d J_dᵀ + diag(σ²/σ_p²))⁻¹ r``: noisy pairs pull less, exact ones (σ = 0) fully.
+    ``uwb_std (6, 6)`` in m (None: exact distances); ``prior_std`` in 6D-parameter units.
+    """
+    iu = np.triu_indices(6, 1)
+    var = np.zeros(15) if uwb_std is None else np.square(np.asarray(uwb_std, float)[iu])
+    return GN_DAMPING + var / float(prior_std) ** 2
 
 
 def gauss_newton_step(p: np.ndarray, d: np.ndarray, mask: np.ndarray, jac: np.ndarray, motion_dim: int,
-                      damping: float = GN_DAMPING) -> np.ndarray:
+                      damping: float | np.ndarray = GN_DAMPING) -> np.ndarray:
     """Damped Gauss–Newton correction of x̂₀ toward the measured distances -> ``(..., motion_dim)``.
 
     ``p (..., 6, 3)`` predicted sensors, ``d (..., 6, 6)`` measured, ``mask (..., 6, 6)``,
-    ``jac (..., 18, 144)`` = ∂p/∂pose6d. Masked pairs get zero rows; root and translation are not moved.
+    ``jac (..., 18, 144)`` = ∂p/∂pose6d, ``damping`` a scalar or per pair ``(..., 15)``
+    (:func:`guidance_damping`). Masked pairs get zero rows; root and translation are not moved.
     """
     iu = np.triu_indices(6, 1)
     diff = p[..., iu[0], :] - p[..., iu[1], :]  # (..., 15, 3)
@@ -143,7 +156,7 @@ def gauss_newton_step(p: np.ndarray, d: np.ndarray, mask: np.ndarray, jac: np.nd
     J = jac.reshape(jac.shape[:-2] + (6, 3, 144)).copy()
     J[..., :6] = 0.0
     Jd = np.einsum("...pk,...pki->...pi", u, J[..., iu[0], :, :] - J[..., iu[1], :, :]) * m[..., None]
-    A = Jd @ np.swapaxes(Jd, -1, -2) + damping * np.eye(15)
+    A = Jd @ np.swapaxes(Jd, -1, -2) + np.asarray(damping, float)[..., None] * np.eye(15)
     y = np.linalg.solve(A, r[..., None])[..., 0]
     out = np.zeros(p.shape[:-2] + (motion_dim,))
     out[..., :144] = -np.einsum("...pi,...p->...i", Jd, y)

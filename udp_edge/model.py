@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .diffusion import GN_DAMPING, Schedule
+from .diffusion import Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
@@ -98,11 +98,11 @@ class OrtModel:
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(GRAPHS[0]), sess(GRAPHS[1]),
                    sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers)
 
-    def fused_sampler(self, timesteps, t_start: int, damping: float = GN_DAMPING):
+    def fused_sampler(self, timesteps, t_start: int):
         """The fused sampler session for exactly these DDIM ``timesteps`` and guidance start, else None."""
         for entry, s in self.samplers:
-            if (entry.get("sampler") == "ddim" and list(entry["timesteps"]) == [int(t) for t in timesteps]
-                    and int(entry["t_start"]) == int(t_start) and float(entry["damping"]) == damping):
+            if (entry.get("sampler") == "ddim" and entry.get("inputs") == "udp-edge-sampler/2"
+                    and list(entry["timesteps"]) == [int(t) for t in timesteps] and int(entry["t_start"]) == int(t_start)):
                 return s
         return None
 
@@ -126,7 +126,8 @@ class OrtModel:
         return self.fk_jacobian.run(None, {"pose6d": pose6d.astype(np.float32), "scale": scale.astype(np.float32)})
 
     @staticmethod
-    def run_sampler(session, x_T, cond, h0, c0, dist, pmask, fraction, scale):
+    def run_sampler(session, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
         return session.run(None, {"x_T": x_T.astype(np.float32), "cond": cond.astype(np.float32), "h0": h0, "c0": c0,
                                   "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
+                                  "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                                   "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)})

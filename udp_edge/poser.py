@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .diffusion import ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_gradient
+from .diffusion import (ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_damping,
+                        guidance_gradient)
 from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
 from .layout import LayoutState, forward_fill, spatial_layout
 from .model import OrtModel
@@ -73,7 +74,8 @@ class Poser:
 
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
-                 fps: float = 60.0, smoothing: str | None = None, fused: bool = True):
+                 fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
+                 prior_std: float | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -92,6 +94,12 @@ class Poser:
         if sampler == "ddim" and not 0.0 <= self.guidance <= 1.0:
             raise ValueError(f"guidance: DDIM takes a fraction of the Gauss-Newton step in 0..1, got {self.guidance}")
         self.guidance_start = int(g.get("t_start", 20) if guidance_start is None else guidance_start)
+        # Noise-aware guidance: the expected UWB error per pair damps that pair's pull (MAP step).
+        self.uwb_noise = g.get("uwb_noise", "clean") if uwb_noise is None else uwb_noise
+        self.prior_std = float(g.get("prior_std", 0.05) if prior_std is None else prior_std)
+        if not self.prior_std > 0:
+            raise ValueError(f"prior_std: expected > 0, got {self.prior_std}")
+        self.damping = guidance_damping(_uwb_sigma(self.uwb_noise), self.prior_std)
         # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
         self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if fused and sampler == "ddim" else None
         self.seed = int(seed)
@@ -116,7 +124,9 @@ class Poser:
         ``threads`` is onnxruntime's intra-op thread count: 1 gives the lowest per-frame latency for
         streaming (the per-frame graphs are tiny; BENCHMARKS.md), 2 helps long offline ``estimate`` calls.
         ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
-        0 disables guidance.
+        0 disables guidance. ``uwb_noise`` is the UWB error the DDIM guidance expects (``'clean'``,
+        ``'uip'``: the UIP-DB per-pair table, a float scaling it, or a ``(6, 6)`` std array in m; None: the
+        manifest's, ``'uip'`` for the packaged model): noisier pairs pull the pose less.
         """
         return cls(OrtModel.load(model_dir, threads=threads), steps=steps, guidance=guidance, seed=seed, **kwargs)
 
@@ -234,7 +244,7 @@ class Poser:
             x, h, c = self.model.run_sampler(
                 self._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
                 np.concatenate([s_.den_h for s_ in st], 2), np.concatenate([s_.den_c for s_ in st], 2),
-                np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), self.guidance,
+                np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), self.damping, self.guidance,
                 np.full(len(active), self.scale))
             for j, i in enumerate(active):
                 st[j].den_h, st[j].den_c = np.ascontiguousarray(h[:, :, j : j + 1]), np.ascontiguousarray(c[:, :, j : j + 1])
@@ -311,7 +321,7 @@ class Poser:
         ps, jac = self.model.run_fk_jacobian(x0[:, :144], np.full((len(x0), 1), self.scale))
         ps, jac = ps.astype(np.float64), jac.astype(np.float64)
         if self.sampler == "ddim":
-            return gauss_newton_step(ps, dist, mask, jac, MOTION_DIM)
+            return gauss_newton_step(ps, dist, mask, jac, MOTION_DIM, self.damping)
         _, gp = distance_loss_grad(ps, dist, mask)
         return guidance_gradient(jac, gp, MOTION_DIM)
 
@@ -357,7 +367,7 @@ class Poser:
         if self._fused is None:
             return self._sample_steps(c.noise, c.cond, c.lay.dist, c.m)
         x, st.den_h, st.den_c = self.model.run_sampler(self._fused, c.noise[None, :, 0], c.cond[None], st.den_h, st.den_c,
-                                                       c.dp[None], c.pm[None], self.guidance, [self.scale])
+                                                       c.dp[None], c.pm[None], self.damping, self.guidance, [self.scale])
         return x[0].astype(np.float64)
 
     def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
@@ -393,6 +403,20 @@ class Poser:
                        "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
         out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
         return out
+
+
+def _uwb_sigma(noise) -> np.ndarray | None:
+    """Per-pair UWB std ``(6, 6)`` m from a preset name / UIP-table scale / NoiseModel / array; None if clean."""
+    from .synthesis import NoiseModel
+
+    if isinstance(noise, np.ndarray) or (isinstance(noise, (list, tuple)) and len(noise) == 6):
+        sig = np.asarray(noise, float)
+        if sig.shape != (6, 6) or np.any(~np.isfinite(sig)) or np.any(sig < 0):
+            raise ValueError(f"uwb_noise: expected a (6, 6) array of per-pair std >= 0 in m, got shape {sig.shape}")
+        return sig
+    nm = NoiseModel.coerce(noise)
+    sig = nm.uwb_std * nm.uwb_scale
+    return None if not np.any(sig > 0) else sig
 
 
 def _check_recording(acc, ori, dist, what: str):

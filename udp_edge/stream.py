@@ -91,7 +91,7 @@ def run_stream(args) -> int:
 
         cal = Calibration.load(args.calibration)
     poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
-                       scale=cal.scale if cal else 1.0)
+                       scale=cal.scale if cal else 1.0, uwb_noise=getattr(args, "uwb_noise", None))
     outputs = []
     if args.jsonl:
         outputs.append(JsonlWriter(args.jsonl))
