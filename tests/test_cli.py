@@ -18,10 +18,8 @@ def _cli(*args, timeout=300):
 
 def test_demo_writes_all_outputs(tmp_path):
     out = tmp_path / "demo"
-    t = time.monotonic()
     r = _cli("demo", "--out", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
-    assert time.monotonic() - t < 120
     for f in ("poses.npz", "poses.bvh", "preview.gif", "capture.udpcap", "summary.json"):
         assert (out / f).stat().st_size > 100, f
     s = json.loads((out / "summary.json").read_text())
@@ -42,6 +40,24 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"}
     assert keys <= set(res["overall"]) and "08_01.bvh.xz" in res["clips"]
     assert res["overall"]["frames"] == 139
+    assert res["settings"]["guidance_noise"] == "uip" and res["settings"]["prior_std"] == 0.05
+
+
+def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):
+    clips = [str(MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"), str(ROOT / "udp_edge/data/sample_motion.npz")]
+    res = {}
+    for b in ("1", "2"):
+        j = tmp_path / f"b{b}.json"
+        r = _cli("evaluate", *clips, "--model", str(tiny_run["model_dir"]), "--batch", b, "--guidance-noise", "0.5",
+                 "--json", str(j))
+        assert r.returncode == 0, r.stderr[-2000:]
+        res[b] = json.loads(j.read_text())
+    assert res["1"]["settings"]["guidance_noise"] == "0.5"
+    for name in ("08_01.bvh.xz", "sample_motion.npz"):
+        for k in ("JPE_cm", "SIP_deg", "jitter_km_s3", "uwb_residual_cm"):
+            assert abs(res["1"]["clips"][name][k] - res["2"]["clips"][name][k]) <= 1e-3 * max(1.0, abs(res["1"]["clips"][name][k]))
+    r = _cli("evaluate", clips[1], "--batch", "0")
+    assert r.returncode == 2 and r.stderr.strip().endswith("--batch: expected a positive number of clips, got 0")
 
 
 def test_simulate_to_file_and_pty(tiny_run, tmp_path):

@@ -130,6 +130,8 @@ def test_stream_errors(tiny_run, capture, tmp_path):
     assert len(j.read_text().splitlines()) > 100  # everything before the cut was still processed
     r = _cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
     assert r.returncode == 2 and "exactly one input" in r.stderr
+    r = _cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "loud")
+    assert r.returncode == 2 and "noise preset 'loud'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_vmc_bundles_stay_under_the_mtu():
