@@ -52,17 +52,18 @@ def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True):
     return {"frames_per_s_median": float(np.median(r)), "min": float(min(r)), "max": float(max(r))}
 
 
-def offline_batch(model_dir, seqs, guided, repeats=3):
-    """``estimate_batch`` over independent recordings (what ``udp-edge evaluate`` does)."""
-    p = Poser.load(model_dir, steps=5, guidance=None if guided else 0.0, threads=2)
+def offline_batch(model_dir, seqs, guided, repeats=3, workers=1):
+    """``estimate_batch`` over independent recordings (what ``udp-edge evaluate`` does): ORT threads = 2 in
+    one worker, or one ORT thread in each of ``workers`` threads."""
+    p = Poser.load(model_dir, steps=5, guidance=None if guided else 0.0, threads=2 if workers == 1 else 1)
     recs = [(s.acc, s.ori, s.dist, s.mask) for s in seqs]
     n = sum(len(s) for s in seqs)
     r = []
     for _ in range(repeats):
         t = time.perf_counter()
-        p.estimate_batch(recs)
+        p.estimate_batch(recs, workers=workers)
         r.append(n / (time.perf_counter() - t))
-    return {"recordings": len(seqs), "frames": n, "frames_per_s_median": float(np.median(r)), "min": float(min(r)),
+    return {"recordings": len(seqs), "frames": n, "workers": workers, "frames_per_s_median": float(np.median(r)), "min": float(min(r)),
             "max": float(max(r))}
 
 
@@ -181,8 +182,11 @@ def main(argv=None):
                  for i, k in enumerate(["walk", "mix", "arms", "squat", "turn", "mix", "walk", "arms"] * 2)]
         res["ddim5_guided_batch16"] = {"offline": offline_batch(mdir, batch, True)}
         res["ddim5_unguided_batch16"] = {"offline": offline_batch(mdir, batch, False)}
+        res["ddim5_guided_batch16_2workers"] = {"offline": offline_batch(mdir, batch, True, workers=2)}
+        res["ddim5_guided_loop_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1,
+                                                                   fused=False)}
         for k in ("ddim5_guided_loop", "ddim5_guided_1thread", "ddim5_unguided_1thread", "ddim5_guided_batch16",
-                  "ddim5_unguided_batch16"):
+                  "ddim5_unguided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_loop_1thread"):
             print(name, k, json.dumps(res[k]), flush=True)
         if tmodel is not None:
             ref = reference_style(tmodel, seq)
@@ -195,6 +199,8 @@ def main(argv=None):
                 "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["p50_ms"],
                 "compute_per_frame_x_offline_batch": ref["per_frame_compute_ms"]
                 / (1e3 / res["ddim5_guided_batch16"]["offline"]["frames_per_s_median"]),
+                "compute_per_frame_x_offline_batch_2workers": ref["per_frame_compute_ms"]
+                / (1e3 / res["ddim5_guided_batch16_2workers"]["offline"]["frames_per_s_median"]),
                 "compute_per_frame_x_same_sampler_ddpm50": ref["per_frame_compute_ms"] / res["ddpm50_guided"]["streaming"]["p50_ms"],
             }
             print(name, "reference", json.dumps(ref), json.dumps(res["ratios_vs_reference"]), flush=True)

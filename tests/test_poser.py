@@ -202,6 +202,10 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing):
         assert np.array_equal(g.quality["pairs_valid"], ref.quality["pairs_valid"])
         assert np.all(g.compute_ms > 0)
     assert got[0].quality["pairs_valid"][10:14].tolist() == [14] * 4
+    # split over two worker threads: the same poses, in the order given
+    two = p.estimate_batch(recs, workers=2)
+    for g, t in zip(got, two):
+        assert np.abs(g.joints - t.joints).max() <= 1e-6 and len(g) == len(t)
     # the Poser's own stream is untouched: it continues where it was
     assert p._st.frame == len(before)
     with pytest.raises(ValueError, match=r"recording 1: expected acc \(T, 6, 3\)"):

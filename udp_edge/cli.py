@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 
@@ -71,6 +72,10 @@ def _cmd_evaluate(args) -> int:
 
     if args.batch < 1:
         raise CliError(f"--batch: expected a positive number of clips, got {args.batch}")
+    if args.workers is None:
+        args.workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if args.workers < 1:
+        raise CliError(f"--workers: expected a positive number of threads, got {args.workers}")
     noise = None if args.uwb_noise == "clean" else args.uwb_noise
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
@@ -83,7 +88,7 @@ def _cmd_evaluate(args) -> int:
         # at a time, several times faster.
         group = [(path, load_motion(path)) for path in args.motion[g : g + args.batch]]
         sens = [synthesize(m, noise=noise, seed=args.seed) for _, m in group]
-        outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens])
+        outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=args.workers)
         for (path, m), s, out in zip(group, sens, outs):
             r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
@@ -223,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", default=None)
     s.add_argument("--batch", type=int, default=32, help="clips estimated together (memory vs speed)")
+    s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
     s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")

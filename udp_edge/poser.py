@@ -205,15 +205,35 @@ class Poser:
             parts.append(self._smoother.flush())
         return PoseSequence.concat([p for p in parts if p is not None], self.fps)
 
-    def estimate_batch(self, recordings) -> list[PoseSequence]:
+    def estimate_batch(self, recordings, workers: int = 1) -> list[PoseSequence]:
         """Independent recordings ``[(acc, ori, dist[, mask]), ...]`` (fixed frame rate), all at once.
 
         Each result equals ``reset(); estimate(...)`` on that recording alone (same seed, ≤ 1e-4). With a
         fused sampler every chunk of every recording goes through one onnxruntime call, so the LSTM runs
         as a matrix product over the recordings instead of a vector product per recording: this is the
-        fast offline path (``udp-edge evaluate`` uses it). ``compute_ms`` is the batch's time per frame.
-        The Poser's own stream is left as it was.
+        fast offline path (``udp-edge evaluate`` uses it). ``workers > 1`` splits the recordings over that
+        many threads (onnxruntime releases the GIL; use one intra-op thread per worker, the default).
+        ``compute_ms`` is the batch's time per frame. The Poser's own stream is left as it was.
         """
+        recordings = list(recordings)
+        if workers > 1 and len(recordings) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            # balance the groups by frame count, longest recordings first
+            order = sorted(range(len(recordings)), key=lambda i: -len(recordings[i][0]))
+            groups: list[list[int]] = [[] for _ in range(min(workers, len(recordings)))]
+            load = [0] * len(groups)
+            for i in order:
+                g = load.index(min(load))
+                groups[g].append(i)
+                load[g] += len(recordings[i][0])
+            with ThreadPoolExecutor(len(groups)) as ex:
+                parts = list(ex.map(lambda g: self.estimate_batch([recordings[i] for i in g]), groups))
+            out: list = [None] * len(recordings)
+            for g, res in zip(groups, parts):
+                for i, r in zip(g, res):
+                    out[i] = r
+            return out
         recs = []
         for i, r in enumerate(recordings):
             if len(r) not in (3, 4):
