@@ -54,8 +54,10 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
         for t, b in events:
             w.write(b, int(t * 1e9))
     ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
-    # the simulated tags range exactly (SimConfig has no UWB noise), so the guidance may trust them fully
-    poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise="clean")
+    # The simulated tags range exactly, but at their UWB rate: the frame assembler holds each sample for up
+    # to a UWB period, so at walking speed a held distance is 1-2 cm off; a quarter of the UIP-DB table
+    # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.2 with 'uip').
+    poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise=0.25)
     poses, frames_in = [], []
     bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
     for f in ing.frames():
