@@ -122,6 +122,8 @@ def default_rest_distances() -> np.ndarray:
 
 def forward_fill(values: np.ndarray, ok: np.ndarray, initial: np.ndarray) -> np.ndarray:
     """Forward-fill ``values (T, ...)`` where ``ok (T, ...)`` is False, starting from ``initial (...)``."""
+    if ok.all():  # the common case, and per frame in streaming: nothing to fill
+        return values.copy()
     T = values.shape[0]
     idx = np.where(ok, np.arange(T).reshape((T,) + (1,) * (ok.ndim - 1)), -1)
     idx = np.maximum.accumulate(idx, axis=0)

@@ -128,11 +128,17 @@ def rotation_6d_to_matrix(d6: np.ndarray) -> np.ndarray:
     c0 = np.where(na > _EPS, a / np.maximum(na, _EPS), ex)
     b = b - np.sum(c0 * b, -1, keepdims=True) * c0
     nb = np.linalg.norm(b, axis=-1, keepdims=True)
-    # Fallback second axis: whichever of y/x is least parallel to c0.
-    alt = np.where(np.abs(c0[..., 1:2]) < 0.9, ey, ex)
-    alt = alt - np.sum(c0 * alt, -1, keepdims=True) * c0
-    c1 = np.where(nb > _EPS, b / np.maximum(nb, _EPS), _normalize(alt))
-    c2 = np.cross(c0, c1)
+    if np.all(nb > _EPS):  # the usual case: no fallback axis needed
+        c1 = b / nb
+    else:
+        # Fallback second axis: whichever of y/x is least parallel to c0.
+        alt = np.where(np.abs(c0[..., 1:2]) < 0.9, ey, ex)
+        alt = alt - np.sum(c0 * alt, -1, keepdims=True) * c0
+        c1 = np.where(nb > _EPS, b / np.maximum(nb, _EPS), _normalize(alt))
+    # c0 × c1, written out (np.cross costs more than the arithmetic for small batches)
+    x0, y0, z0 = c0[..., 0], c0[..., 1], c0[..., 2]
+    x1, y1, z1 = c1[..., 0], c1[..., 1], c1[..., 2]
+    c2 = np.stack([y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1], -1)
     return np.stack([c0, c1, c2], -1)
 
 
