@@ -11,8 +11,8 @@ as :func:`udp_edge.diffusion.gauss_newton_step` for t ≤ t_start:
 with ``f`` the guidance fraction (an input; 0 gives the unguided sampler), ``μ`` the per-pair damping (an
 input: :func:`udp_edge.diffusion.guidance_damping`), the 15 × 15 solve done in float64 by onnxruntime's
 ``com.microsoft::Inverse``. Sensor positions and their Jacobian are computed level by level
-of the kinematic tree, over the 16 joints that carry a sensor only (the root gets no correction), so a
-guided step costs a few dozen graph nodes instead of the ≈ 540 of ``fk_jacobian.onnx``.
+of the kinematic tree, over the 16 joints that carry a sensor only (the root gets no correction): about
+200 graph nodes per guided step, against ≈ 540 in ``fk_jacobian.onnx`` alone.
 
 Inputs / outputs (B streams, S frames, K steps, layers × L denoiser state):
 ``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist (B,S,15), pmask (B,S,15), damping (B,S,15),
