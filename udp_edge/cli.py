@@ -53,7 +53,8 @@ def _cmd_info(args) -> int:
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    s = run_demo(args.out, args.model, steps=args.steps, seed=args.seed, render=not args.no_render)
+    s = run_demo(args.out, args.model, steps=args.steps, seed=args.seed, render=not args.no_render,
+                 uwb_noise=args.uwb_noise)
     a = s["accuracy_vs_truth"]
     print(f"{s['frames']} frames in {s['wall_s']} s ({s['rate_frames_per_s']:.0f} frames/s); per-frame compute "
           f"p50 {s['latency_ms']['p50']:.2f} ms, p99 {s['latency_ms']['p99']:.2f} ms")
@@ -211,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None)
     s.add_argument("--steps", type=int, default=5)
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--uwb-noise", default="0.25", help="UWB error the guidance expects (default 0.25: held samples)")
     s.add_argument("--no-render", action="store_true")
     s.set_defaults(func=_cmd_demo)
     s = sub.add_parser("evaluate", help="paper metrics on motion files with synthesized sensors")

@@ -40,7 +40,7 @@ def sequence_to_motion(seq: PoseSequence, name: str = "udp_edge") -> Motion:
 
 
 def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: float = 0.02, seed: int = 0,
-             render: bool = True, progress: bool = True) -> dict:
+             render: bool = True, progress: bool = True, uwb_noise="0.25") -> dict:
     from tqdm import tqdm
 
     out = Path(out_dir)
@@ -57,7 +57,7 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     # The simulated tags range exactly, but at their UWB rate: the frame assembler holds each sample for up
     # to a UWB period, so at walking speed a held distance is 1-2 cm off; a quarter of the UIP-DB table
     # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.2 with 'uip').
-    poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise=0.25)
+    poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise=uwb_noise)
     poses, frames_in = [], []
     bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
     for f in ing.frames():
