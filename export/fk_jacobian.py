@@ -13,7 +13,7 @@ import torch
 from torch import nn
 
 from udp_edge.placement import DEFAULT_PLACEMENT, Placement
-from udp_edge.skeleton import PARENTS, REST_OFFSETS
+from udp_edge.skeleton import PARENTS, REST_OFFSETS, chain
 
 from .torch_math import forward_kinematics, rotation_6d_to_matrix
 
@@ -61,10 +61,7 @@ class FKJacobian(nn.Module):
         self.sensor_joints = list(placement.joints)
         anc = np.zeros((24, 6), dtype=np.float32)
         for s, k in enumerate(placement.joints):
-            j = k
-            while j >= 0:
-                anc[j, s] = 1.0
-                j = int(PARENTS[j])
+            anc[chain(k), s] = 1.0
         self.register_buffer("ancestry", torch.as_tensor(anc), persistent=False)
         self.parents = [0] + [int(p) for p in PARENTS[1:]]
 

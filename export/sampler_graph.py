@@ -26,21 +26,13 @@ from torch import nn
 
 from udp_edge.diffusion import Schedule, ddim_timesteps
 from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
-from udp_edge.skeleton import PARENTS, REST_OFFSETS
+from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain
 
 from .fk_jacobian import gram_schmidt_jacobian
 from .models import Denoiser
 from .torch_math import rotation_6d_to_matrix
 
 INVERSE_DOMAIN = "com.microsoft"
-
-
-def _chain(j: int) -> list[int]:
-    out = []
-    while j >= 0:
-        out.append(j)
-        j = int(PARENTS[j])
-    return out[::-1]
 
 
 class SensorPairJacobian(nn.Module):
@@ -51,8 +43,8 @@ class SensorPairJacobian(nn.Module):
 
     def __init__(self, placement: Placement = DEFAULT_PLACEMENT, offsets: np.ndarray = REST_OFFSETS):
         super().__init__()
-        chains = [_chain(j) for j in placement.joints]
-        depth = {j: len(_chain(j)) - 1 for c in chains for j in c}
+        chains = [chain(j) for j in placement.joints]
+        depth = {j: int(DEPTH[j]) for c in chains for j in c}
         order = sorted(depth, key=lambda j: (depth[j], j))  # root first, then level by level
         self.order = order
         pos = {j: i for i, j in enumerate(order)}

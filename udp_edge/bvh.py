@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .rotations import euler_to_matrix, matrix_to_euler
-from .skeleton import JOINT_NAMES, PARENTS, REST_OFFSETS
+from .skeleton import CHILDREN, JOINT_NAMES, REST_OFFSETS
 
 _ROT = {"Xrotation": "X", "Yrotation": "Y", "Zrotation": "Z"}
 _POS = {"Xposition": 0, "Yposition": 1, "Zposition": 2}
@@ -139,7 +139,6 @@ def write_bvh(path, local_rot: np.ndarray, root_pos: np.ndarray, fps: float = 60
     Hands are written as End Sites-free joints so every SMPL joint keeps its rotation.
     """
     T = local_rot.shape[0]
-    children = {j: [c for c in range(24) if PARENTS[c] == j] for j in range(24)}
     lines = ["HIERARCHY"]
 
     def emit(j: int, depth: int) -> None:
@@ -151,9 +150,9 @@ def write_bvh(path, local_rot: np.ndarray, root_pos: np.ndarray, fps: float = 60
         lines.append(f"{ind}  OFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
         rch = " ".join(f"{a}rotation" for a in _SMPL_ORDER)
         lines.append(f"{ind}  CHANNELS 6 Xposition Yposition Zposition {rch}" if j == 0 else f"{ind}  CHANNELS 3 {rch}")
-        for c in children[j]:
+        for c in CHILDREN[j]:
             emit(c, depth + 1)
-        if not children[j]:
+        if not CHILDREN[j]:
             lines.append(f"{ind}  End Site")
             lines.append(f"{ind}  {{")
             lines.append(f"{ind}    OFFSET 0.000000 0.000000 0.000000")
@@ -174,9 +173,8 @@ def _dfs_order() -> list[int]:
 
     def visit(j: int) -> None:
         out.append(j)
-        for c in range(24):
-            if PARENTS[c] == j:
-                visit(c)
+        for c in CHILDREN[j]:
+            visit(c)
 
     visit(0)
     return out

@@ -19,9 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from .rotations import kabsch, rotation_between
-from .skeleton import JOINT_NAMES, NUM_JOINTS, PARENTS, REST_JOINTS, Skeleton, global_to_local
-
-_CHILDREN = {j: [c for c in range(NUM_JOINTS) if PARENTS[c] == j] for j in range(NUM_JOINTS)}
+from .skeleton import CHILDREN, JOINT_NAMES, NUM_JOINTS, PARENTS, REST_JOINTS, Skeleton, global_to_local
 
 # SMPL joint -> source joint name, per rig. None: not present in that rig.
 RIG_MAPS: dict[str, dict[int, str | None]] = {
@@ -104,10 +102,10 @@ def _targets(jmap: dict[int, int]) -> dict[int, list[int]]:
     def nearest(c: int) -> list[int]:
         if c in jmap:
             return [c]
-        return [d for cc in _CHILDREN[c] for d in nearest(cc)]
+        return [d for cc in CHILDREN[c] for d in nearest(cc)]
 
     for j in range(NUM_JOINTS):
-        out[j] = [d for c in _CHILDREN[j] for d in nearest(c)]
+        out[j] = [d for c in CHILDREN[j] for d in nearest(c)]
     return out
 
 

@@ -159,14 +159,18 @@ class Skeleton:
         return cls(off)
 
 
-def _tree_levels() -> list[np.ndarray]:
-    depth = np.zeros(NUM_JOINTS, int)
-    for j in range(1, NUM_JOINTS):
-        depth[j] = depth[PARENTS[j]] + 1
-    return [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+def chain(j: int) -> list[int]:
+    """The joints from the root down to joint ``j``, both included."""
+    out = []
+    while j >= 0:
+        out.append(int(j))
+        j = PARENTS[j]
+    return out[::-1]
 
 
-_LEVELS = _tree_levels()
+CHILDREN: dict[int, tuple[int, ...]] = {j: tuple(int(c) for c in np.nonzero(PARENTS == j)[0]) for j in range(NUM_JOINTS)}
+DEPTH = np.array([len(chain(j)) - 1 for j in range(NUM_JOINTS)])  # root 0
+_LEVELS = [np.nonzero(DEPTH == d)[0] for d in range(1, DEPTH.max() + 1)]
 
 
 def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None, offsets: np.ndarray = REST_OFFSETS):
