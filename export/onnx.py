@@ -11,7 +11,9 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
 * ``sampler_ddim<K>.onnx`` (one per ``--fused-steps`` entry, default 5): the fused per-frame DDIM sampler
   with Gauss–Newton guidance of ``export/sampler_graph.py``
 
-``manifest.json`` records dims, schedule, config, placement, skeleton, provenance and each graph's sha256.
+The samplers' LSTM products carry 8-bit weights and take one frame per call (``export/sampler_graph.py``)
+unless ``--lstm-weights fp32``; the other graphs keep float32 weights. ``manifest.json`` records dims,
+schedule, config, placement, skeleton, provenance and each graph's sha256.
 """
 from __future__ import annotations
 
@@ -59,7 +61,13 @@ def _export(module, args, path, inputs, outputs, dynamic):
                           opset_version=OPSET, dynamo=False)
 
 
-def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fused_steps=(5,)) -> dict:
+LSTM_WEIGHTS = ("int8", "fp32")
+
+
+def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fused_steps=(5,),
+                 lstm_weights: str = "int8") -> dict:
+    if lstm_weights not in LSTM_WEIGHTS:
+        raise ValueError(f"lstm_weights: expected one of {LSTM_WEIGHTS}, got {lstm_weights!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = model.cfg
@@ -85,7 +93,8 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
     samplers = []
     for k in fused_steps:
         name = f"sampler_ddim{k}.onnx"
-        samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps, OPSET)})
+        samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps, OPSET,
+                                                                    lstm_weights)})
         graphs.append(name)
     manifest = {
         "format": "udp-edge-model/1",
@@ -117,6 +126,8 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", choices=["best", "last"], default="best")
     p.add_argument("--fused-steps", default="5",
                    help="comma-separated DDIM step counts to export fused per-frame samplers for ('' for none)")
+    p.add_argument("--lstm-weights", choices=LSTM_WEIGHTS, default="int8",
+                   help="LSTM weights of the fused samplers (int8: a quarter of the memory traffic, one frame per call)")
     a = p.parse_args(argv)
     try:
         fused = tuple(int(k) for k in a.fused_steps.split(",") if k.strip())
@@ -133,7 +144,7 @@ def main(argv=None) -> int:
                      "val_frames": sum(c["frames"] for c in clips if c["split"] == "val"),
                      "val_takes": sorted({c["take"] for c in clips if c["split"] == "val"})}
     prov = {**ck, "run": run_cfg, "data": data_meta, "licence": CMU_LICENCE, "attribution": ATTRIBUTION}
-    m = export_model(model, a.out, prov, fused)
+    m = export_model(model, a.out, prov, fused, a.lstm_weights)
     print(f"wrote {len(m['graphs'])} graphs and manifest.json to {a.out}")
     return 0
 

@@ -10,13 +10,21 @@ as :func:`udp_edge.diffusion.gauss_newton_step` for t ≤ t_start:
 
 with ``f`` the guidance fraction (an input; 0 gives the unguided sampler), ``μ`` the per-pair damping (an
 input: :func:`udp_edge.diffusion.guidance_damping`), the 15 × 15 solve done in float64 by onnxruntime's
-``com.microsoft::Inverse``. Sensor positions and their Jacobian are computed level by level
-of the kinematic tree, over the 16 joints that carry a sensor only (the root gets no correction): about
-200 graph nodes per guided step, against ≈ 540 in ``fk_jacobian.onnx`` alone.
+``com.microsoft::Inverse``. Sensor positions and the distance Jacobian are computed over the 16 joints
+on the sensors' chains only, in closed form (:class:`DistanceJacobian`; the root gets no correction).
 
 Inputs / outputs (B streams, S frames, K steps, layers × L denoiser state):
 ``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist (B,S,15), pmask (B,S,15), damping (B,S,15),
 fraction (1,), scale (B,)`` -> ``x0 (B,S,147), h/c (K,layers,B,L)``. Pairs are in ``udp_edge.placement.PAIRS`` order.
+
+With ``lstm_weights="int8"`` (the default export) the graph takes one frame per call (S = 1): the LSTM is
+written out as its cell, ``[x ; h] @ W`` per layer, and those products run as onnxruntime's
+``com.microsoft::MatMulNBits`` with 8-bit weights in blocks of 32 and int8 arithmetic (accuracy level 4).
+At batch 1 an LSTM step is a matrix-vector product whose cost is the weight traffic: the `edge` model's
+4.5 MB of float32 LSTM weights do not fit a 2 MB L2 and stream from L3 at each of a frame's 10 LSTM
+steps. The activations are quantized per row and block, so a stream's result does not depend on what
+else is in the batch (unlike ``DynamicQuantizeLSTM``, whose per-tensor activation scale couples the
+frames and streams of a call), and ``push`` and ``estimate`` stay equal.
 """
 from __future__ import annotations
 
@@ -28,101 +36,161 @@ from udp_edge.diffusion import Schedule, ddim_timesteps
 from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
 from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain
 
-from .fk_jacobian import gram_schmidt_jacobian
 from .models import Denoiser
-from .torch_math import rotation_6d_to_matrix
 
 INVERSE_DOMAIN = "com.microsoft"
 
 
-class SensorPairJacobian(nn.Module):
-    """Sensor positions (root-relative) and their Jacobian, compactly: one 3 × 6 block per (joint, sensor)
-    pair on a sensor's chain, root excluded (guidance never rotates the root). :meth:`dense` expands it to
-    the values of :class:`export.fk_jacobian.FKJacobian` with zero root columns.
+class DistanceJacobian(nn.Module):
+    """Pair distances and their Jacobian over the 6D rotations of the joints on the sensors' chains, in few
+    and small graph nodes: each onnxruntime node costs ~0.3 µs plus, for broadcasting or batched 3 × 3
+    products, far more than its arithmetic, and three guided steps run per frame.
+
+    Joints ``order``: the J joints on a sensor chain, root first, then level by level. Row-vector
+    homogeneous transforms ``M_j = [[G_jᵀ, 0], [p_jᵀ, 1]]`` are products of the local ones up the chain,
+    formed by pointer jumping (⌈log₂ depth⌉ batched products instead of one per level). Positions are
+    root-relative at unit scale: every offset scales with the body, so distances and their derivatives
+    are linear in ``scale``, which the caller applies.
+
+    Derivative: a change of joint j's 6D parameters θ = (a, b) turns its subtree by the world angle
+    ``G_parent ω`` with ``ω = vee(δR Rᵀ)``; for Gram–Schmidt ``R = [c0 c1 c2]``,
+    ``ω = (c2·δe/|e|) c0 − (c2·δa/|a|) c1 + (c1·δa/|a|) c2`` with ``c2·δe = c2·δb − (c0·b)(c2·δa)/|a|``.
+    So ``∂d_e/∂θ_j = (r_ej × u_e)ᵀ G_j W_j`` with ``r_ej`` the part of ``p_a − p_b`` that joint j moves
+    (``±(p_s − p_j)``) and ``W_j`` (3 × 6) the rows of ω above in the joint's frame. Only the (pair,
+    joint) combinations where joint j is on exactly one of the pair's chains are non-zero (turning a
+    common ancestor moves both sensors rigidly); those are the ones computed. The root moves no pair.
     """
 
     def __init__(self, placement: Placement = DEFAULT_PLACEMENT, offsets: np.ndarray = REST_OFFSETS):
         super().__init__()
         chains = [chain(j) for j in placement.joints]
-        depth = {j: int(DEPTH[j]) for c in chains for j in c}
-        order = sorted(depth, key=lambda j: (depth[j], j))  # root first, then level by level
-        self.order = order
-        pos = {j: i for i, j in enumerate(order)}
-        self.levels = []  # (slice into `order`, parent positions)
-        for d in range(1, max(depth.values()) + 1):
-            idx = [i for i, j in enumerate(order) if depth[j] == d]
-            self.levels.append((slice(idx[0], idx[-1] + 1), [pos[int(PARENTS[order[i]])] for i in idx]))
-        self.register_buffer("offsets", torch.as_tensor(offsets[order], dtype=torch.float32), persistent=False)
-        self.register_buffer("mount", torch.as_tensor(placement.offsets, dtype=torch.float32), persistent=False)
-        self.sensor_pos = [pos[j] for j in placement.joints]
-        pairs = [(j, s) for s, c in enumerate(chains) for j in c if j != 0]
-        self.pair_joint = [j for j, _ in pairs]
-        self.pair_pos = [pos[j] for j, _ in pairs]
-        self.pair_parent_pos = [pos[int(PARENTS[j])] for j, _ in pairs]
-        self.pair_sensor = [s for _, s in pairs]
-        self.joints = sorted({j for j, _ in pairs})  # the 15 non-root joints that move a sensor
-        nj = len(self.joints)
-        sel = torch.zeros(6, len(pairs), 24)  # (pair) -> (sensor, joint), for :meth:`dense`
-        for p, (j, s) in enumerate(pairs):
-            sel[s, p, j] = 1.0
+        self.order = order = sorted({j for c in chains for j in c}, key=lambda j: (int(DEPTH[j]), j))
+        J, pos = len(order), {j: i for i, j in enumerate(order)}
+        sel = torch.zeros(147, J * 6)  # x0 -> 6D of the chain joints
+        for i, j in enumerate(order):
+            sel[6 * j : 6 * j + 6, 6 * i : 6 * i + 6] = torch.eye(6)
         self.register_buffer("sel", sel, persistent=False)
-        # Pair-distance rows: ∂|p_a − p_b|/∂θ_j = u_abᵀ (∂p_a/∂θ_j − ∂p_b/∂θ_j) = Σ_p W[ab, p, j] u_abᵀ Jp[p]
-        W = torch.zeros(len(PAIRS), len(pairs), nj)
-        for e, (a, b) in enumerate(PAIRS):
-            for p, (j, s) in enumerate(pairs):
-                if s in (a, b):
-                    W[e, p, self.joints.index(j)] = 1.0 if s == a else -1.0
-        self.register_buffer("W", W, persistent=False)
+        last = torch.zeros(J, 4, 4)  # local transform's constant part: bottom row [offset, 1]
+        last[:, 3, 3] = 1.0
+        for i, j in enumerate(order):
+            if j != 0:
+                last[i, 3, :3] = torch.as_tensor(offsets[j], dtype=torch.float32)
+        self.register_buffer("last", last, persistent=False)
+        self.jumps = []  # per pointer-jumping round: the 2^k-th ancestor (identity where there is none)
+        anc = [pos[int(PARENTS[j])] if j != 0 else 0 for j in order]
+        has = [j != 0 for j in order]
+        rounds = max(1, int(np.ceil(np.log2(max(int(DEPTH[j]) for j in order) + 1))))
+        for k in range(rounds):
+            v = torch.as_tensor(has, dtype=torch.float32)[:, None, None]
+            self.register_buffer(f"jump_v{k}", v, persistent=False)
+            self.register_buffer(f"jump_i{k}", (1.0 - v) * torch.eye(4), persistent=False)
+            self.jumps.append([a if h else 0 for a, h in zip(anc, has)])
+            anc, has = [anc[a] for a in anc], [h and has[a] for a, h in zip(anc, has)]
+        self.sensor_pos = [pos[j] for j in placement.joints]
+        mount = torch.cat([torch.as_tensor(placement.offsets, dtype=torch.float32), torch.ones(6, 1)], 1)[:, None, :]
+        self.register_buffer("mount", mount, persistent=False)  # (6, 1, 4)
         E = torch.zeros(len(PAIRS), 6)
         E[torch.arange(len(PAIRS)), torch.as_tensor(PAIRS[:, 0])] = 1.0
         E[torch.arange(len(PAIRS)), torch.as_tensor(PAIRS[:, 1])] = -1.0
         self.register_buffer("E", E, persistent=False)
-        scatter = torch.zeros(nj * 6, 144)  # compact (joint, 6D) -> pose6d columns
-        for i, j in enumerate(self.joints):
-            scatter[6 * i : 6 * i + 6, 6 * j : 6 * j + 6] = torch.eye(6)
+        combos = []  # (joint position, pair, sensor of the pair on the joint's chain, sign)
+        for e, (a, b) in enumerate(PAIRS):
+            for i, j in enumerate(order):
+                on_a, on_b = j in chains[int(a)], j in chains[int(b)]
+                if j != 0 and on_a != on_b:
+                    combos.append((i, e, int(a) if on_a else int(b), 1.0 if on_a else -1.0))
+        self.c_joint, self.c_pair, self.c_sensor = ([c[k] for c in combos] for k in range(3))
+        self.register_buffer("c_sign", torch.tensor([c[3] for c in combos])[:, None], persistent=False)
+        where = np.full((len(PAIRS), J), len(combos))  # dense (pair, joint) -> combo, or the zero row
+        for n, (i, e, _, _) in enumerate(combos):
+            where[e, i] = n
+        self.dense_index = where.reshape(-1).tolist()
+        scatter = torch.zeros(J * 6, 147)  # Jacobian columns -> motion channels (root: none)
+        for i, j in enumerate(order):
+            if j != 0:
+                scatter[6 * i : 6 * i + 6, 6 * j : 6 * j + 6] = torch.eye(6)
         self.register_buffer("scatter", scatter, persistent=False)
+        # constant-weight products: cross products and (3 × 6)-matrix-vector products as MatMul + Mul
+        cx = torch.zeros(3, 9), torch.zeros(3, 9), torch.zeros(9, 3)
+        for n, (i, j, k, sgn) in enumerate(((1, 2, 0, 1), (2, 1, 0, -1), (2, 0, 1, 1), (0, 2, 1, -1), (0, 1, 2, 1), (1, 0, 2, -1))):
+            cx[0][i, n], cx[1][j, n], cx[2][n, k] = 1.0, 1.0, float(sgn)  # (x × y)_k = Σ sgn x_i y_j
+        for n, t in enumerate(("cross_x", "cross_y", "cross_sum")):
+            self.register_buffer(t, cx[n], persistent=False)
+        self.register_buffer("vec_expand", torch.eye(3).repeat_interleave(6, 1), persistent=False)  # (3, 18)
+        self.register_buffer("vec_sum", torch.eye(6).repeat(3, 1), persistent=False)  # (18, 6)
 
-    def forward(self, pose6d: torch.Tensor, scale: torch.Tensor):
-        """-> ``sensors (..., 6, 3)`` and ``Jp (..., P, 3, 6)``: ∂p_s/∂θ_j for each (joint, sensor) pair."""
-        lead = pose6d.shape[:-1]
-        d6 = pose6d.reshape(lead + (24, 6))
-        R = rotation_6d_to_matrix(d6[..., self.order, :])
-        s = scale[..., None, None]
-        off = self.offsets * s
-        G, p = R[..., :1, :, :], torch.zeros_like(R[..., :1, :, 0])
-        for sl, par in self.levels:
-            Gp = G[..., par, :, :]
-            G = torch.cat([G, Gp @ R[..., sl, :, :]], -3)
-            p = torch.cat([p, p[..., par, :] + (Gp * off[..., sl, None, :]).sum(-1)], -2)
-        sp = self.sensor_pos
-        ps = p[..., sp, :] + (G[..., sp, :, :] * (self.mount * s)[..., None, :]).sum(-1)
-        rel = ps[..., self.pair_sensor, :] - p[..., self.pair_pos, :]
-        w = (rel[..., :, None] * G[..., self.pair_pos, :, :]).sum(-2)  # G_jᵀ rel
-        D = gram_schmidt_jacobian(d6[..., self.pair_joint, :])  # (..., P, col, row, 6)
-        M = (D * w[..., :, None, None]).sum(-3)  # (..., P, row, 6)
-        return ps, G[..., self.pair_parent_pos, :, :] @ M
+    def _cross(self, x, y):
+        return ((x @ self.cross_x) * (y @ self.cross_y)) @ self.cross_sum
 
-    def dense(self, Jp: torch.Tensor) -> torch.Tensor:
-        """``(..., P, 3, 6) -> (..., 18, 144)`` in the layout of ``fk_jacobian.onnx``."""
-        return torch.einsum("...prq,spj->...srjq", Jp, self.sel).reshape(Jp.shape[:-3] + (18, 144))
-
-    def distance_jacobian(self, ps: torch.Tensor, Jp: torch.Tensor):
-        """-> ``dh (..., 15)`` pair distances and ``Jd (..., 15, 15 × 6)`` = ∂dh/∂θ over :attr:`joints`."""
+    def forward(self, x0: torch.Tensor):
+        """``x0 (N, 147)`` -> ``dh (N, 15)`` pair distances and ``Jd (N, 15, J·6)`` at unit scale."""
+        N, J, E = x0.shape[0], len(self.order), len(PAIRS)
+        d6 = (x0 @ self.sel).reshape(N, J, 6)
+        a, b = d6[..., :3], d6[..., 3:]
+        na = a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        c0 = a / na
+        cb = (c0 * b).sum(-1, keepdim=True)
+        e = b - cb * c0
+        ne = e.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        c1 = e / ne
+        c2 = self._cross(c0, c1)
+        # row-vector local transforms [[Rᵀ, 0], [offset, 1]], then products up the chains
+        M = nn.functional.pad(torch.cat([c0, c1, c2], -1).reshape(N, J, 3, 3), (0, 1, 0, 1)) + self.last
+        for k, idx in enumerate(self.jumps):
+            M = M @ (M[:, idx] * getattr(self, f"jump_v{k}") + getattr(self, f"jump_i{k}"))
+        ps = (self.mount @ M[:, self.sensor_pos])[..., 0, :3]  # (N, 6, 3)
         diff = self.E @ ps
         dh = diff.norm(dim=-1)
-        u = diff / dh.clamp_min(1e-6)[..., None]
-        P = Jp.shape[-3]
-        uJ = u @ Jp.transpose(-3, -2).reshape(Jp.shape[:-3] + (3, P * 6))  # (..., 15, P·6)
-        Jd = uJ.reshape(uJ.shape[:-1] + (P, 6)).transpose(-1, -2) @ self.W  # (..., 15, 6, joints)
-        return dh, Jd.transpose(-1, -2).reshape(Jd.shape[:-2] + (-1,))
+        u = diff / dh.clamp_min(1e-6)[..., None]  # (N, 15, 3)
+        # W_j rows (ω's coefficients of k = G_jᵀ w): [−(c0·b)/(|a||e|) c2, c2/|e|], [−c2/|a|, 0], [c1/|a|, 0]
+        z = torch.zeros_like(c2)
+        W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, z, c1 / na, z], -1).reshape(N, J, 3, 6)
+        Z = (M[..., :3, :3].transpose(-1, -2) @ W).reshape(N, J, 18)  # G_j W_j
+        r = (ps[:, self.c_sensor] - M[:, self.c_joint, 3, :3]) * self.c_sign  # (N, P, 3)
+        w = self._cross(r, u[:, self.c_pair])
+        Jc = ((w @ self.vec_expand) * Z[:, self.c_joint]) @ self.vec_sum  # (N, P, 6)
+        Jd = nn.functional.pad(Jc, (0, 0, 0, 1))[:, self.dense_index].reshape(N, E, J * 6)
+        return dh, Jd
+
+
+CELL_WEIGHT = "lstm_cell_w"  # initializer-name prefix of the cell products that get 8-bit weights
+
+
+class LSTMCell(nn.Module):
+    """One time step of a multi-layer ``nn.LSTM`` (eval mode) as explicit products: ``gates = [x ; h] @ W + b``."""
+
+    def __init__(self, lstm: nn.LSTM):
+        super().__init__()
+        self.layers = lstm.num_layers
+        for l in range(self.layers):
+            w = torch.cat([getattr(lstm, f"weight_ih_l{l}"), getattr(lstm, f"weight_hh_l{l}")], 1).detach()
+            self.register_buffer(f"{CELL_WEIGHT}{l}", w.t().contiguous())
+            self.register_buffer(f"lstm_cell_b{l}", (getattr(lstm, f"bias_ih_l{l}") + getattr(lstm, f"bias_hh_l{l}")).detach())
+
+    def forward(self, x, h0, c0):
+        """``x (B, in), h0/c0 (layers, B, L)`` -> ``y (B, L), h, c (layers, B, L)``; gate order i, f, g, o."""
+        hs, cs = [], []
+        for l in range(self.layers):
+            gates = torch.cat([x, h0[l]], -1) @ getattr(self, f"{CELL_WEIGHT}{l}") + getattr(self, f"lstm_cell_b{l}")
+            i, f, g, o = gates.chunk(4, -1)
+            c = torch.sigmoid(f) * c0[l] + torch.sigmoid(i) * torch.tanh(g)
+            x = torch.sigmoid(o) * torch.tanh(c)
+            hs.append(x)
+            cs.append(c)
+        return x, torch.stack(hs), torch.stack(cs)
 
 
 class GuidedDDIM(nn.Module):
-    """K unrolled DDIM steps of ``den`` with the fraction-scaled Gauss–Newton guidance for t ≤ t_start."""
+    """K unrolled DDIM steps of ``den`` with the fraction-scaled Gauss–Newton guidance for t ≤ t_start.
 
-    def __init__(self, den: Denoiser, steps: int, t_start: int, T: int, placement: Placement = DEFAULT_PLACEMENT):
+    ``per_frame``: the LSTM as :class:`LSTMCell` (inputs with S = 1), for the 8-bit export.
+    """
+
+    def __init__(self, den: Denoiser, steps: int, t_start: int, T: int, placement: Placement = DEFAULT_PLACEMENT,
+                 per_frame: bool = False):
         super().__init__()
         self.den = den
+        self.cell = LSTMCell(den.lstm) if per_frame else None
         sch = Schedule.linear_alpha_bar(T)
         self.timesteps = [int(t) for t in ddim_timesteps(T, steps)]
         ab = sch.alpha_bar
@@ -132,21 +200,20 @@ class GuidedDDIM(nn.Module):
             self.coef.append((float(np.sqrt(ab[t])), float(np.sqrt(1 - ab[t])),
                               float(np.sqrt(ab[tp])) if tp >= 0 else None, float(np.sqrt(1 - ab[tp])) if tp >= 0 else None))
         self.guided = [t <= t_start for t in self.timesteps]
-        self.jac = SensorPairJacobian(placement)
-        self.pa, self.pb = [int(a) for a in PAIRS[:, 0]], [int(b) for b in PAIRS[:, 1]]
+        self.jac = DistanceJacobian(placement)
 
     def correction(self, x0, dist, pmask, damping, scale):
         """Gauss–Newton x̂₀ step ``(B, S, 147)``; mirrors :func:`udp_edge.diffusion.gauss_newton_step`."""
-        ps, Jp = self.jac(x0[..., :144], scale[:, None].expand(x0.shape[:2]))
-        dh, Jd = self.jac.distance_jacobian(ps, Jp)
-        r = (dh - dist) * pmask
-        Jd = Jd * pmask[..., None]
+        dh, Jd = self.jac(x0.reshape(-1, 147))
+        s = scale[:, None].expand(x0.shape[:2]).reshape(-1, 1)
+        m = pmask.reshape(-1, 15)
+        r = (dh * s - dist.reshape(-1, 15)) * m
+        Jd = Jd * (s * m)[..., None]
         # The 15 × 15 solve in float64, as the numpy reference: with μ = 1e-3 the system can be
         # ill-conditioned enough for float32 to flip the step on odd poses.
-        A = (Jd @ Jd.transpose(-1, -2)).double() + damping.double()[..., None] * torch.eye(15, dtype=torch.float64)
-        y = (torch.linalg.inv(A) @ r.double()[..., None])[..., 0].to(x0.dtype)
-        delta = -(y[..., None, :] @ Jd)[..., 0, :] @ self.jac.scatter
-        return torch.cat([delta, torch.zeros_like(x0[..., 144:])], -1)
+        A = (Jd @ Jd.transpose(-1, -2)).double() + damping.reshape(-1, 15, 1).double() * torch.eye(15, dtype=torch.float64)
+        y = (torch.linalg.inv(A) @ r.double()[..., None]).to(x0.dtype)
+        return (-(y.transpose(-1, -2) @ Jd) @ self.jac.scatter).reshape(x0.shape)
 
     def forward(self, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
         x = x_T
@@ -155,7 +222,11 @@ class GuidedDDIM(nn.Module):
         for k, t in enumerate(self.timesteps):
             # a constant-input embedding, so onnxruntime folds it into an initializer
             e = self.den.embed_t(torch.tensor([t]))
-            x0, h, c = self.den.step_tokens(x, ctok, e, h0[k], c0[k])
+            if self.cell is None:
+                x0, h, c = self.den.step_tokens(x, ctok, e, h0[k], c0[k])
+            else:
+                y, h, c = self.cell(self.den.in_x(x[:, 0]) + ctok[:, 0] + e, h0[k], c0[k])
+                x0 = self.den.out(y)[:, None]
             hs.append(h)
             cs.append(c)
             if self.guided[k]:
@@ -171,19 +242,20 @@ def _inverse_symbolic(g, x):
     return out
 
 
-def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset: int) -> dict:
+def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset: int, lstm_weights: str = "int8") -> dict:
     """Write the fused graph for ``steps`` DDIM steps; returns its manifest entry (without sha256)."""
     import warnings
 
     from torch.onnx import register_custom_op_symbolic
 
     register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
-    g = GuidedDDIM(den, steps, t_start, T).eval()
-    B, S, K = 2, 3, steps
+    per_frame = lstm_weights == "int8"
+    g = GuidedDDIM(den, steps, t_start, T, per_frame=per_frame).eval()
+    B, S, K = 2, 1 if per_frame else 3, steps
     hd = torch.zeros(K, den.layers, B, den.latent)
     args = (torch.randn(B, S, 147), torch.randn(B, S, 145), hd, hd, torch.rand(B, S, 15) + 0.3, torch.ones(B, S, 15),
             torch.full((B, S, 15), 1e-3), torch.tensor([0.5]), torch.ones(B))
-    bs = {0: "batch", 1: "seq"}
+    bs = {0: "batch"} if per_frame else {0: "batch", 1: "seq"}
     st = {2: "batch"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -192,4 +264,29 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
                           output_names=["x0", "h", "c"], custom_opsets={INVERSE_DOMAIN: 1},
                           dynamic_axes={"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs,
                                         "scale": {0: "batch"}, "x0": bs, "h": st, "c": st})
-    return {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "inputs": "udp-edge-sampler/2"}
+    entry = {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "inputs": "udp-edge-sampler/2",
+             "frames_per_call": 1 if per_frame else None, "lstm_weights": lstm_weights}
+    if per_frame:
+        quantize_cell_products(path)
+    return entry
+
+
+def quantize_cell_products(path) -> int:
+    """Rewrite the graph's ``[x ; h] @ W`` cell products as 8-bit ``MatMulNBits`` (block 32, int8 compute)."""
+    import onnx
+    from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
+
+    m = onnx.load(str(path))
+    inits = {i.name for i in m.graph.initializer}
+    mm = [n for n in m.graph.node if n.op_type == "MatMul"]
+    names = [n.name for n in mm if n.input[1] in inits and CELL_WEIGHT in n.input[1]]
+    cfg = DefaultWeightOnlyQuantConfig(block_size=32, is_symmetric=True, accuracy_level=4, bits=8)
+    q = MatMulNBitsQuantizer(m, algo_config=cfg, nodes_to_include=names,
+                             nodes_to_exclude=[n.name for n in mm if n.name not in names])
+    q.process()
+    out = q.model.model
+    got = sum(n.op_type == "MatMulNBits" for n in out.graph.node)
+    if got != len(names) or not names:
+        raise RuntimeError(f"{path}: expected {len(names)} cell products as MatMulNBits, got {got}")
+    onnx.save(out, str(path))
+    return got

@@ -40,6 +40,7 @@ def tiny_run(tmp_path_factory):
     build_dataset(None, root / "data", amass=src, progress=False)
     rec = train(CONFIGS["tiny"], root / "data", root / "run", steps=30, batch=8, val_every=15, progress=False)
     model, ck = load_run(root / "run")
-    export_model(model, root / "model", {"test": True, **ck})
+    # float32 LSTM weights: these graphs are compared with torch to 1e-4 (the int8 export has its own test)
+    export_model(model, root / "model", {"test": True, **ck}, lstm_weights="fp32")
     return {"root": root, "data": root / "data", "run": root / "run", "model_dir": root / "model", "model": model,
             "last": rec}

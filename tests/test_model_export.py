@@ -1,10 +1,12 @@
 """Model side (torch): training end to end, ONNX parity, streaming equivalence, torch/numpy math parity."""
+import copy
 import json
 import subprocess
 import sys
 
 import numpy as np
 import onnxruntime as ort
+import pytest
 import torch
 
 from conftest import ROOT, random_rotations
@@ -244,70 +246,125 @@ def test_input_ablations_ignore_masked_channels(rng):
             assert not torch.equal(m.denoiser.step(x, cond, t, hd, hd)[0], m.denoiser.step(x, cond3, t, hd, hd)[0])
 
 
-def test_sensor_pair_jacobian_matches_fk_jacobian_without_root_columns(rng):
-    from export.sampler_graph import SensorPairJacobian
+def test_distance_jacobian_matches_the_chain_rule_on_fk_jacobian(rng):
+    """Closed-form pair-distance Jacobian = u_abᵀ (∂p_a − ∂p_b) on the dense FK-Jacobian, root columns zero."""
+    from export.sampler_graph import DistanceJacobian
 
-    x = torch.as_tensor(rng.normal(size=(2, 3, 144)))
-    sc = torch.as_tensor(rng.uniform(0.85, 1.15, (2, 3)))
-    pj = SensorPairJacobian().double()
-    ps, Jp = pj(x, sc)
-    J = pj.dense(Jp)
-    ref_p, ref_j = FKJacobian().double()(x.reshape(6, 144), sc.reshape(6, 1))
-    ref_j = ref_j.reshape(6, 18, 144).clone()
-    ref_j[..., :6] = 0.0  # guidance never rotates the root
-    assert ps.shape == (2, 3, 6, 3) and J.shape == (2, 3, 18, 144)
-    assert (ps.reshape(6, 6, 3) - ref_p).abs().max() <= 1e-6
-    assert (J.reshape(6, 18, 144) - ref_j).abs().max() <= 1e-6 and J.abs().max() > 0.1
-    # pair-distance rows against the chain rule on the dense Jacobian
-    dh, Jd = pj.distance_jacobian(ps, Jp)
+    x = torch.as_tensor(rng.normal(size=(6, 147)))
+    dj = DistanceJacobian().double()
+    dh, Jd = dj(x)
+    ps, jac = FKJacobian().double()(x[:, :144], torch.ones(6, 1))
+    jac = jac.reshape(6, 6, 3, 144).clone()
+    jac[..., :6] = 0.0  # guidance never rotates the root
     iu = np.triu_indices(6, 1)
-    diff = ps[..., iu[0], :] - ps[..., iu[1], :]
+    diff = ps[:, iu[0]] - ps[:, iu[1]]
     u = diff / diff.norm(dim=-1, keepdim=True)
-    Jr = J.reshape(2, 3, 6, 3, 144)
-    ref_d = (u[..., None] * (Jr[..., iu[0], :, :] - Jr[..., iu[1], :, :])).sum(-2)  # (2, 3, 15, 144)
-    assert torch.allclose(dh, diff.norm(dim=-1), atol=1e-9)
-    assert (Jd @ pj.scatter - ref_d).abs().max() <= 1e-9
+    ref = (u[..., None] * (jac[:, iu[0]] - jac[:, iu[1]])).sum(-2)  # (6, 15, 144)
+    assert dh.shape == (6, 15) and Jd.shape == (6, 15, 6 * len(dj.order))
+    assert torch.allclose(dh, diff.norm(dim=-1), atol=1e-12)
+    full = Jd @ dj.scatter
+    assert (full[..., :144] - ref).abs().max() <= 1e-9 and ref.abs().max() > 0.1
+    assert full[..., :6].abs().max() == 0 and full[..., 144:].abs().max() == 0
+    # only the (pair, joint) combinations with the joint on exactly one of the two chains are computed
+    assert len(dj.c_joint) < 15 * (len(dj.order) - 1)
 
 
-def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_run, rng):
+@pytest.fixture(scope="module")
+def posed_models(tiny_run, tmp_path_factory):
+    """The tiny model with its output layer biased to a plausible pose (identity 6D rotations), exported with
+    float32 and with 8-bit LSTM weights: the untrained model's near-zero 6D outputs make the Gauss–Newton
+    step too ill-conditioned to compare float32 with float64."""
+    from export.onnx import export_model
+
+    m = copy.deepcopy(tiny_run["model"])
+    with torch.no_grad():
+        m.denoiser.out.weight.mul_(0.05)
+        m.denoiser.out.bias.copy_(torch.cat([torch.tensor([1.0, 0, 0, 0, 1, 0]).repeat(24), torch.zeros(3)]))
+    root = tmp_path_factory.mktemp("posed")
+    out = {}
+    for w in ("fp32", "int8"):
+        export_model(m, root / w, {"test": True}, lstm_weights=w)
+        out[w] = OrtModel.load(root / w, threads=1)
+    return out
+
+
+def _sampler_inputs(m, rng, S, B=1):
+    from udp_edge.placement import PAIRS
+
+    L, layers, K = m.manifest["dims"]["denoiser_latent"], m.manifest["dims"]["denoiser_layers"], 5
+    d = np.zeros((B, S, 6, 6))
+    d[..., PAIRS[:, 0], PAIRS[:, 1]] = rng.uniform(0.3, 1.2, (B, S, 15))
+    d = d + np.swapaxes(d, -1, -2)
+    mask = np.ones((B, S, 6, 6), bool)
+    mask[0, 2, 0, 3] = mask[0, 2, 3, 0] = False  # one missing pair
+    return dict(x_T=rng.normal(size=(B, S, 147)), cond=rng.normal(size=(B, S, 145)) * 0.5,
+                h0=(rng.normal(size=(K, layers, B, L)) * 0.1).astype(np.float32),
+                c0=(rng.normal(size=(K, layers, B, L)) * 0.1).astype(np.float32), d=d, mask=mask,
+                damp=np.linspace(1e-3, 0.5, 15))  # per-pair damping, as noise-aware guidance sets it
+
+
+def _run_fused(m, inp, frac):
+    from udp_edge.placement import PAIRS
+
+    entry = m.manifest["samplers"][0]
+    sess = m.fused_sampler(entry["timesteps"], entry["t_start"])
+    pm = inp["mask"][..., PAIRS[:, 0], PAIRS[:, 1]]
+    return m.run_sampler(sess, inp["x_T"], inp["cond"], inp["h0"], inp["c0"], inp["d"][..., PAIRS[:, 0], PAIRS[:, 1]], pm,
+                         inp["damp"], frac, np.ones(inp["x_T"].shape[0]))
+
+
+def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_run, posed_models, rng):
     """The fused graph = K calls of denoiser.onnx with numpy Gauss-Newton guidance in between."""
     from udp_edge.diffusion import ddim_step, gauss_newton_step
-    from udp_edge.placement import PAIRS
 
     man = json.loads((tiny_run["model_dir"] / "manifest.json").read_text())
     (entry,) = man["samplers"]
     assert entry["graph"] == "sampler_ddim5.onnx" and entry["timesteps"] == [40, 30, 20, 10, 0]
+    assert entry["lstm_weights"] == "fp32" and entry["frames_per_call"] is None
     assert entry["graph"] in verify(tiny_run["model_dir"])
     tiny = OrtModel.load(tiny_run["model_dir"], threads=1)
     assert tiny.fused_sampler(entry["timesteps"], entry["t_start"]) is not None
     assert tiny.fused_sampler([45, 35, 25, 15, 5], 20) is None and tiny.fused_sampler(entry["timesteps"], 10) is None
-    # Guided on the packaged (trained) model; the untrained tiny model only unguided: its near-zero 6D
-    # outputs make the Gauss-Newton step too ill-conditioned to compare float32 with float64.
-    for m, frac, tol in ((tiny, 0.0, 1e-4), (OrtModel.load(None, threads=1), 0.5, 5e-4)):
-        sess = m.fused_sampler(entry["timesteps"], entry["t_start"])
-        L, layers, S, K = m.manifest["dims"]["denoiser_latent"], m.manifest["dims"]["denoiser_layers"], 6, 5
-        x_T = rng.normal(size=(1, S, 147))
-        cond = rng.normal(size=(1, S, 145)) * 0.5
-        h0 = (rng.normal(size=(K, layers, 1, L)) * 0.1).astype(np.float32)
-        c0 = (rng.normal(size=(K, layers, 1, L)) * 0.1).astype(np.float32)
-        d = np.zeros((S, 6, 6))
-        d[:, PAIRS[:, 0], PAIRS[:, 1]] = rng.uniform(0.3, 1.2, (S, 15))
-        d = d + np.swapaxes(d, 1, 2)
-        mask = np.ones((S, 6, 6), bool)
-        mask[2, 0, 3] = mask[2, 3, 0] = False  # one missing pair
-        pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
-        damp = np.linspace(1e-3, 0.5, 15)  # per-pair damping, as noise-aware guidance sets it
-        got, gh, gc = m.run_sampler(sess, x_T, cond, h0, c0, d[None, :, PAIRS[:, 0], PAIRS[:, 1]], pm[None], damp, frac, [1.0])
-        x, hs, cs = x_T[0], [], []
+    for m, frac, tol in ((tiny, 0.0, 1e-4), (posed_models["fp32"], 0.5, 5e-4), (posed_models["fp32"], 1.0, 5e-4)):
+        S, K = 6, 5
+        inp = _sampler_inputs(m, rng, S)
+        got, gh, gc = _run_fused(m, inp, frac)
+        x, hs, cs = inp["x_T"][0], [], []
         for k, t in enumerate(entry["timesteps"]):
-            x0, h, c = m.run_denoiser(x[None], cond, [t], h0[k], c0[k])
+            x0, h, c = m.run_denoiser(x[None], inp["cond"], [t], inp["h0"][k], inp["c0"][k])
             hs.append(h)
             cs.append(c)
             x0 = x0[0].astype(np.float64)
             if t <= entry["t_start"] and frac > 0:
                 ps, jac = m.run_fk_jacobian(x0[:, :144], np.ones((S, 1)))
-                x0 = x0 + frac * gauss_newton_step(ps.astype(np.float64), d, mask, jac.astype(np.float64), 147, damp)
+                x0 = x0 + frac * gauss_newton_step(ps.astype(np.float64), inp["d"][0], inp["mask"][0], jac.astype(np.float64),
+                                                   147, inp["damp"])
             x = ddim_step(m.schedule, x, x0, t, entry["timesteps"][k + 1] if k + 1 < K else -1)
-        assert got.shape == (1, S, 147) and gh.shape == (K, layers, 1, L)
+        assert got.shape == (1, S, 147) and gh.shape == (K, m.manifest["dims"]["denoiser_layers"], 1, 32)
         assert np.abs(got[0] - x).max() <= tol, frac
         assert np.abs(gh - np.stack(hs)).max() <= 1e-4 and np.abs(gc - np.stack(cs)).max() <= 1e-4
+        if frac > 0:  # the guidance did something
+            assert np.abs(got - _run_fused(m, inp, 0.0)[0]).max() > 1e-2
+
+
+def test_int8_sampler_is_per_frame_close_to_float32_and_batch_independent(posed_models, rng):
+    import onnx
+
+    q, f = posed_models["int8"], posed_models["fp32"]
+    (entry,) = q.manifest["samplers"]
+    assert entry["lstm_weights"] == "int8" and entry["frames_per_call"] == 1
+    g = onnx.load(str(q.model_dir / entry["graph"]))
+    ops = [n.op_type for n in g.graph.node]
+    assert "LSTM" not in ops and ops.count("MatMulNBits") == 5 * q.manifest["dims"]["denoiser_layers"]
+    inp = _sampler_inputs(q, rng, S=8, B=3)
+    got, h, c = _run_fused(q, inp, 1.0)  # 8 frames: run_sampler steps the one-frame graph through them
+    ref, rh, rc = _run_fused(f, inp, 1.0)
+    assert got.shape == ref.shape == (3, 8, 147) and h.shape == rh.shape
+    # 8-bit weights and activations: close to float32, not equal
+    err = np.abs(got - ref)
+    assert 0 < err.max() <= 1e-2 and err.mean() <= 5e-4, (err.max(), err.mean())  # measured 2e-3 / 4e-5
+    # each stream's result is its own: the same with the other streams of the batch or without them
+    for b in range(3):
+        one = {k: (v[:, :, b : b + 1] if k in ("h0", "c0") else v[b : b + 1] if k not in ("damp",) else v) for k, v in inp.items()}
+        alone, ah, ac = _run_fused(q, one, 1.0)
+        assert np.abs(alone[0] - got[b]).max() <= 1e-5 and np.abs(ah[:, :, 0] - h[:, :, b]).max() <= 1e-5

@@ -167,24 +167,35 @@ def _gauss_nearest(x, sigma=2.0):
 
 
 def test_fused_sampler_gives_the_step_loop_poses(model, seq):
-    """Packaged model, guided (float32 Gauss-Newton in the graph vs float64 numpy), and the tiny model
-    unguided (same arithmetic). The untrained tiny model's near-zero 6D outputs make the guided step too
-    ill-conditioned for a float32/float64 comparison."""
+    """Tiny model (float32 graphs): the fused graph and the per-step loop are the same arithmetic. Packaged
+    model: its fused sampler has 8-bit LSTM weights and the loop's denoiser.onnx float32 ones, so they
+    differ by the quantization only (measured: 1.8 mm mean, 5.4 mm max on a 4 s clip); the guided graph
+    math itself is checked against the loop in float32 in tests/test_model_export.py. push = estimate
+    holds exactly for both."""
     default = OrtModel.load(None, threads=1)
-    for m, guidance, tol in ((default, None, 1e-3), (model, 0.0, 1e-4)):
+    assert default.manifest["samplers"][0]["lstm_weights"] == "int8"
+    for m, guidance in ((default, None), (model, 0.0)):
         fused = Poser(m, steps=5, guidance=guidance, seed=4)
         loop = Poser(m, steps=5, guidance=guidance, seed=4, fused=False)
         assert fused._fused is not None and loop._fused is None
         a = fused.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
         b = loop.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
-        assert np.abs(a.joints - b.joints).max() <= tol
+        err = np.linalg.norm(a.joints - b.joints, axis=-1)
+        if m is model:
+            assert err.max() <= 1e-4
+        else:
+            assert 0 < err.mean() <= 5e-3 and err.max() <= 2e-2, (err.mean(), err.max())
         fused.reset()
         assert np.abs(_push_all(fused, seq).joints - a.joints).max() <= 1e-4
     assert Poser(model, steps=10)._fused is None and Poser(model, steps=5, guidance_start=10)._fused is None
 
 
-@pytest.mark.parametrize("smoothing", [None, "gaussian"])
-def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing):
+@pytest.mark.parametrize("smoothing,packaged", [(None, False), ("gaussian", False), (None, True)])
+def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing, packaged):
+    """Also for the packaged model, whose 8-bit sampler quantizes activations per row: a stream's poses do
+    not depend on the other recordings of the batch."""
+    if packaged:
+        model = OrtModel.load(None, threads=1)
     short = synthesize(generate("walk", seconds=1.2, seed=5), noise="uip", seed=2)
     dist = seq.dist.copy()
     dist[10:14, 0, 3] = dist[10:14, 3, 0] = np.nan  # a missing pair in one recording

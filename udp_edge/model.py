@@ -3,7 +3,8 @@
 Every graph is checked against the sha256 in ``manifest.json`` before a session is created. Besides the
 four graphs every model has, a manifest may list fused samplers (``"samplers"``): all K DDIM steps of a
 frame with their UWB guidance in one graph (``export/sampler_graph.py``), which the Poser uses when its
-step count and guidance start match.
+step count and guidance start match. A sampler with ``"frames_per_call": 1`` (8-bit LSTM weights) takes
+one frame per call; :meth:`OrtModel.run_sampler` steps it through the frames.
 """
 from __future__ import annotations
 
@@ -127,7 +128,23 @@ class OrtModel:
 
     @staticmethod
     def run_sampler(session, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
-        return session.run(None, {"x_T": x_T.astype(np.float32), "cond": cond.astype(np.float32), "h0": h0, "c0": c0,
-                                  "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
-                                  "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
-                                  "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)})
+        """``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist/pmask (B,S,15)``, damping broadcast to
+        (B,S,15) -> ``x0 (B,S,147), h, c``; a one-frame-per-call graph is run frame after frame."""
+        feed = {"x_T": x_T.astype(np.float32), "cond": cond.astype(np.float32), "h0": h0, "c0": c0,
+                "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
+                "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
+                "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)}
+        S = x_T.shape[1]
+        if session.get_inputs()[0].shape[1] != 1 or S == 1:
+            return session.run(None, feed)
+        # the LSTM state is carried from frame to frame, so the frames are sequential by nature
+        x0 = np.empty(feed["x_T"].shape, np.float32)
+        h, c = h0, c0
+        for f in range(S):
+            one = {k: (v[:, f : f + 1] if k in _PER_FRAME else v) for k, v in feed.items()}
+            one["h0"], one["c0"] = h, c
+            x0[:, f : f + 1], h, c = session.run(None, one)
+        return x0, h, c
+
+
+_PER_FRAME = ("x_T", "cond", "dist", "pmask", "damping")
