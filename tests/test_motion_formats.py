@@ -94,13 +94,21 @@ def test_npz_errors(tmp_path):
         load_motion(tmp_path / "x.fbx")
 
 
-def test_smpl_bvh_write_read_round_trip(tmp_path, rng):
+@pytest.mark.parametrize("upside_down", [False, True])
+def test_smpl_bvh_write_read_round_trip(tmp_path, rng, upside_down):
+    """Also for a body upside down (a handstand, or a poser's odd output): our own SMPL BVH is y-up by
+    construction, so the reader must not re-guess the up axis from the data (it turned such files over)."""
+    from udp_edge.rotations import axis_angle_to_matrix
+
     m = generate("mix", seconds=2.0, seed=5)
+    rot = m.local_rot.copy()
+    if upside_down:
+        rot[:, 0] = axis_angle_to_matrix(np.array([np.pi, 0.0, 0.0])) @ rot[:, 0]
     f = tmp_path / "out.bvh"
-    write_bvh(f, m.local_rot, m.root_pos, m.fps)
+    write_bvh(f, rot, m.root_pos, m.fps)
     back = load_motion(f)
     assert len(back) == len(m) and back.fps == 60.0
-    assert np.degrees(angle_between_rotations(back.local_rot, m.local_rot)).max() < 0.01  # 6-dp degrees in the file
+    assert np.degrees(angle_between_rotations(back.local_rot, rot)).max() < 0.01  # 6-dp degrees in the file
     np.testing.assert_allclose(back.root_pos, m.root_pos, atol=1e-5)
 
 

@@ -168,6 +168,8 @@ def source_world(clip: SourceClip) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if clip.drop_first and len(rot) > 1:
         rot, trans = rot[1:], trans[1:]
     G, P = source_fk(clip.parents, rot, trans * clip.unit_m)
+    if clip.rig == "smpl24":  # written by udp-edge, y-up by construction: guessing would turn odd poses over
+        return G, P, np.eye(3)
     jmap = {j: clip.names.index(n) for j, n in RIG_MAPS[clip.rig].items() if n is not None and n in clip.names}
     U = _up_rotation(P, jmap)
     return U @ G, P @ U.T, U
