@@ -41,6 +41,22 @@ from .models import Denoiser
 INVERSE_DOMAIN = "com.microsoft"
 
 
+def _expand(src: tuple, dst: tuple, pick) -> torch.Tensor:
+    """0/1 matrix ``(prod src, prod dst)`` sending source entry ``pick(*dst_index)`` to each destination slot."""
+    out = torch.zeros(int(np.prod(src)), int(np.prod(dst)))
+    for n, idx in enumerate(np.ndindex(*dst)):
+        out[int(np.ravel_multi_index(pick(*idx), src)), n] = 1.0
+    return out
+
+
+def _reduce(src: tuple, dst: tuple, to) -> torch.Tensor:
+    """0/1 matrix ``(prod src, prod dst)`` summing each source slot into destination ``to(*src_index)``."""
+    out = torch.zeros(int(np.prod(src)), int(np.prod(dst)))
+    for n, idx in enumerate(np.ndindex(*src)):
+        out[n, int(np.ravel_multi_index(to(*idx), dst))] = 1.0
+    return out
+
+
 class DistanceJacobian(nn.Module):
     """Pair distances and their Jacobian over the 6D rotations of the joints on the sensors' chains, in few
     and small graph nodes: each onnxruntime node costs ~0.3 µs plus, for broadcasting or batched 3 × 3
@@ -81,18 +97,14 @@ class DistanceJacobian(nn.Module):
         has = [j != 0 for j in order]
         rounds = max(1, int(np.ceil(np.log2(max(int(DEPTH[j]) for j in order) + 1))))
         for k in range(rounds):
-            v = torch.as_tensor(has, dtype=torch.float32)[:, None, None]
+            v = torch.as_tensor(has, dtype=torch.float32)[:, None]
             self.register_buffer(f"jump_v{k}", v, persistent=False)
-            self.register_buffer(f"jump_i{k}", (1.0 - v) * torch.eye(4), persistent=False)
+            self.register_buffer(f"jump_i{k}", (1.0 - v) * torch.eye(4).reshape(16), persistent=False)
             self.jumps.append([a if h else 0 for a, h in zip(anc, has)])
             anc, has = [anc[a] for a in anc], [h and has[a] for a, h in zip(anc, has)]
         self.sensor_pos = [pos[j] for j in placement.joints]
         mount = torch.cat([torch.as_tensor(placement.offsets, dtype=torch.float32), torch.ones(6, 1)], 1)[:, None, :]
         self.register_buffer("mount", mount, persistent=False)  # (6, 1, 4)
-        E = torch.zeros(len(PAIRS), 6)
-        E[torch.arange(len(PAIRS)), torch.as_tensor(PAIRS[:, 0])] = 1.0
-        E[torch.arange(len(PAIRS)), torch.as_tensor(PAIRS[:, 1])] = -1.0
-        self.register_buffer("E", E, persistent=False)
         combos = []  # (joint position, pair, sensor of the pair on the joint's chain, sign)
         for e, (a, b) in enumerate(PAIRS):
             for i, j in enumerate(order):
@@ -118,9 +130,29 @@ class DistanceJacobian(nn.Module):
             self.register_buffer(t, cx[n], persistent=False)
         self.register_buffer("vec_expand", torch.eye(3).repeat_interleave(6, 1), persistent=False)  # (3, 18)
         self.register_buffer("vec_sum", torch.eye(6).repeat(3, 1), persistent=False)  # (18, 6)
+        # Batched 4 × 4 and 3 × 3 products as expand / multiply / sum with constant 2-D matrices: onnxruntime
+        # runs a batched MatMul as one small GEMM per matrix (~0.2 µs each), which dominates at batch 16.
+        self.register_buffer("mm_a", _expand((4, 4), (4, 4, 4), lambda i, m, k: (i, m)), persistent=False)
+        self.register_buffer("mm_b", _expand((4, 4), (4, 4, 4), lambda i, m, k: (m, k)), persistent=False)
+        self.register_buffer("mm_sum", _reduce((4, 4, 4), (4, 4), lambda i, m, k: (i, k)), persistent=False)
+        mount_x = torch.zeros(6, 16)  # [mount, 1] @ M_s as (M_s flattened * mount_x) @ row_sum
+        for s_ in range(6):
+            for m_ in range(4):
+                mount_x[s_, 4 * m_ : 4 * m_ + 4] = mount[s_, 0, m_]
+        self.register_buffer("mount_x", mount_x, persistent=False)
+        self.register_buffer("row_sum", torch.eye(4).repeat(4, 1)[:, :3].contiguous(), persistent=False)  # (16, 3)
+        # Z[r, q] = Σ_k G[r, k] W[k, q] with G[r, k] = M[4k + r] (M holds Gᵀ) and W[k, q] = W[6k + q]
+        self.register_buffer("gw_g", _expand((4, 4), (3, 3, 6), lambda r, k, q: (k, r)), persistent=False)
+        self.register_buffer("gw_w", _expand((3, 6), (3, 3, 6), lambda r, k, q: (k, q)), persistent=False)
+        self.register_buffer("gw_sum", _reduce((3, 3, 6), (3, 6), lambda r, k, q: (r, q)), persistent=False)
+        self.pa, self.pb = [int(a) for a in PAIRS[:, 0]], [int(b) for b in PAIRS[:, 1]]
 
     def _cross(self, x, y):
         return ((x @ self.cross_x) * (y @ self.cross_y)) @ self.cross_sum
+
+    def _mm4(self, a, b):
+        """Row-major 4 × 4 products of ``(..., 16)`` flattened matrices."""
+        return ((a @ self.mm_a) * (b @ self.mm_b)) @ self.mm_sum
 
     def forward(self, x0: torch.Tensor):
         """``x0 (N, 147)`` -> ``dh (N, 15)`` pair distances and ``Jd (N, 15, J·6)`` at unit scale."""
@@ -135,18 +167,18 @@ class DistanceJacobian(nn.Module):
         c1 = e / ne
         c2 = self._cross(c0, c1)
         # row-vector local transforms [[Rᵀ, 0], [offset, 1]], then products up the chains
-        M = nn.functional.pad(torch.cat([c0, c1, c2], -1).reshape(N, J, 3, 3), (0, 1, 0, 1)) + self.last
+        M = (nn.functional.pad(torch.cat([c0, c1, c2], -1).reshape(N, J, 3, 3), (0, 1, 0, 1)) + self.last).reshape(N, J, 16)
         for k, idx in enumerate(self.jumps):
-            M = M @ (M[:, idx] * getattr(self, f"jump_v{k}") + getattr(self, f"jump_i{k}"))
-        ps = (self.mount @ M[:, self.sensor_pos])[..., 0, :3]  # (N, 6, 3)
-        diff = self.E @ ps
+            M = self._mm4(M, M[:, idx] * getattr(self, f"jump_v{k}") + getattr(self, f"jump_i{k}"))
+        ps = (M[:, self.sensor_pos] * self.mount_x) @ self.row_sum  # [mount, 1] @ M_s: (N, 6, 3)
+        diff = ps[:, self.pa] - ps[:, self.pb]
         dh = diff.norm(dim=-1)
         u = diff / dh.clamp_min(1e-6)[..., None]  # (N, 15, 3)
         # W_j rows (ω's coefficients of k = G_jᵀ w): [−(c0·b)/(|a||e|) c2, c2/|e|], [−c2/|a|, 0], [c1/|a|, 0]
         z = torch.zeros_like(c2)
         W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, z, c1 / na, z], -1).reshape(N, J, 3, 6)
-        Z = (M[..., :3, :3].transpose(-1, -2) @ W).reshape(N, J, 18)  # G_j W_j
-        r = (ps[:, self.c_sensor] - M[:, self.c_joint, 3, :3]) * self.c_sign  # (N, P, 3)
+        Z = ((M @ self.gw_g) * (W.reshape(N, J, 18) @ self.gw_w)) @ self.gw_sum  # G_j W_j: (N, J, 18)
+        r = (ps[:, self.c_sensor] - M[:, self.c_joint, 12:15]) * self.c_sign  # (N, P, 3)
         w = self._cross(r, u[:, self.c_pair])
         Jc = ((w @ self.vec_expand) * Z[:, self.c_joint]) @ self.vec_sum  # (N, P, 6)
         Jd = nn.functional.pad(Jc, (0, 0, 0, 1))[:, self.dense_index].reshape(N, E, J * 6)
@@ -154,6 +186,7 @@ class DistanceJacobian(nn.Module):
 
 
 CELL_WEIGHT = "lstm_cell_w"  # initializer-name prefix of the cell products that get 8-bit weights
+CELL_BLOCK = 32  # inputs per scale of weights and activations; 128 is 6 % faster but breaks batch independence at batch 16
 
 
 class LSTMCell(nn.Module):
@@ -280,7 +313,7 @@ def quantize_cell_products(path) -> int:
     inits = {i.name for i in m.graph.initializer}
     mm = [n for n in m.graph.node if n.op_type == "MatMul"]
     names = [n.name for n in mm if n.input[1] in inits and CELL_WEIGHT in n.input[1]]
-    cfg = DefaultWeightOnlyQuantConfig(block_size=32, is_symmetric=True, accuracy_level=4, bits=8)
+    cfg = DefaultWeightOnlyQuantConfig(block_size=CELL_BLOCK, is_symmetric=True, accuracy_level=4, bits=8)
     q = MatMulNBitsQuantizer(m, algo_config=cfg, nodes_to_include=names,
                              nodes_to_exclude=[n.name for n in mm if n.name not in names])
     q.process()

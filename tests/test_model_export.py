@@ -296,7 +296,7 @@ def _sampler_inputs(m, rng, S, B=1):
     d[..., PAIRS[:, 0], PAIRS[:, 1]] = rng.uniform(0.3, 1.2, (B, S, 15))
     d = d + np.swapaxes(d, -1, -2)
     mask = np.ones((B, S, 6, 6), bool)
-    mask[0, 2, 0, 3] = mask[0, 2, 3, 0] = False  # one missing pair
+    mask[0, min(2, S - 1), 0, 3] = mask[0, min(2, S - 1), 3, 0] = False  # one missing pair
     return dict(x_T=rng.normal(size=(B, S, 147)), cond=rng.normal(size=(B, S, 145)) * 0.5,
                 h0=(rng.normal(size=(K, layers, B, L)) * 0.1).astype(np.float32),
                 c0=(rng.normal(size=(K, layers, B, L)) * 0.1).astype(np.float32), d=d, mask=mask,
@@ -363,8 +363,13 @@ def test_int8_sampler_is_per_frame_close_to_float32_and_batch_independent(posed_
     # 8-bit weights and activations: close to float32, not equal
     err = np.abs(got - ref)
     assert 0 < err.max() <= 1e-2 and err.mean() <= 5e-4, (err.max(), err.mean())  # measured 2e-3 / 4e-5
-    # each stream's result is its own: the same with the other streams of the batch or without them
-    for b in range(3):
-        one = {k: (v[:, :, b : b + 1] if k in ("h0", "c0") else v[b : b + 1] if k not in ("damp",) else v) for k, v in inp.items()}
-        alone, ah, ac = _run_fused(q, one, 1.0)
-        assert np.abs(alone[0] - got[b]).max() <= 1e-5 and np.abs(ah[:, :, 0] - h[:, :, b]).max() <= 1e-5
+    # each stream's result is its own: the same with the other streams of the batch or without them (also
+    # for the packaged model at batch 16, where onnxruntime picks its batched kernels)
+    packaged = OrtModel.load(None, threads=1)
+    for m, B in ((q, 3), (packaged, 16)):
+        inp = _sampler_inputs(m, rng, S=1, B=B)
+        got, h, c = _run_fused(m, inp, 1.0)
+        for b in range(B):
+            one = {k: (v[:, :, b : b + 1] if k in ("h0", "c0") else v[b : b + 1] if k != "damp" else v) for k, v in inp.items()}
+            alone, ah, ac = _run_fused(m, one, 1.0)
+            assert np.abs(alone[0] - got[b]).max() <= 1e-5 and np.abs(ah[:, :, 0] - h[:, :, b]).max() <= 1e-5, (B, b)

@@ -143,7 +143,7 @@ def test_vmc_bundles_stay_under_the_mtu():
     rx.settimeout(1.0)
     s = VmcSender("127.0.0.1", rx.getsockname()[1], mtu=1400)
     q = Quality(True, False, 15, 6, False, False, 0.0)
-    pose = Pose(np.broadcast_to(np.eye(3), (24, 3, 3)), np.zeros(72), np.array([0.1, 0.9, 0.2]), np.zeros((24, 3)),
+    pose = Pose(np.broadcast_to(np.eye(3), (24, 3, 3)), np.array([0.1, 0.9, 0.2]), np.zeros((24, 3)),
                 np.zeros((6, 3)), 1.0, 1.0, 0, q)
     s.write(pose)
     sizes = []

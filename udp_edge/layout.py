@@ -49,13 +49,15 @@ def normalize_layout(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     nh = np.linalg.norm(h, axis=-1)
     valid = nh > _EPS
     u = h / np.maximum(nh, 1e-12)[..., None]
-    # Minimal rotation u -> +y (Rodrigues); at u = -y turn 180° about x instead of dividing by zero.
-    y = np.array([0.0, 1.0, 0.0])
-    v = np.cross(u, y)
-    c = u[..., 1]
+    # Minimal rotation u -> +y (Rodrigues, R = I + [v]x + [v]x^2 / (1 + c) with v = u x y = (-u_z, 0, u_x)),
+    # written out entry by entry (small batches pay per numpy call, not per element); at u = -y turn 180°
+    # about x instead of dividing by zero.
+    vx, vz, c = -u[..., 2], u[..., 0], u[..., 1]
     k = 1.0 / np.maximum(1.0 + c, 1e-12)
-    vx = _skew(v)
-    R = np.eye(3) + vx + (vx @ vx) * k[..., None, None]
+    s2 = vx * vx + vz * vz
+    kxz = k * vx * vz
+    R = np.stack([1.0 + k * (vx * vx - s2), -vz, kxz, vz, 1.0 - k * s2, -vx, kxz, vx, 1.0 + k * (vz * vz - s2)],
+                 -1).reshape(u.shape[:-1] + (3, 3))
     flip = c < -1.0 + 1e-9
     R = np.where(flip[..., None, None], np.diag([1.0, -1.0, -1.0]), R)
     X = np.einsum("...ij,...sj->...si", R, X)
@@ -81,12 +83,6 @@ def canonical_layouts(D: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.n
     with ThreadPoolExecutor(threads) as ex:
         res = list(ex.map(lambda d: normalize_layout(classical_mds(d)), parts))
     return np.concatenate([r[0] for r in res]), np.concatenate([r[1] for r in res])
-
-
-def _skew(v):
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1), np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
 
 
 @dataclass

@@ -135,7 +135,7 @@ class OrtModel:
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)}
         S = x_T.shape[1]
-        if session.get_inputs()[0].shape[1] != 1 or S == 1:
+        if S == 1 or session.get_inputs()[0].shape[1] != 1:
             return session.run(None, feed)
         # the LSTM state is carried from frame to frame, so the frames are sequential by nature
         x0 = np.empty(feed["x_T"].shape, np.float32)

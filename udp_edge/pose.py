@@ -23,10 +23,22 @@ class Quality:
     uwb_residual_m: float
 
 
+class _AxisAngle:
+    """``axis_angle`` computed from ``local_rot`` on first use: most consumers (VMC, BVH, FK) never read it,
+    and the conversion is a tenth of a streamed frame's numpy time."""
+
+    @property
+    def axis_angle(self) -> np.ndarray:
+        """``(72,)`` for a :class:`Pose`, ``(T, 72)`` for a :class:`PoseSequence`."""
+        if self._axis_angle is None:
+            rot = self.local_rot
+            self._axis_angle = matrix_to_axis_angle(rot).reshape(rot.shape[:-3] + (72,))
+        return self._axis_angle
+
+
 @dataclass
-class Pose:
+class Pose(_AxisAngle):
     local_rot: np.ndarray  # (24, 3, 3)
-    axis_angle: np.ndarray  # (72,)
     translation: np.ndarray  # (3,) pelvis position
     joints: np.ndarray  # (24, 3) global
     sensors: np.ndarray  # (6, 3) predicted sensor positions
@@ -34,12 +46,12 @@ class Pose:
     compute_ms: float
     frame: int
     quality: Quality
+    _axis_angle: np.ndarray | None = field(default=None, repr=False)
 
 
 @dataclass
-class PoseSequence:
+class PoseSequence(_AxisAngle):
     local_rot: np.ndarray  # (T, 24, 3, 3)
-    axis_angle: np.ndarray  # (T, 72)
     translation: np.ndarray  # (T, 3)
     joints: np.ndarray  # (T, 24, 3)
     sensors: np.ndarray  # (T, 6, 3)
@@ -47,34 +59,34 @@ class PoseSequence:
     compute_ms: np.ndarray  # (T,)
     quality: dict = field(default_factory=dict)  # name -> (T,) array
     fps: float = 60.0
+    _axis_angle: np.ndarray | None = field(default=None, repr=False)
 
     def __len__(self) -> int:
         return self.local_rot.shape[0]
 
     def __getitem__(self, i: int) -> Pose:
         q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
-        return Pose(self.local_rot[i], self.axis_angle[i], self.translation[i], self.joints[i], self.sensors[i],
-                    float(self.timestamp[i]), float(self.compute_ms[i]), i, q)
+        return Pose(self.local_rot[i], self.translation[i], self.joints[i], self.sensors[i], float(self.timestamp[i]),
+                    float(self.compute_ms[i]), i, q, None if self._axis_angle is None else self._axis_angle[i])
 
     @classmethod
     def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
         st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
         q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
-        return cls(st("local_rot"), st("axis_angle"), st("translation"), st("joints"), st("sensors"),
-                   st("timestamp"), st("compute_ms"), q, fps)
+        return cls(st("local_rot"), st("translation"), st("joints"), st("sensors"), st("timestamp"), st("compute_ms"), q, fps)
 
     def take(self, idx) -> "PoseSequence":
         """Rows ``idx`` (an index array or slice) as a new sequence."""
-        return PoseSequence(self.local_rot[idx], self.axis_angle[idx], self.translation[idx], self.joints[idx],
-                            self.sensors[idx], self.timestamp[idx], self.compute_ms[idx],
-                            {k: v[idx] for k, v in self.quality.items()}, self.fps)
+        return PoseSequence(self.local_rot[idx], self.translation[idx], self.joints[idx], self.sensors[idx],
+                            self.timestamp[idx], self.compute_ms[idx], {k: v[idx] for k, v in self.quality.items()},
+                            self.fps, None if self._axis_angle is None else self._axis_angle[idx])
 
     @classmethod
     def concat(cls, parts: list["PoseSequence"], fps: float = 60.0) -> "PoseSequence":
         cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
         q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
-        return cls(cat("local_rot"), cat("axis_angle"), cat("translation"), cat("joints"), cat("sensors"),
-                   cat("timestamp"), cat("compute_ms"), q, fps)
+        return cls(cat("local_rot"), cat("translation"), cat("joints"), cat("sensors"), cat("timestamp"), cat("compute_ms"),
+                   q, fps)
 
 
 def pose_sequence(local_rot: np.ndarray, trans: np.ndarray, offsets: np.ndarray, placement: Placement,
@@ -83,6 +95,6 @@ def pose_sequence(local_rot: np.ndarray, trans: np.ndarray, offsets: np.ndarray,
     """FK and sensor points for ``local_rot (T, 24, 3, 3)``, ``trans (T, 3)`` -> :class:`PoseSequence`."""
     T = len(local_rot)
     g, joints = forward_kinematics(local_rot, trans, offsets)
-    return PoseSequence(local_rot, matrix_to_axis_angle(local_rot).reshape(T, 72), trans, joints,
-                        placement.sensor_positions(g, joints), np.zeros(T) if timestamp is None else timestamp,
-                        np.zeros(T) if compute_ms is None else compute_ms, quality or {}, fps)
+    return PoseSequence(local_rot, trans, joints, placement.sensor_positions(g, joints),
+                        np.zeros(T) if timestamp is None else timestamp, np.zeros(T) if compute_ms is None else compute_ms,
+                        quality or {}, fps)

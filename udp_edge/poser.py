@@ -34,6 +34,9 @@ from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, Placement
 
 
+NOISE_BLOCK = 16  # frames of sampler noise drawn at once
+
+
 @dataclass
 class SensorFrame:
     """One frame of tag readings: ``acc (6, 3)`` m/s² world frame, ``ori (6, 3, 3)``, ``dist (6, 6)`` m,
@@ -67,6 +70,7 @@ class _Stream:
         self.last_ori = np.broadcast_to(np.eye(3), (NUM_SENSORS, 3, 3)).copy()
         self.last_t: float | None = None
         self.reprimed = False
+        self.noise_block: tuple[int, np.ndarray] | None = None  # (block index, (NOISE_BLOCK, 1 or K + 1, 147))
 
 
 class Poser:
@@ -332,9 +336,23 @@ class Poser:
         st.ar = ar
 
     def _noise(self, frames: np.ndarray) -> np.ndarray:
-        """Per-frame noise that depends only on (seed, frame index): ``(S, K + 1, 147)``."""
-        return np.stack([np.random.default_rng((self.seed, int(f))).standard_normal((len(self.timesteps) + 1, MOTION_DIM))
-                         for f in frames])
+        """Noise that depends only on (seed, frame index): ``(S, n, 147)`` for consecutive ``frames``, with
+        n = 1 for DDIM (x_T only) and K + 1 for DDPM (x_T and each step's noise).
+
+        Drawn in blocks of :data:`NOISE_BLOCK` frames (one generator per block: creating a generator
+        costs more than the draws of a frame); the stream keeps the last block for the next frames.
+        """
+        st = self._st
+        out = []
+        for blk in range(int(frames[0]) // NOISE_BLOCK, int(frames[-1]) // NOISE_BLOCK + 1):
+            if st.noise_block is None or st.noise_block[0] != blk:
+                rng = np.random.default_rng((self.seed, blk))
+                n = 1 if self.sampler == "ddim" else len(self.timesteps) + 1
+                st.noise_block = (blk, rng.standard_normal((NOISE_BLOCK, n, MOTION_DIM)))
+            lo = max(int(frames[0]), blk * NOISE_BLOCK)
+            hi = min(int(frames[-1]) + 1, (blk + 1) * NOISE_BLOCK)
+            out.append(st.noise_block[1][lo - blk * NOISE_BLOCK : hi - blk * NOISE_BLOCK])
+        return out[0] if len(out) == 1 else np.concatenate(out)
 
     def _guidance(self, x0, dist, mask):
         """x₀-space correction ``(S, 147)``: Gauss–Newton step (DDIM) or gradient ``g`` (DDPM)."""
