@@ -12,7 +12,9 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
   with Gauss–Newton guidance of ``export/sampler_graph.py``
 
 The samplers' LSTM products carry 8-bit weights and take one frame per call (``export/sampler_graph.py``)
-unless ``--lstm-weights fp32``; the other graphs keep float32 weights. ``manifest.json`` records dims,
+unless ``--lstm-weights fp32``, and so does the Rotation Estimator when its float32 LSTM weights exceed
+2 MB (the `paper` config's 25 MB; `edge`'s 1 MB fits L2 and keeps its sequence graph); the other graphs
+keep float32 weights. ``manifest.json`` records dims,
 schedule, config, placement, skeleton, provenance and each graph's sha256.
 """
 from __future__ import annotations
@@ -34,7 +36,7 @@ from udp_edge.skeleton import Skeleton
 from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
 from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
-from .sampler_graph import export_sampler
+from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, estimator_lstm_bytes, export_estimator_step, export_sampler
 
 OPSET = 17
 
@@ -76,9 +78,13 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
     st = {1: "batch"}
     bs = {0: "batch", 1: "seq"}
     h = torch.zeros(est.layers, B, est.hidden)
-    _export(est, (torch.randn(B, S, RE_DIM), torch.randn(B, S, 6, 3), torch.randn(B, S, 6, 3), h, h),
-            out / "rotation_estimator.onnx", ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
-            {"feat": bs, "X": bs, "Xbar": bs, "h0": st, "c0": st, "P": bs, "Pbar": bs, "h": st, "c": st})
+    est_int8 = lstm_weights == "int8" and estimator_lstm_bytes(est) >= ESTIMATOR_INT8_MIN_BYTES
+    if est_int8:
+        export_estimator_step(est, out / "rotation_estimator.onnx", OPSET)
+    else:
+        _export(est, (torch.randn(B, S, RE_DIM), torch.randn(B, S, 6, 3), torch.randn(B, S, 6, 3), h, h),
+                out / "rotation_estimator.onnx", ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
+                {"feat": bs, "X": bs, "Xbar": bs, "h0": st, "c0": st, "P": bs, "Pbar": bs, "h": st, "c": st})
     hd = torch.zeros(den.layers, B, den.latent)
     t = torch.tensor([3, 7])
     _export(PrefixGraph(den), (t, torch.randn(B, cfg.history, MOTION_DIM), torch.tensor([0.0, 1.0])),
@@ -113,6 +119,7 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
         "skeleton": Skeleton.neutral().to_dict(),
         "training": provenance or {},
         "samplers": samplers,
+        "estimator": {"lstm_weights": "int8" if est_int8 else "fp32", "frames_per_call": 1 if est_int8 else None},
         "graphs": {g: {"sha256": sha256(out / g)} for g in graphs},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")

@@ -37,6 +37,7 @@ from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
 from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain
 
 from .models import Denoiser
+from .torch_math import rotation_6d_to_matrix
 
 INVERSE_DOMAIN = "com.microsoft"
 
@@ -211,6 +212,50 @@ class LSTMCell(nn.Module):
             hs.append(x)
             cs.append(c)
         return x, torch.stack(hs), torch.stack(cs)
+
+
+class EstimatorStep(nn.Module):
+    """:class:`export.models.RotationEstimator` for one frame (inputs with S = 1), its LSTM as :class:`LSTMCell`."""
+
+    def __init__(self, est):
+        super().__init__()
+        self.est = est
+        self.cell = LSTMCell(est.lstm)
+
+    def forward(self, feat, X, Xbar, h0, c0):
+        y, h, c = self.cell(torch.relu(self.est.inp(feat[:, 0] * self.est.feat_mask)), h0, c0)
+        y = self.est.out(y)[:, None]
+        R = rotation_6d_to_matrix(y[..., :6])
+        res = y[..., 6:].reshape(y.shape[:-1] + (3, 6)).transpose(-1, -2)
+        Rt = R.transpose(-1, -2)
+        return X @ Rt + res, Xbar @ Rt + res, h, c
+
+
+# An estimator LSTM smaller than this (float32 bytes) fits L2 next to the sampler and keeps its sequence
+# graph: a per-frame graph would cost offline estimation one call per frame and stream for no gain.
+ESTIMATOR_INT8_MIN_BYTES = 2 << 20
+
+
+def estimator_lstm_bytes(est) -> int:
+    return 4 * sum(p.numel() for n, p in est.lstm.named_parameters() if n.startswith("weight"))
+
+
+def export_estimator_step(est, path, opset: int) -> None:
+    """The Rotation Estimator as a one-frame graph with 8-bit LSTM products (same inputs and outputs)."""
+    import warnings
+
+    g = EstimatorStep(est).eval()
+    B = 2
+    h = torch.zeros(est.layers, B, est.hidden)
+    st = {1: "batch"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(g, (torch.randn(B, 1, 145), torch.randn(B, 1, 6, 3), torch.randn(B, 1, 6, 3), h, h), str(path),
+                          opset_version=opset, dynamo=False, input_names=["feat", "X", "Xbar", "h0", "c0"],
+                          output_names=["P", "Pbar", "h", "c"],
+                          dynamic_axes={"feat": {0: "batch"}, "X": {0: "batch"}, "Xbar": {0: "batch"}, "h0": st, "c0": st,
+                                        "P": {0: "batch"}, "Pbar": {0: "batch"}, "h": st, "c": st})
+    quantize_cell_products(path)
 
 
 class GuidedDDIM(nn.Module):

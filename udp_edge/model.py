@@ -112,8 +112,9 @@ class OrtModel:
         return self.manifest["model"]
 
     def run_estimator(self, feat, X, Xbar, h, c):
-        return self.estimator.run(None, {"feat": feat.astype(np.float32), "X": X.astype(np.float32),
-                                         "Xbar": Xbar.astype(np.float32), "h0": h, "c0": c})
+        """``feat (B,S,145), X/Xbar (B,S,6,3), h/c (layers,B,H)`` -> ``P, Pbar (B,S,6,3), h, c``."""
+        return _run_frames(self.estimator, {"feat": feat.astype(np.float32), "X": X.astype(np.float32),
+                                            "Xbar": Xbar.astype(np.float32), "h0": h, "c0": c}, ("feat", "X", "Xbar"))
 
     def run_prefix(self, t, history, ar):
         return self.prefix.run(None, {"t": np.asarray(t, dtype=np.int64), "history": history.astype(np.float32),
@@ -134,17 +135,21 @@ class OrtModel:
                 "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)}
-        S = x_T.shape[1]
-        if S == 1 or session.get_inputs()[0].shape[1] != 1:
-            return session.run(None, feed)
-        # the LSTM state is carried from frame to frame, so the frames are sequential by nature
-        x0 = np.empty(feed["x_T"].shape, np.float32)
-        h, c = h0, c0
-        for f in range(S):
-            one = {k: (v[:, f : f + 1] if k in _PER_FRAME else v) for k, v in feed.items()}
-            one["h0"], one["c0"] = h, c
-            x0[:, f : f + 1], h, c = session.run(None, one)
-        return x0, h, c
+        return _run_frames(session, feed, ("x_T", "cond", "dist", "pmask", "damping"))
 
 
-_PER_FRAME = ("x_T", "cond", "dist", "pmask", "damping")
+def _run_frames(session, feed: dict, per_frame: tuple):
+    """``session.run`` for inputs ``(B, S, ...)``; a one-frame-per-call graph (8-bit LSTM products) is run
+    frame after frame, its LSTM state (``h0``/``c0`` in, the last two outputs out) carried along.
+    Outputs with a frame axis come back as ``(B, S, ...)``."""
+    S = feed[per_frame[0]].shape[1]
+    if S == 1 or session.get_inputs()[0].shape[1] != 1:
+        return session.run(None, feed)
+    # the LSTM state runs from frame to frame, so the frames are sequential by nature
+    outs, h, c = [], feed["h0"], feed["c0"]
+    for f in range(S):
+        one = {k: (v[:, f : f + 1] if k in per_frame else v) for k, v in feed.items()}
+        one["h0"], one["c0"] = h, c
+        *y, h, c = session.run(None, one)
+        outs.append(y)
+    return [np.concatenate(parts, 1) for parts in zip(*outs)] + [h, c]

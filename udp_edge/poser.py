@@ -262,8 +262,9 @@ class Poser:
             t0 = time.perf_counter()
             sl = slice(pos, pos + S)
             ts = np.arange(pos, pos + S) / self.fps
-            chunks = [streams[i]._prepare(recs[i][0][sl], recs[i][1][sl], recs[i][2][sl],
-                                          None if recs[i][3] is None else recs[i][3][sl], ts) for i in active]
+            chunks = _prepare_streams([streams[i] for i in active],
+                                      [(recs[i][0][sl], recs[i][1][sl], recs[i][2][sl], None if recs[i][3] is None else recs[i][3][sl])
+                                       for i in active], ts)
             st = [streams[i]._st for i in active]
             x, h, c = self.model.run_sampler(
                 self._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
@@ -316,25 +317,6 @@ class Poser:
         x_imu = imu_features(acc, ori, lay.dist)
         return x_imu, lay, m, tag_ok
 
-    def _start_segment(self) -> None:
-        st = self._st
-        model, K, H = self.model, len(self.timesteps), self.H
-        ar = len(st.hist_out) >= H
-        if ar:
-            st.origin = st.hist_out[-1][144:147] * [1.0, 0.0, 1.0]
-            hist = np.stack(st.hist_out[-H:]).copy()
-            hist[:, 144:147] -= st.origin
-            feat, X, Xb = (np.stack([h[i] for h in st.hist_in[-H:]]) for i in range(3))
-            z = np.zeros(st.re_shape, np.float32)
-            _, _, st.re_h, st.re_c = model.run_estimator(feat[None], X[None], Xb[None], z, z)
-        else:
-            hist = np.zeros((H, MOTION_DIM))
-            st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
-        h, c = model.run_prefix(self.timesteps, np.broadcast_to(hist, (K, H, MOTION_DIM)), np.full(K, float(ar)))
-        st.den_h = np.ascontiguousarray(np.swapaxes(h, 0, 1)[:, :, None])
-        st.den_c = np.ascontiguousarray(np.swapaxes(c, 0, 1)[:, :, None])
-        st.ar = ar
-
     def _noise(self, frames: np.ndarray) -> np.ndarray:
         """Noise that depends only on (seed, frame index): ``(S, n, 147)`` for consecutive ``frames``, with
         n = 1 for DDIM (x_T only) and K + 1 for DDPM (x_T and each step's noise).
@@ -384,21 +366,7 @@ class Poser:
 
     def _prepare(self, acc, ori, dist, mask, ts) -> "_Chunk":
         """Everything before the sampler for frames within one segment (advances layout and estimator)."""
-        t0 = time.perf_counter()
-        st, model = self._st, self.model
-        S = acc.shape[0]
-        x_imu, lay, m, tag_ok = self._inputs(acc, ori, dist, mask)
-        seg_start = np.zeros(S, bool)
-        if st.n == 0:
-            self._start_segment()
-            seg_start[0] = True
-        scale = np.float64(self.scale)
-        feat = estimator_input(x_imu, lay.resolved, lay.mirrored, scale)
-        P, Pb, st.re_h, st.re_c = model.run_estimator(feat[None], lay.resolved[None], lay.mirrored[None], st.re_h, st.re_c)
-        cond = condition(x_imu, P[0].astype(np.float64), Pb[0].astype(np.float64), scale)
-        pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
-        dp = np.where(pm, np.nan_to_num(lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]]), 0.0)
-        return _Chunk(t0, lay, m, tag_ok, feat, cond, self._noise(st.frame + np.arange(S)), seg_start, ts, pm, dp)
+        return _prepare_streams([self], [(acc, ori, dist, mask)], ts)[0]
 
     def _sample(self, c: "_Chunk") -> np.ndarray:
         st = self._st
@@ -441,6 +409,65 @@ class Poser:
                        "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
         out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
         return out
+
+
+def _start_segments(posers: list) -> None:
+    """Start a segment in each of these streams: history prefix of every diffusion step and the Rotation
+    Estimator re-warmed over the history inputs, in one onnxruntime call each for all of them."""
+    p0 = posers[0]
+    model, K, H = p0.model, len(p0.timesteps), p0.H
+    hists, ars, warm = [], [], []
+    for p in posers:
+        st = p._st
+        ar = len(st.hist_out) >= H
+        if ar:
+            st.origin = st.hist_out[-1][144:147] * [1.0, 0.0, 1.0]
+            hist = np.stack(st.hist_out[-H:]).copy()
+            hist[:, 144:147] -= st.origin
+            warm.append(p)
+        else:
+            hist = np.zeros((H, MOTION_DIM))
+            st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
+        st.ar = ar
+        hists.append(np.broadcast_to(hist, (K, H, MOTION_DIM)))
+        ars.append(float(ar))
+    if warm:
+        feat, X, Xb = (np.stack([np.stack([h[i] for h in p._st.hist_in[-H:]]) for p in warm]) for i in range(3))
+        z = np.zeros((p0._st.re_shape[0], len(warm), p0._st.re_shape[2]), np.float32)
+        _, _, h, c = model.run_estimator(feat, X, Xb, z, z)
+        for j, p in enumerate(warm):
+            p._st.re_h, p._st.re_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
+    h, c = model.run_prefix(np.tile(p0.timesteps, len(posers)), np.concatenate(hists), np.repeat(ars, K))
+    for j, p in enumerate(posers):  # (layers, B·K, L) -> this stream's (K, layers, 1, L)
+        p._st.den_h = np.ascontiguousarray(np.swapaxes(h[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
+        p._st.den_c = np.ascontiguousarray(np.swapaxes(c[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
+
+
+def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
+    """:meth:`Poser._prepare` for streams at the same place in their segment, given ``(acc, ori, dist, mask)``
+    each: layouts per stream, segment starts and the Rotation Estimator batched over the streams. Each
+    stream's result is the one it gets alone (the graphs treat batch rows independently)."""
+    t0 = time.perf_counter()
+    pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
+    S = len(ts)
+    seg_start = np.zeros(S, bool)
+    if posers[0]._st.n == 0:
+        _start_segments(posers)
+        seg_start[0] = True
+    scale = np.float64(posers[0].scale)
+    feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, _, _ in pre]
+    st = [p._st for p in posers]
+    P, Pb, h, c = posers[0].model.run_estimator(np.stack(feat), np.stack([q[1].resolved for q in pre]),
+                                                np.stack([q[1].mirrored for q in pre]), np.concatenate([x.re_h for x in st], 1),
+                                                np.concatenate([x.re_c for x in st], 1))
+    out = []
+    for j, (p, (x_imu, lay, m, tag_ok)) in enumerate(zip(posers, pre)):
+        st[j].re_h, st[j].re_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
+        cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
+        pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
+        dp = np.where(pm, np.nan_to_num(lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]]), 0.0)
+        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts, pm, dp))
+    return out
 
 
 def _uwb_sigma(noise) -> np.ndarray | None:
