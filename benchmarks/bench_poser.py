@@ -6,6 +6,8 @@ Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads;
+* the same DDIM-5 guided streaming and offline runs with the model's float32 sequence graphs
+  (``precision='fp32'``) against its default 8-bit per-frame ones;
 * reference-style procedure (spec §3.3/§10): 170-frame chunks, DDPM 50, torch eager, batch 1, x̂₀ guidance
   by autograd for t ≤ 20; its latency is the chunk length plus the chunk's compute.
 ``--paper`` adds the ``paper`` config (512 × 2 denoiser, 512 × 3 estimator) with untrained weights.
@@ -28,9 +30,9 @@ from udp_edge.synthesis import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True):
+def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8"):
     p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                   fused=fused)
+                   fused=fused, precision=precision)
     ms = []
     for i in range(frames):
         t = time.perf_counter()
@@ -41,8 +43,9 @@ def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=T
             "min_ms": float(ms.min())}
 
 
-def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True):
-    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=2, fused=fused)
+def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):
+    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=2, fused=fused,
+                   precision=precision)
     r = []
     for _ in range(repeats):
         p.reset()
@@ -52,10 +55,10 @@ def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True):
     return {"frames_per_s_median": float(np.median(r)), "min": float(min(r)), "max": float(max(r))}
 
 
-def offline_batch(model_dir, seqs, guided, repeats=3, workers=1):
+def offline_batch(model_dir, seqs, guided, repeats=3, workers=1, precision="int8"):
     """``estimate_batch`` over independent recordings (what ``udp-edge evaluate`` does): ORT threads = 2 in
     one worker, or one ORT thread in each of ``workers`` threads."""
-    p = Poser.load(model_dir, steps=5, guidance=None if guided else 0.0, threads=2 if workers == 1 else 1)
+    p = Poser.load(model_dir, steps=5, guidance=None if guided else 0.0, threads=2 if workers == 1 else 1, precision=precision)
     recs = [(s.acc, s.ori, s.dist, s.mask) for s in seqs]
     n = sum(len(s) for s in seqs)
     r = []
@@ -185,8 +188,15 @@ def main(argv=None):
         res["ddim5_guided_batch16_2workers"] = {"offline": offline_batch(mdir, batch, True, workers=2)}
         res["ddim5_guided_loop_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1,
                                                                    fused=False)}
-        for k in ("ddim5_guided_loop", "ddim5_guided_1thread", "ddim5_unguided_1thread", "ddim5_guided_batch16",
-                  "ddim5_unguided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_loop_1thread"):
+        extra = ["ddim5_guided_loop", "ddim5_guided_1thread", "ddim5_unguided_1thread", "ddim5_guided_batch16",
+                 "ddim5_unguided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_loop_1thread"]
+        # the same weights through the float32 sequence graphs (precision='fp32'), side by side
+        res["ddim5_guided_1thread_fp32"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1, precision="fp32"),
+                                            "offline": offline(mdir, seq, 5, "ddim", True, precision="fp32")}
+        res["ddim5_guided_batch16_fp32"] = {"offline": offline_batch(mdir, batch, True, precision="fp32")}
+        res["ddim5_guided_batch16_2workers_fp32"] = {"offline": offline_batch(mdir, batch, True, workers=2, precision="fp32")}
+        extra += ["ddim5_guided_1thread_fp32", "ddim5_guided_batch16_fp32", "ddim5_guided_batch16_2workers_fp32"]
+        for k in extra:
             print(name, k, json.dumps(res[k]), flush=True)
         if tmodel is not None:
             ref = reference_style(tmodel, seq)
@@ -201,7 +211,10 @@ def main(argv=None):
                 / (1e3 / res["ddim5_guided_batch16"]["offline"]["frames_per_s_median"]),
                 "compute_per_frame_x_offline_batch_2workers": ref["per_frame_compute_ms"]
                 / (1e3 / res["ddim5_guided_batch16_2workers"]["offline"]["frames_per_s_median"]),
+                "compute_per_frame_x_offline_batch_2workers_fp32": ref["per_frame_compute_ms"]
+                / (1e3 / res["ddim5_guided_batch16_2workers_fp32"]["offline"]["frames_per_s_median"]),
                 "compute_per_frame_x_same_sampler_ddpm50": ref["per_frame_compute_ms"] / res["ddpm50_guided"]["streaming"]["p50_ms"],
+                "int8_vs_fp32_streaming_p50_x": res["ddim5_guided_1thread_fp32"]["streaming"]["p50_ms"] / s1["p50_ms"],
             }
             print(name, "reference", json.dumps(ref), json.dumps(res["ratios_vs_reference"]), flush=True)
         out[name] = res

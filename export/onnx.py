@@ -11,10 +11,12 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
 * ``sampler_ddim<K>.onnx`` (one per ``--fused-steps`` entry, default 5): the fused per-frame DDIM sampler
   with Gauss–Newton guidance of ``export/sampler_graph.py``
 
-The samplers' LSTM products carry 8-bit weights and take one frame per call (``export/sampler_graph.py``)
-unless ``--lstm-weights fp32``, and so does the Rotation Estimator when its float32 LSTM weights exceed
-2 MB (the `paper` config's 25 MB; `edge`'s 1 MB fits L2 and keeps its sequence graph); the other graphs
-keep float32 weights. ``manifest.json`` records dims,
+Two precisions (``--lstm-weights int8``, the default): next to the float32 graphs, which take whole
+sequences per call (fastest for batched offline work), ``sampler_ddim<K>_int8.onnx`` has 8-bit LSTM
+products and takes one frame per call (fastest for streaming; ``export/sampler_graph.py``), and so does
+``rotation_estimator_int8.onnx`` when the estimator's float32 LSTM weights exceed 2 MB (the `paper`
+config's 25 MB; `edge`'s 1 MB fits L2). A Poser runs one precision throughout, so its ``push`` and
+``estimate`` agree. ``--lstm-weights fp32`` writes the float32 graphs only. ``manifest.json`` records dims,
 schedule, config, placement, skeleton, provenance and each graph's sha256.
 """
 from __future__ import annotations
@@ -78,13 +80,9 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
     st = {1: "batch"}
     bs = {0: "batch", 1: "seq"}
     h = torch.zeros(est.layers, B, est.hidden)
-    est_int8 = lstm_weights == "int8" and estimator_lstm_bytes(est) >= ESTIMATOR_INT8_MIN_BYTES
-    if est_int8:
-        export_estimator_step(est, out / "rotation_estimator.onnx", OPSET)
-    else:
-        _export(est, (torch.randn(B, S, RE_DIM), torch.randn(B, S, 6, 3), torch.randn(B, S, 6, 3), h, h),
-                out / "rotation_estimator.onnx", ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
-                {"feat": bs, "X": bs, "Xbar": bs, "h0": st, "c0": st, "P": bs, "Pbar": bs, "h": st, "c": st})
+    _export(est, (torch.randn(B, S, RE_DIM), torch.randn(B, S, 6, 3), torch.randn(B, S, 6, 3), h, h),
+            out / "rotation_estimator.onnx", ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
+            {"feat": bs, "X": bs, "Xbar": bs, "h0": st, "c0": st, "P": bs, "Pbar": bs, "h": st, "c": st})
     hd = torch.zeros(den.layers, B, den.latent)
     t = torch.tensor([3, 7])
     _export(PrefixGraph(den), (t, torch.randn(B, cfg.history, MOTION_DIM), torch.tensor([0.0, 1.0])),
@@ -96,12 +94,17 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
     _export(FKJacobian(), (torch.randn(B, 144), torch.ones(B, 1)), out / "fk_jacobian.onnx", ["pose6d", "scale"],
             ["sensors", "jac"], {"pose6d": {0: "batch"}, "scale": {0: "batch"}, "sensors": {0: "batch"}, "jac": {0: "batch"}})
     graphs = ["rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx"]
-    samplers = []
+    samplers, extra = [], {}
     for k in fused_steps:
-        name = f"sampler_ddim{k}.onnx"
-        samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps, OPSET,
-                                                                    lstm_weights)})
-        graphs.append(name)
+        for w in ("fp32", "int8") if lstm_weights == "int8" else ("fp32",):
+            name = f"sampler_ddim{k}{'_int8' if w == 'int8' else ''}.onnx"
+            samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps,
+                                                             OPSET, w)})
+            graphs.append(name)
+    if lstm_weights == "int8" and estimator_lstm_bytes(est) >= ESTIMATOR_INT8_MIN_BYTES:
+        export_estimator_step(est, out / "rotation_estimator_int8.onnx", OPSET)
+        extra["estimator_int8"] = {"graph": "rotation_estimator_int8.onnx", "frames_per_call": 1}
+        graphs.append("rotation_estimator_int8.onnx")
     manifest = {
         "format": "udp-edge-model/1",
         "udp_edge_version": __version__,
@@ -119,7 +122,7 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
         "skeleton": Skeleton.neutral().to_dict(),
         "training": provenance or {},
         "samplers": samplers,
-        "estimator": {"lstm_weights": "int8" if est_int8 else "fp32", "frames_per_call": 1 if est_int8 else None},
+        **extra,
         "graphs": {g: {"sha256": sha256(out / g)} for g in graphs},
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")

@@ -351,9 +351,13 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
 
 def quantize_cell_products(path) -> int:
     """Rewrite the graph's ``[x ; h] @ W`` cell products as 8-bit ``MatMulNBits`` (block 32, int8 compute)."""
+    import logging
+
     import onnx
     from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
 
+    # the quantizer logs a line per graph node at INFO
+    logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
     m = onnx.load(str(path))
     inits = {i.name for i in m.graph.initializer}
     mm = [n for n in m.graph.node if n.op_type == "MatMul"]

@@ -41,6 +41,15 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     assert keys <= set(res["overall"]) and "08_01.bvh.xz" in res["clips"]
     assert res["overall"]["frames"] == 139
     assert res["settings"]["guidance_noise"] == "uip" and res["settings"]["prior_std"] == 0.05
+    assert res["settings"]["precision"] == "fp32"  # the tiny model is a float32-only export
+    # the packaged model in both precisions: equal to the quantization (a few mm)
+    out = {}
+    for prec in ("int8", "fp32"):
+        r = _cli("evaluate", str(clip), "--precision", prec, "--json", str(j))
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[prec] = json.loads(j.read_text())
+        assert out[prec]["settings"]["precision"] == prec
+    assert abs(out["int8"]["overall"]["JPE_cm"] - out["fp32"]["overall"]["JPE_cm"]) <= 0.1
 
 
 def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):

@@ -306,7 +306,7 @@ def _sampler_inputs(m, rng, S, B=1):
 def _run_fused(m, inp, frac):
     from udp_edge.placement import PAIRS
 
-    entry = m.manifest["samplers"][0]
+    entry = m.samplers[0][0]  # the loaded precision's
     sess = m.fused_sampler(entry["timesteps"], entry["t_start"])
     pm = inp["mask"][..., PAIRS[:, 0], PAIRS[:, 1]]
     return m.run_sampler(sess, inp["x_T"], inp["cond"], inp["h0"], inp["c0"], inp["d"][..., PAIRS[:, 0], PAIRS[:, 1]], pm,
@@ -351,7 +351,12 @@ def test_int8_sampler_is_per_frame_close_to_float32_and_batch_independent(posed_
     import onnx
 
     q, f = posed_models["int8"], posed_models["fp32"]
-    (entry,) = q.manifest["samplers"]
+    # an int8 export holds both precisions; the float32 one is what an fp32-only export writes
+    assert [(e["graph"], e["lstm_weights"]) for e in q.manifest["samplers"]] == [("sampler_ddim5.onnx", "fp32"),
+                                                                             ("sampler_ddim5_int8.onnx", "int8")]
+    assert q.precision == "int8" and f.precision == "fp32" and len(q.samplers) == 1
+    assert "estimator_int8" not in q.manifest  # the tiny estimator fits L2: float32 sequence graph
+    entry = q.samplers[0][0]
     assert entry["lstm_weights"] == "int8" and entry["frames_per_call"] == 1
     g = onnx.load(str(q.model_dir / entry["graph"]))
     ops = [n.op_type for n in g.graph.node]

@@ -173,7 +173,7 @@ def test_fused_sampler_gives_the_step_loop_poses(model, seq):
     math itself is checked against the loop in float32 in tests/test_model_export.py. push = estimate
     holds exactly for both."""
     default = OrtModel.load(None, threads=1)
-    assert default.manifest["samplers"][0]["lstm_weights"] == "int8"
+    assert default.precision == "int8" and default.samplers[0][0]["lstm_weights"] == "int8"
     for m, guidance in ((default, None), (model, 0.0)):
         fused = Poser(m, steps=5, guidance=guidance, seed=4)
         loop = Poser(m, steps=5, guidance=guidance, seed=4, fused=False)
@@ -238,3 +238,20 @@ def test_noise_aware_guidance_settings(model):
         Poser(model, uwb_noise="loud")
     with pytest.raises(ValueError, match="prior_std: expected > 0"):
         Poser(model, prior_std=0.0)
+
+
+def test_precision_choice_float32_graphs_on_the_packaged_model(seq):
+    """precision='fp32' runs the float32 sequence graphs: push = estimate there too, and the poses are
+    within the quantization of the 8-bit ones."""
+    from udp_edge.model import ModelError
+
+    f = OrtModel.load(None, threads=1, precision="fp32")
+    assert f.precision == "fp32" and [e["graph"] for e, _ in f.samplers] == ["sampler_ddim5.onnx"]
+    a = Poser(f, seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    p = Poser(f, seed=3)
+    assert np.abs(_push_all(p, seq).joints - a.joints).max() <= 1e-4
+    q = Poser.load(None, seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    err = np.linalg.norm(a.joints - q.joints, axis=-1)
+    assert 0 < err.mean() <= 5e-3
+    with pytest.raises(ModelError, match=r"precision: expected one of \('int8', 'fp32'\), got 'fp16'"):
+        OrtModel.load(None, precision="fp16")

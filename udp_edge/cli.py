@@ -81,7 +81,7 @@ def _cmd_evaluate(args) -> int:
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
-                       prior_std=args.prior_std, smoothing=args.smoothing)
+                       prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision)
     clips = {}
     bar = tqdm(total=len(args.motion), desc="clips", disable=len(args.motion) < 2)
     for g in range(0, len(args.motion), args.batch):
@@ -106,7 +106,7 @@ def _cmd_evaluate(args) -> int:
         Path(args.json).write_text(json.dumps({"overall": overall, "clips": clips, "settings": {
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
-            "seed": args.seed,
+            "seed": args.seed, "precision": poser.model.precision,
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -231,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", default=None)
     s.add_argument("--batch", type=int, default=32, help="clips estimated together (memory vs speed)")
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
+    s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
+                   help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
     s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")

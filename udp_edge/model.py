@@ -3,8 +3,10 @@
 Every graph is checked against the sha256 in ``manifest.json`` before a session is created. Besides the
 four graphs every model has, a manifest may list fused samplers (``"samplers"``): all K DDIM steps of a
 frame with their UWB guidance in one graph (``export/sampler_graph.py``), which the Poser uses when its
-step count and guidance start match. A sampler with ``"frames_per_call": 1`` (8-bit LSTM weights) takes
-one frame per call; :meth:`OrtModel.run_sampler` steps it through the frames.
+step count and guidance start match. Samplers (and ``"estimator_int8"``) with 8-bit LSTM weights take one
+frame per call; :meth:`OrtModel.run_sampler` steps them through the frames. ``OrtModel.load(precision=)``
+picks the 8-bit graphs (``'int8'``, the default: fastest per streamed frame) or the float32 ones
+(``'fp32'``: fastest for batched offline estimation); a model without 8-bit graphs runs float32.
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import numpy as np
 from .diffusion import Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
+PRECISIONS = ("int8", "fp32")
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 
 
@@ -54,7 +57,10 @@ def verify(model_dir, manifest: dict | None = None) -> dict:
     model_dir = Path(model_dir)
     manifest = manifest or read_manifest(model_dir)
     out = {}
-    for g in list(GRAPHS) + [x["graph"] for x in manifest.get("samplers", [])]:
+    extra = [x["graph"] for x in manifest.get("samplers", [])]
+    if "estimator_int8" in manifest:
+        extra.append(manifest["estimator_int8"]["graph"])
+    for g in list(GRAPHS) + extra:
         path = model_dir / g
         if not path.is_file():
             raise ModelError(f"{model_dir}: missing graph {g}")
@@ -77,10 +83,11 @@ class OrtModel:
     denoiser: object
     fk_jacobian: object
     model_dir: Path
-    samplers: list = field(default_factory=list)  # [(manifest entry, session)]
+    samplers: list = field(default_factory=list)  # [(manifest entry, session)] of the chosen precision
+    precision: str = "fp32"
 
     @classmethod
-    def load(cls, model_dir=None, threads: int = 2) -> "OrtModel":
+    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8") -> "OrtModel":
         import onnxruntime as ort
 
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
@@ -95,9 +102,15 @@ class OrtModel:
         def sess(name):
             return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
 
-        samplers = [(entry, sess(entry["graph"])) for entry in manifest.get("samplers", [])]
-        return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(GRAPHS[0]), sess(GRAPHS[1]),
-                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers)
+        if precision not in PRECISIONS:
+            raise ModelError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
+        entries = manifest.get("samplers", [])
+        if precision == "int8" and not any(e.get("lstm_weights") == "int8" for e in entries) and "estimator_int8" not in manifest:
+            precision = "fp32"  # a float32-only export
+        samplers = [(e, sess(e["graph"])) for e in entries if e.get("lstm_weights", "fp32") == precision]
+        est = manifest["estimator_int8"]["graph"] if precision == "int8" and "estimator_int8" in manifest else GRAPHS[0]
+        return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(est), sess(GRAPHS[1]),
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision)
 
     def fused_sampler(self, timesteps, t_start: int):
         """The fused sampler session for exactly these DDIM ``timesteps`` and guidance start, else None."""

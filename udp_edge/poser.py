@@ -122,7 +122,7 @@ class Poser:
 
     @classmethod
     def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
-             threads: int = 1, **kwargs) -> "Poser":
+             threads: int = 1, precision: str = "int8", **kwargs) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         ``threads`` is onnxruntime's intra-op thread count: 1 gives the lowest per-frame latency for
@@ -130,9 +130,13 @@ class Poser:
         ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
         0 disables guidance. ``uwb_noise`` is the UWB error the DDIM guidance expects (``'clean'``,
         ``'uip'``: the UIP-DB per-pair table, a float scaling it, or a ``(6, 6)`` std array in m; None: the
-        manifest's, ``'uip'`` for the packaged model): noisier pairs pull the pose less.
+        manifest's, ``'uip'`` for the packaged model): noisier pairs pull the pose less. ``precision``:
+        ``'int8'`` runs the 8-bit per-frame graphs (fastest streaming), ``'fp32'`` the float32 sequence
+        graphs (fastest :meth:`estimate_batch`); their poses differ by the quantization (~2 mm), while
+        ``push`` and ``estimate`` of one Poser always agree.
         """
-        return cls(OrtModel.load(model_dir, threads=threads), steps=steps, guidance=guidance, seed=seed, **kwargs)
+        return cls(OrtModel.load(model_dir, threads=threads, precision=precision), steps=steps, guidance=guidance, seed=seed,
+                   **kwargs)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
