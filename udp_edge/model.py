@@ -98,6 +98,10 @@ class OrtModel:
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.log_severity_level = 3
+        if threads > 1:
+            # Idle workers spinning between the many small nodes cost the caller's core: without spinning the
+            # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
         def sess(name):
             return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
