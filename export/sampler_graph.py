@@ -349,26 +349,57 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
     return entry
 
 
+def pack_matmul_nbits(w: np.ndarray, block: int = CELL_BLOCK) -> tuple[np.ndarray, np.ndarray]:
+    """``w (K, N)`` float -> ``MatMulNBits`` 8-bit operands: ``B (N, ⌈K/block⌉, block)`` uint8 (value + 128,
+    the op's default zero point) and ``scales (N · ⌈K/block⌉,)``, symmetric per block of one column.
+
+    As onnxruntime's own blockwise quantizer: the block's largest-magnitude weight maps to −128 exactly
+    (scale = that weight / −128), the rest round to nearest, ties to even.
+    """
+    K, N = w.shape
+    nb = -(-K // block)
+    wt = np.zeros((N, nb * block), np.float32)
+    wt[:, :K] = w.T
+    wt = wt.reshape(N, nb, block)
+    peak = np.take_along_axis(wt, np.abs(wt).argmax(-1)[..., None], -1)[..., 0]
+    scale = (peak / np.float32(-128.0)).astype(np.float32)
+    inv = np.where(scale != 0, np.float32(1.0) / np.where(scale != 0, scale, 1.0), 0.0).astype(np.float32)
+    q = np.clip(np.rint(wt * inv[..., None]), -128, 127).astype(np.int16) + 128
+    return q.astype(np.uint8), scale.reshape(-1)
+
+
 def quantize_cell_products(path) -> int:
     """Rewrite the graph's ``[x ; h] @ W`` cell products as 8-bit ``MatMulNBits`` (block 32, int8 compute)."""
-    import logging
-
     import onnx
-    from onnxruntime.quantization.matmul_nbits_quantizer import DefaultWeightOnlyQuantConfig, MatMulNBitsQuantizer
+    from onnx import helper, numpy_helper
 
-    # the quantizer logs a line per graph node at INFO
-    logging.getLogger("onnxruntime.quantization.matmul_nbits_quantizer").setLevel(logging.WARNING)
     m = onnx.load(str(path))
-    inits = {i.name for i in m.graph.initializer}
-    mm = [n for n in m.graph.node if n.op_type == "MatMul"]
-    names = [n.name for n in mm if n.input[1] in inits and CELL_WEIGHT in n.input[1]]
-    cfg = DefaultWeightOnlyQuantConfig(block_size=CELL_BLOCK, is_symmetric=True, accuracy_level=4, bits=8)
-    q = MatMulNBitsQuantizer(m, algo_config=cfg, nodes_to_include=names,
-                             nodes_to_exclude=[n.name for n in mm if n.name not in names])
-    q.process()
-    out = q.model.model
-    got = sum(n.op_type == "MatMulNBits" for n in out.graph.node)
-    if got != len(names) or not names:
-        raise RuntimeError(f"{path}: expected {len(names)} cell products as MatMulNBits, got {got}")
-    onnx.save(out, str(path))
+    g = m.graph
+    inits = {i.name: i for i in g.initializer}
+    packed, nodes, got = {}, [], 0
+    for n in g.node:
+        if n.op_type != "MatMul" or n.input[1] not in inits or CELL_WEIGHT not in n.input[1]:
+            nodes.append(n)
+            continue
+        w = numpy_helper.to_array(inits[n.input[1]]).astype(np.float32)
+        if n.input[1] not in packed:  # the K diffusion steps share each layer's weights
+            B, sc = pack_matmul_nbits(w)
+            names = (f"{n.input[1]}_q8", f"{n.input[1]}_q8_scales")
+            g.initializer.extend([numpy_helper.from_array(B, names[0]), numpy_helper.from_array(sc, names[1])])
+            packed[n.input[1]] = names
+        nodes.append(helper.make_node("MatMulNBits", [n.input[0], *packed[n.input[1]]], list(n.output), f"{n.name}_q8",
+                                      domain="com.microsoft", K=w.shape[0], N=w.shape[1], bits=8, block_size=CELL_BLOCK,
+                                      accuracy_level=4))
+        got += 1
+    if not got:
+        raise RuntimeError(f"{path}: no cell products ({CELL_WEIGHT}*) to quantize")
+    del g.node[:]
+    g.node.extend(nodes)
+    keep = [i for i in g.initializer if i.name not in packed]  # the float32 cell weights are no longer read
+    del g.initializer[:]
+    g.initializer.extend(keep)
+    if not any(o.domain == "com.microsoft" for o in m.opset_import):
+        m.opset_import.append(helper.make_opsetid("com.microsoft", 1))
+    onnx.checker.check_model(m)
+    onnx.save(m, str(path))
     return got
