@@ -69,7 +69,7 @@ LSTM_WEIGHTS = ("int8", "fp32")
 
 
 def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fused_steps=(5,),
-                 lstm_weights: str = "int8") -> dict:
+                 lstm_weights: str = "int8", estimator_int8_min_bytes: int = ESTIMATOR_INT8_MIN_BYTES) -> dict:
     if lstm_weights not in LSTM_WEIGHTS:
         raise ValueError(f"lstm_weights: expected one of {LSTM_WEIGHTS}, got {lstm_weights!r}")
     out = Path(out)
@@ -101,7 +101,7 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
             samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps,
                                                              OPSET, w)})
             graphs.append(name)
-    if lstm_weights == "int8" and estimator_lstm_bytes(est) >= ESTIMATOR_INT8_MIN_BYTES:
+    if lstm_weights == "int8" and estimator_lstm_bytes(est) >= estimator_int8_min_bytes:
         export_estimator_step(est, out / "rotation_estimator_int8.onnx", OPSET)
         extra["estimator_int8"] = {"graph": "rotation_estimator_int8.onnx", "frames_per_call": 1}
         graphs.append("rotation_estimator_int8.onnx")

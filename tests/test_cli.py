@@ -97,5 +97,7 @@ def test_cli_errors(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
     r = _cli("simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "tcp://x")
     assert r.returncode == 2 and "expected pty, udp://HOST:PORT or file:PATH" in r.stderr
-    r = _cli("info")
-    assert r.returncode == 0 and "sha256_ok" in r.stdout
+    r = _cli("info", "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["model"]["precisions"] == ["fp32", "int8"] and "sampler_ddim5_int8.onnx" in info["model"]["sha256_ok"]

@@ -285,6 +285,9 @@ def posed_models(tiny_run, tmp_path_factory):
     for w in ("fp32", "int8"):
         export_model(m, root / w, {"test": True}, lstm_weights=w)
         out[w] = OrtModel.load(root / w, threads=1)
+    # with the 8-bit one-frame Rotation Estimator too (the tiny one is below the size that gets it by default)
+    export_model(m, root / "int8_re", {"test": True}, estimator_int8_min_bytes=0)
+    out["int8_re"] = OrtModel.load(root / "int8_re", threads=1)
     return out
 
 
@@ -378,3 +381,38 @@ def test_int8_sampler_is_per_frame_close_to_float32_and_batch_independent(posed_
             one = {k: (v[:, :, b : b + 1] if k in ("h0", "c0") else v[b : b + 1] if k != "damp" else v) for k, v in inp.items()}
             alone, ah, ac = _run_fused(m, one, 1.0)
             assert np.abs(alone[0] - got[b]).max() <= 1e-5 and np.abs(ah[:, :, 0] - h[:, :, b]).max() <= 1e-5, (B, b)
+
+
+def test_int8_estimator_graph_and_its_re_warm_spread_over_the_history_frames(posed_models, rng):
+    """The one-frame 8-bit Rotation Estimator: close to the float32 one; the Poser re-warms it for the next
+    segment over the history frames as they arrive, to the state a re-warm at the segment start gives."""
+    from udp_edge.poser import Poser, SensorFrame
+
+    q, f = posed_models["int8_re"], posed_models["fp32"]
+    assert q.estimator_per_frame and not f.estimator_per_frame
+    assert q.manifest["estimator_int8"] == {"graph": "rotation_estimator_int8.onnx", "frames_per_call": 1}
+    assert "rotation_estimator_int8.onnx" in verify(q.model_dir)
+    md = q.manifest["dims"]
+    feat, X = rng.normal(size=(2, 7, 145)) * 0.5, rng.normal(size=(2, 7, 6, 3)) * 0.3
+    z = np.zeros((md["estimator_layers"], 2, md["estimator_hidden"]), np.float32)
+    got, ref = q.run_estimator(feat, X, X, z, z), f.run_estimator(feat, X, X, z, z)
+    assert got[0].shape == ref[0].shape == (2, 7, 6, 3) and got[2].shape == ref[2].shape
+    assert 0 < np.abs(got[0] - ref[0]).max() <= 5e-2
+    seq = synthesize(generate("mix", seconds=2.5, seed=4), noise="uip", seed=2)
+    p = Poser(q, seed=1)
+    N, H = p.N, p.H
+    for i in range(N - 1):  # up to the last frame of the first segment
+        p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+    p.push(SensorFrame(seq.acc[N - 1], seq.ori[N - 1], seq.dist[N - 1], seq.mask[N - 1]))
+    st = p._st
+    hist = [np.stack([h[k] for h in st.hist_in[-H:]])[None] for k in range(3)]
+    z1 = np.zeros((md["estimator_layers"], 1, md["estimator_hidden"]), np.float32)
+    _, _, wh, wc = q.run_estimator(*hist, z1, z1)
+    assert st.warm_h is not None and np.abs(st.warm_h - wh).max() <= 1e-6 and np.abs(st.warm_c - wc).max() <= 1e-6
+    # push = estimate across segment starts, and estimate_batch = one at a time
+    a = Poser(q, seed=1).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    b = Poser(q, seed=1)
+    pushed = np.stack([b.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])).joints for i in range(len(seq))])
+    assert a.quality["segment_start"].sum() >= 2 and np.abs(pushed - a.joints).max() <= 1e-4
+    two = Poser(q, seed=1).estimate_batch([(seq.acc, seq.ori, seq.dist, seq.mask), (seq.acc[:70], seq.ori[:70], seq.dist[:70])])
+    assert np.abs(two[0].joints - a.joints).max() <= 1e-4

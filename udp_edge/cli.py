@@ -36,7 +36,8 @@ def _cmd_info(args) -> int:
     tr = man.get("training", {})
     info["model"] = {"dir": str(model_dir), "config": cfg["name"], "latent": cfg["latent"], "layers": cfg["layers"],
                      "segment": cfg["segment"], "history": cfg["history"], "diffusion_steps": cfg["diffusion_steps"],
-                     "trained_steps": tr.get("step"), "sha256_ok": {g: h[:12] for g, h in sums.items()}}
+                     "trained_steps": tr.get("step"), "sha256_ok": {g: h[:12] for g, h in sums.items()},
+                     "precisions": sorted({e.get("lstm_weights", "fp32") for e in man.get("samplers", [])} | {"fp32"})}
     if args.json:
         print(json.dumps(info, indent=2))
     else:

@@ -85,6 +85,7 @@ class OrtModel:
     model_dir: Path
     samplers: list = field(default_factory=list)  # [(manifest entry, session)] of the chosen precision
     precision: str = "fp32"
+    estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
 
     @classmethod
     def load(cls, model_dir=None, threads: int = 2, precision: str = "int8") -> "OrtModel":
@@ -114,7 +115,7 @@ class OrtModel:
         samplers = [(e, sess(e["graph"])) for e in entries if e.get("lstm_weights", "fp32") == precision]
         est = manifest["estimator_int8"]["graph"] if precision == "int8" and "estimator_int8" in manifest else GRAPHS[0]
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(est), sess(GRAPHS[1]),
-                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision)
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0])
 
     def fused_sampler(self, timesteps, t_start: int):
         """The fused sampler session for exactly these DDIM ``timesteps`` and guidance start, else None."""

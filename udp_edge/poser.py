@@ -71,6 +71,7 @@ class _Stream:
         self.last_t: float | None = None
         self.reprimed = False
         self.noise_block: tuple[int, np.ndarray] | None = None  # (block index, (NOISE_BLOCK, 1 or K + 1, 147))
+        self.warm_h = self.warm_c = None  # estimator re-warm for the next segment, advanced over its history frames
 
 
 class Poser:
@@ -435,6 +436,10 @@ def _start_segments(posers: list) -> None:
         st.ar = ar
         hists.append(np.broadcast_to(hist, (K, H, MOTION_DIM)))
         ars.append(float(ar))
+    ready = [p for p in warm if p._st.warm_h is not None]  # re-warmed frame by frame already (_advance_warm)
+    for p in ready:
+        p._st.re_h, p._st.re_c, p._st.warm_h, p._st.warm_c = p._st.warm_h, p._st.warm_c, None, None
+    warm = [p for p in warm if p not in ready]
     if warm:
         feat, X, Xb = (np.stack([np.stack([h[i] for h in p._st.hist_in[-H:]]) for p in warm]) for i in range(3))
         z = np.zeros((p0._st.re_shape[0], len(warm), p0._st.re_shape[2]), np.float32)
@@ -445,6 +450,32 @@ def _start_segments(posers: list) -> None:
     for j, p in enumerate(posers):  # (layers, B·K, L) -> this stream's (K, layers, 1, L)
         p._st.den_h = np.ascontiguousarray(np.swapaxes(h[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
         p._st.den_c = np.ascontiguousarray(np.swapaxes(c[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
+
+
+def _advance_warm(posers: list, feat: list, pre: list) -> None:
+    """Re-warm the Rotation Estimator for the next segment over the frames of this chunk that will be its
+    history (the last ``H`` of the segment), from a zero state at the first of them.
+
+    Only for the 8-bit one-frame estimator graph: there the re-warm costs one call per history frame, which
+    at a segment start would stall that frame (≈ 20 ms for the `paper` config); spread over the frames it is
+    the same arithmetic, call for call. The denoiser's history prefix cannot be spread this way: its history
+    translations are relative to the last history frame.
+    """
+    p0 = posers[0]
+    n, S, N, H = p0._st.n, len(feat[0]), p0.N, p0.H
+    i0 = max(0, N - H - n)
+    if n + S <= N - H or i0 >= S:
+        return
+    st = [p._st for p in posers]
+    if n <= N - H:  # the history window starts in this chunk
+        z = np.zeros((st[0].re_shape[0], len(posers), st[0].re_shape[2]), np.float32)
+        h0, c0 = z, z
+    else:
+        h0, c0 = np.concatenate([x.warm_h for x in st], 1), np.concatenate([x.warm_c for x in st], 1)
+    _, _, h, c = p0.model.run_estimator(np.stack([f[i0:] for f in feat]), np.stack([q[1].resolved[i0:] for q in pre]),
+                                        np.stack([q[1].mirrored[i0:] for q in pre]), h0, c0)
+    for j, x in enumerate(st):
+        x.warm_h, x.warm_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
 
 
 def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
@@ -464,6 +495,8 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     P, Pb, h, c = posers[0].model.run_estimator(np.stack(feat), np.stack([q[1].resolved for q in pre]),
                                                 np.stack([q[1].mirrored for q in pre]), np.concatenate([x.re_h for x in st], 1),
                                                 np.concatenate([x.re_c for x in st], 1))
+    if posers[0].model.estimator_per_frame:
+        _advance_warm(posers, feat, pre)
     out = []
     for j, (p, (x_imu, lay, m, tag_ok)) in enumerate(zip(posers, pre)):
         st[j].re_h, st[j].re_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
