@@ -170,7 +170,6 @@ def chain(j: int) -> list[int]:
 
 CHILDREN: dict[int, tuple[int, ...]] = {j: tuple(int(c) for c in np.nonzero(PARENTS == j)[0]) for j in range(NUM_JOINTS)}
 DEPTH = np.array([len(chain(j)) - 1 for j in range(NUM_JOINTS)])  # root 0
-_LEVELS = [np.nonzero(DEPTH == d)[0] for d in range(1, DEPTH.max() + 1)]
 
 
 def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None, offsets: np.ndarray = REST_OFFSETS):
@@ -193,18 +192,30 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None
     if root_pos is None:
         root_pos = offsets[..., 0, :]
     root_pos = np.broadcast_to(np.asarray(root_pos, dtype=np.float64), batch + (3,))
-    g = np.empty_like(local_rot)
-    p = np.empty(batch + (NUM_JOINTS, 3))
-    g[..., 0, :, :] = local_rot[..., 0, :, :]
-    p[..., 0, :] = root_pos
-    # One vectorised step per tree level (8) instead of per joint (23): the cost of a single frame is
-    # numpy's per-call overhead, not arithmetic.
-    for lv in _LEVELS:
-        par = PARENTS[lv]
-        gp = g[..., par, :, :]
-        g[..., lv, :, :] = gp @ local_rot[..., lv, :, :]
-        p[..., lv, :] = p[..., par, :] + (gp @ offsets[..., lv, :, None])[..., 0]
-    return g, p
+    # Homogeneous transforms composed by pointer jumping: ⌈log₂ 9⌉ = 4 batched products up the tree instead of
+    # one step per level (8); a single frame's cost is numpy's per-call overhead, not arithmetic.
+    T = np.zeros(batch + (NUM_JOINTS, 4, 4))
+    T[..., :3, :3] = local_rot
+    T[..., :3, 3] = offsets
+    T[..., 0, :3, 3] = root_pos
+    T[..., 3, 3] = 1.0
+    for anc, has in _JUMPS:
+        T = np.where(has, T[..., anc, :, :] @ T, T)
+    return T[..., :3, :3], T[..., :3, 3]
+
+
+def _jumps() -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per pointer-jumping round: each joint's 2^k-th ancestor and whether it has one ``(24, 1, 1)``."""
+    anc = np.where(PARENTS < 0, 0, PARENTS)
+    has = PARENTS >= 0
+    out = []
+    while has.any():
+        out.append((anc.copy(), has[:, None, None].copy()))
+        anc, has = anc[anc], has & has[anc]
+    return out
+
+
+_JUMPS = _jumps()
 
 
 def global_to_local(global_rot: np.ndarray) -> np.ndarray:
