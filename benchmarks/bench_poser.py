@@ -30,17 +30,24 @@ from udp_edge.synthesis import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8"):
+def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8", passes=3):
+    """``passes`` runs over the clip from a fresh stream (this VM's speed drifts by 10-40 %): p50 / p99 are
+    the medians over the passes, with the passes' lowest and highest p50; min / max over all frames."""
     p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
                    fused=fused, precision=precision)
-    ms = []
-    for i in range(frames):
-        t = time.perf_counter()
-        p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
-        ms.append((time.perf_counter() - t) * 1e3)
-    ms = np.array(ms[5:])
-    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(ms.max()),
-            "min_ms": float(ms.min())}
+    runs = []
+    for _ in range(passes):
+        p.reset()
+        ms = []
+        for i in range(frames):
+            t = time.perf_counter()
+            p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+            ms.append((time.perf_counter() - t) * 1e3)
+        runs.append(np.array(ms[5:]))
+    p50 = [float(np.percentile(r, 50)) for r in runs]
+    return {"p50_ms": float(np.median(p50)), "p99_ms": float(np.median([np.percentile(r, 99) for r in runs])),
+            "p50_ms_passes_min": min(p50), "p50_ms_passes_max": max(p50), "passes": passes,
+            "max_ms": float(max(r.max() for r in runs)), "min_ms": float(min(r.min() for r in runs))}
 
 
 def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):
@@ -173,7 +180,7 @@ def main(argv=None):
             for guided in (True, False):
                 key = f"{sampler}{steps}_{'guided' if guided else 'unguided'}"
                 n = a.frames if steps <= 10 else a.frames // 4
-                res[key] = {"streaming": streaming(mdir, seq, steps, sampler, guided, n),
+                res[key] = {"streaming": streaming(mdir, seq, steps, sampler, guided, n, passes=3 if steps <= 10 else 1),
                             "offline": offline(mdir, seq, steps, sampler, guided, repeats=3 if steps <= 10 else 1)}
                 print(name, key, json.dumps(res[key]), flush=True)
         # the fused per-frame graph against the per-step loop, and 1 vs 2 onnxruntime threads
