@@ -416,3 +416,37 @@ def test_int8_estimator_graph_and_its_re_warm_spread_over_the_history_frames(pos
     assert a.quality["segment_start"].sum() >= 2 and np.abs(pushed - a.joints).max() <= 1e-4
     two = Poser(q, seed=1).estimate_batch([(seq.acc, seq.ori, seq.dist, seq.mask), (seq.acc[:70], seq.ori[:70], seq.dist[:70])])
     assert np.abs(two[0].joints - a.joints).max() <= 1e-4
+
+
+@pytest.mark.parametrize("K", [64, 200])  # 200: not a multiple of the block, padded
+def test_pack_matmul_nbits_round_trip_and_onnxruntime_kernel(rng, K):
+    """8-bit packing: each block's peak maps to -128, every weight within half a step of its value (a value
+    near minus the peak clips to +127, one step), and onnxruntime's MatMulNBits on the packed operands =
+    x @ (dequantized W) up to the int8 activations."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from export.sampler_graph import CELL_BLOCK, pack_matmul_nbits
+
+    N = 48
+    w = rng.normal(size=(K, N)).astype(np.float32) * 0.1
+    w[:, 5] = 0.0  # an all-zero column
+    B, sc = pack_matmul_nbits(w)
+    nb = -(-K // CELL_BLOCK)
+    assert B.shape == (N, nb, CELL_BLOCK) and B.dtype == np.uint8 and sc.shape == (N * nb,)
+    deq = ((B.astype(np.float32) - 128.0) * sc.reshape(N, nb, 1)).reshape(N, -1)[:, :K].T
+    step = np.repeat(np.abs(sc.reshape(N, nb)), CELL_BLOCK, 1)[:, :K].T
+    err = np.abs(deq - w)
+    clipped = np.abs(w) > 127.5 * step
+    assert np.all(err[~clipped] <= 0.5 * step[~clipped] + 1e-7) and np.all(err <= step + 1e-7)
+    assert np.all(deq[:, 5] == 0)
+    assert np.all(B[np.arange(N) != 5].min(-1) == 0)  # the peak of every non-zero block is code 0 (-128)
+    node = helper.make_node("MatMulNBits", ["x", "B", "s"], ["y"], domain="com.microsoft", K=K, N=N, bits=8,
+                            block_size=CELL_BLOCK, accuracy_level=4)
+    g = helper.make_graph([node], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [None, K])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [None, N])],
+                          [numpy_helper.from_array(B, "B"), numpy_helper.from_array(sc, "s")])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("com.microsoft", 1)])
+    x = rng.normal(size=(3, K)).astype(np.float32)
+    y = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
+    ref = x @ deq
+    assert np.abs(y - ref).max() <= 2e-2 * np.abs(ref).max()
