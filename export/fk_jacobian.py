@@ -18,14 +18,14 @@ from udp_edge.skeleton import PARENTS, REST_OFFSETS, chain
 from .torch_math import forward_kinematics, rotation_6d_to_matrix
 
 
-_SKEW = torch.zeros(3, 9)
+SKEW = torch.zeros(3, 9)  # v @ SKEW = [v]× flattened; the one table of cross-product signs
 for _i, _j, _k, _sgn in ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0), (2, 0, 1, -1.0), (2, 1, 0, 1.0)):
-    _SKEW[_k, 3 * _i + _j] = _sgn  # skew(v)[i, j] = sgn · v[k]
+    SKEW[_k, 3 * _i + _j] = _sgn  # skew(v)[i, j] = sgn · v[k]
 
 
 def _skew(v: torch.Tensor) -> torch.Tensor:
     """``(..., 3) -> (..., 3, 3)`` cross-product matrices, as one MatMul (a lean ONNX graph)."""
-    return (v @ _SKEW.to(v.dtype)).reshape(v.shape[:-1] + (3, 3))
+    return (v @ SKEW.to(v.dtype)).reshape(v.shape[:-1] + (3, 3))
 
 
 def gram_schmidt_jacobian(d6: torch.Tensor) -> torch.Tensor:

@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import warnings
 from pathlib import Path
 
 import torch
@@ -37,6 +36,7 @@ from udp_edge.skeleton import Skeleton
 
 from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
+from .graph_io import export_graph
 from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
 from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, estimator_lstm_bytes, export_estimator_step, export_sampler
 
@@ -59,10 +59,7 @@ def load_run(run_dir: Path, checkpoint: str = "best") -> tuple[UDPModel, dict]:
 
 
 def _export(module, args, path, inputs, outputs, dynamic):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs, dynamic_axes=dynamic,
-                          opset_version=OPSET, dynamo=False)
+    export_graph(module, args, path, inputs, outputs, dynamic, OPSET)
 
 
 LSTM_WEIGHTS = ("int8", "fp32")

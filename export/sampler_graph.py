@@ -34,8 +34,10 @@ from torch import nn
 
 from udp_edge.diffusion import Schedule, ddim_timesteps
 from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
-from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain
+from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain, pointer_jumps
 
+from .fk_jacobian import SKEW
+from .graph_io import export_graph
 from .models import Denoiser
 from .torch_math import rotation_6d_to_matrix
 
@@ -94,18 +96,12 @@ class DistanceJacobian(nn.Module):
                 last[i, 3, :3] = torch.as_tensor(offsets[j], dtype=torch.float32)
         self.register_buffer("last", last, persistent=False)
         self.jumps = []  # per pointer-jumping round: the 2^k-th ancestor (identity where there is none)
-        anc = [pos[int(PARENTS[j])] if j != 0 else 0 for j in order]
-        has = [j != 0 for j in order]
-        rounds = max(1, int(np.ceil(np.log2(max(int(DEPTH[j]) for j in order) + 1))))
-        for k in range(rounds):
+        for k, (anc, has) in enumerate(pointer_jumps([pos[int(PARENTS[j])] if j != 0 else -1 for j in order])):
             v = torch.as_tensor(has, dtype=torch.float32)[:, None]
             self.register_buffer(f"jump_v{k}", v, persistent=False)
             self.register_buffer(f"jump_i{k}", (1.0 - v) * torch.eye(4).reshape(16), persistent=False)
-            self.jumps.append([a if h else 0 for a, h in zip(anc, has)])
-            anc, has = [anc[a] for a in anc], [h and has[a] for a, h in zip(anc, has)]
+            self.jumps.append(anc.tolist())
         self.sensor_pos = [pos[j] for j in placement.joints]
-        mount = torch.cat([torch.as_tensor(placement.offsets, dtype=torch.float32), torch.ones(6, 1)], 1)[:, None, :]
-        self.register_buffer("mount", mount, persistent=False)  # (6, 1, 4)
         combos = []  # (joint position, pair, sensor of the pair on the joint's chain, sign)
         for e, (a, b) in enumerate(PAIRS):
             for i, j in enumerate(order):
@@ -118,15 +114,16 @@ class DistanceJacobian(nn.Module):
         for n, (i, e, _, _) in enumerate(combos):
             where[e, i] = n
         self.dense_index = where.reshape(-1).tolist()
-        scatter = torch.zeros(J * 6, 147)  # Jacobian columns -> motion channels (root: none)
-        for i, j in enumerate(order):
-            if j != 0:
-                scatter[6 * i : 6 * i + 6, 6 * j : 6 * j + 6] = torch.eye(6)
+        scatter = sel.t().clone()  # Jacobian columns -> motion channels; the root (first) moves none
+        scatter[:6] = 0.0
         self.register_buffer("scatter", scatter, persistent=False)
         # constant-weight products: cross products and (3 × 6)-matrix-vector products as MatMul + Mul
-        cx = torch.zeros(3, 9), torch.zeros(3, 9), torch.zeros(9, 3)
-        for n, (i, j, k, sgn) in enumerate(((1, 2, 0, 1), (2, 1, 0, -1), (2, 0, 1, 1), (0, 2, 1, -1), (0, 1, 2, 1), (1, 0, 2, -1))):
-            cx[0][i, n], cx[1][j, n], cx[2][n, k] = 1.0, 1.0, float(sgn)  # (x × y)_k = Σ sgn x_i y_j
+        # (x × y)_i = Σ_j [x]×[i, j] y_j, the six terms x_k y_j of SKEW[k, 3i + j]
+        terms = sorted((int(i), int(k), int(j), float(SKEW[k, 3 * i + j]))
+                       for k, ij in SKEW.nonzero().tolist() for i, j in [divmod(ij, 3)])
+        cx = torch.zeros(3, 6), torch.zeros(3, 6), torch.zeros(6, 3)
+        for n, (i, k, j, sgn) in enumerate(terms):
+            cx[0][k, n], cx[1][j, n], cx[2][n, i] = 1.0, 1.0, sgn
         for n, t in enumerate(("cross_x", "cross_y", "cross_sum")):
             self.register_buffer(t, cx[n], persistent=False)
         self.register_buffer("vec_expand", torch.eye(3).repeat_interleave(6, 1), persistent=False)  # (3, 18)
@@ -136,11 +133,9 @@ class DistanceJacobian(nn.Module):
         self.register_buffer("mm_a", _expand((4, 4), (4, 4, 4), lambda i, m, k: (i, m)), persistent=False)
         self.register_buffer("mm_b", _expand((4, 4), (4, 4, 4), lambda i, m, k: (m, k)), persistent=False)
         self.register_buffer("mm_sum", _reduce((4, 4, 4), (4, 4), lambda i, m, k: (i, k)), persistent=False)
-        mount_x = torch.zeros(6, 16)  # [mount, 1] @ M_s as (M_s flattened * mount_x) @ row_sum
-        for s_ in range(6):
-            for m_ in range(4):
-                mount_x[s_, 4 * m_ : 4 * m_ + 4] = mount[s_, 0, m_]
-        self.register_buffer("mount_x", mount_x, persistent=False)
+        # [mount, 1] @ M_s as (M_s flattened * mount_x) @ row_sum, mount_x[s, 4m + k] = [mount, 1][s, m]
+        mount = torch.cat([torch.as_tensor(placement.offsets, dtype=torch.float32), torch.ones(6, 1)], 1)
+        self.register_buffer("mount_x", mount.repeat_interleave(4, 1), persistent=False)
         self.register_buffer("row_sum", torch.eye(4).repeat(4, 1)[:, :3].contiguous(), persistent=False)  # (16, 3)
         # Z[r, q] = Σ_k G[r, k] W[k, q] with G[r, k] = M[4k + r] (M holds Gᵀ) and W[k, q] = W[6k + q]
         self.register_buffer("gw_g", _expand((4, 4), (3, 3, 6), lambda r, k, q: (k, r)), persistent=False)
@@ -242,19 +237,12 @@ def estimator_lstm_bytes(est) -> int:
 
 def export_estimator_step(est, path, opset: int) -> None:
     """The Rotation Estimator as a one-frame graph with 8-bit LSTM products (same inputs and outputs)."""
-    import warnings
-
-    g = EstimatorStep(est).eval()
     B = 2
     h = torch.zeros(est.layers, B, est.hidden)
-    st = {1: "batch"}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(g, (torch.randn(B, 1, 145), torch.randn(B, 1, 6, 3), torch.randn(B, 1, 6, 3), h, h), str(path),
-                          opset_version=opset, dynamo=False, input_names=["feat", "X", "Xbar", "h0", "c0"],
-                          output_names=["P", "Pbar", "h", "c"],
-                          dynamic_axes={"feat": {0: "batch"}, "X": {0: "batch"}, "Xbar": {0: "batch"}, "h0": st, "c0": st,
-                                        "P": {0: "batch"}, "Pbar": {0: "batch"}, "h": st, "c": st})
+    b, st = {0: "batch"}, {1: "batch"}
+    export_graph(EstimatorStep(est).eval(), (torch.randn(B, 1, 145), torch.randn(B, 1, 6, 3), torch.randn(B, 1, 6, 3), h, h),
+                 path, ["feat", "X", "Xbar", "h0", "c0"], ["P", "Pbar", "h", "c"],
+                 {"feat": b, "X": b, "Xbar": b, "h0": st, "c0": st, "P": b, "Pbar": b, "h": st, "c": st}, opset)
     quantize_cell_products(path)
 
 
@@ -322,8 +310,6 @@ def _inverse_symbolic(g, x):
 
 def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset: int, lstm_weights: str = "int8") -> dict:
     """Write the fused graph for ``steps`` DDIM steps; returns its manifest entry (without sha256)."""
-    import warnings
-
     from torch.onnx import register_custom_op_symbolic
 
     register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
@@ -335,13 +321,9 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
             torch.full((B, S, 15), 1e-3), torch.tensor([0.5]), torch.ones(B))
     bs = {0: "batch"} if per_frame else {0: "batch", 1: "seq"}
     st = {2: "batch"}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(g, args, str(path), opset_version=opset, dynamo=False,
-                          input_names=["x_T", "cond", "h0", "c0", "dist", "pmask", "damping", "fraction", "scale"],
-                          output_names=["x0", "h", "c"], custom_opsets={INVERSE_DOMAIN: 1},
-                          dynamic_axes={"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs,
-                                        "scale": {0: "batch"}, "x0": bs, "h": st, "c": st})
+    export_graph(g, args, path, ["x_T", "cond", "h0", "c0", "dist", "pmask", "damping", "fraction", "scale"], ["x0", "h", "c"],
+                 {"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs, "scale": {0: "batch"},
+                  "x0": bs, "h": st, "c": st}, opset, custom_opsets={INVERSE_DOMAIN: 1})
     entry = {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "inputs": "udp-edge-sampler/2",
              "frames_per_call": 1 if per_frame else None, "lstm_weights": lstm_weights}
     if per_frame:

@@ -267,18 +267,12 @@ class Poser:
             t0 = time.perf_counter()
             sl = slice(pos, pos + S)
             ts = np.arange(pos, pos + S) / self.fps
-            chunks = _prepare_streams([streams[i] for i in active],
-                                      [(recs[i][0][sl], recs[i][1][sl], recs[i][2][sl], None if recs[i][3] is None else recs[i][3][sl])
-                                       for i in active], ts)
-            st = [streams[i]._st for i in active]
-            x, h, c = self.model.run_sampler(
-                self._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
-                np.concatenate([s_.den_h for s_ in st], 2), np.concatenate([s_.den_c for s_ in st], 2),
-                np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), self.damping, self.guidance,
-                np.full(len(active), self.scale))
+            group = [streams[i] for i in active]
+            chunks = _prepare_streams(group, [(recs[i][0][sl], recs[i][1][sl], recs[i][2][sl],
+                                               None if recs[i][3] is None else recs[i][3][sl]) for i in active], ts)
+            x = _sample_streams(group, chunks)
             for j, i in enumerate(active):
-                st[j].den_h, st[j].den_c = np.ascontiguousarray(h[:, :, j : j + 1]), np.ascontiguousarray(c[:, :, j : j + 1])
-                out = streams[i]._finish(chunks[j], x[j].astype(np.float64))
+                out = streams[i]._finish(chunks[j], x[j])
                 streams[i]._st.last_t = float(ts[-1])
                 parts[i].append(streams[i]._smooth(out))
             dt_ms = (time.perf_counter() - t0) * 1e3 / (S * len(active))
@@ -373,18 +367,11 @@ class Poser:
         """Everything before the sampler for frames within one segment (advances layout and estimator)."""
         return _prepare_streams([self], [(acc, ori, dist, mask)], ts)[0]
 
-    def _sample(self, c: "_Chunk") -> np.ndarray:
-        st = self._st
-        if self._fused is None:
-            return self._sample_steps(c.noise, c.cond, c.lay.dist, c.m)
-        x, st.den_h, st.den_c = self.model.run_sampler(self._fused, c.noise[None, :, 0], c.cond[None], st.den_h, st.den_c,
-                                                       c.dp[None], c.pm[None], self.damping, self.guidance, [self.scale])
-        return x[0].astype(np.float64)
-
     def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
         """Frames within one segment -> poses."""
         c = self._prepare(acc, ori, dist, mask, ts)
-        return self._finish(c, self._sample(c))
+        x = self._sample_steps(c.noise, c.cond, c.lay.dist, c.m) if self._fused is None else _sample_streams([self], [c])[0]
+        return self._finish(c, x)
 
     def _finish(self, c: "_Chunk", x: np.ndarray) -> PoseSequence:
         st, lay, m = self._st, c.lay, c.m
@@ -416,36 +403,57 @@ class Poser:
         return out
 
 
+def _join(states: list, axis: int) -> np.ndarray:
+    """Per-stream LSTM states (batch 1 along ``axis``) -> one batch for an onnxruntime call."""
+    return np.concatenate(states, axis)
+
+
+def _split(batch: np.ndarray, axis: int) -> list:
+    """One call's batched LSTM state -> each stream's own (batch 1 along ``axis``, contiguous)."""
+    return [np.ascontiguousarray(np.take(batch, [j], axis)) for j in range(batch.shape[axis])]
+
+
+def _sample_streams(posers: list, chunks: list) -> list:
+    """The fused sampler for streams at the same place in their segment, in one onnxruntime call per frame
+    for all of them; advances each stream's denoiser states -> each stream's x̂₀ ``(S, 147)``."""
+    p0, st = posers[0], [p._st for p in posers]
+    x, h, c = p0.model.run_sampler(p0._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
+                                   _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
+                                   np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), p0.damping,
+                                   p0.guidance, np.full(len(posers), p0.scale))
+    for x_, hj, cj in zip(st, _split(h, 2), _split(c, 2)):
+        x_.den_h, x_.den_c = hj, cj
+    return list(x.astype(np.float64))
+
+
 def _start_segments(posers: list) -> None:
     """Start a segment in each of these streams: history prefix of every diffusion step and the Rotation
     Estimator re-warmed over the history inputs, in one onnxruntime call each for all of them."""
     p0 = posers[0]
     model, K, H = p0.model, len(p0.timesteps), p0.H
-    hists, ars, warm = [], [], []
+    hists, ars, warm = [], [], []  # warm: streams whose estimator re-warms over their history now
     for p in posers:
         st = p._st
-        ar = len(st.hist_out) >= H
-        if ar:
+        st.ar = len(st.hist_out) >= H
+        if not st.ar:
+            hist = np.zeros((H, MOTION_DIM))
+            st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
+        else:
             st.origin = st.hist_out[-1][144:147] * [1.0, 0.0, 1.0]
             hist = np.stack(st.hist_out[-H:]).copy()
             hist[:, 144:147] -= st.origin
-            warm.append(p)
-        else:
-            hist = np.zeros((H, MOTION_DIM))
-            st.re_h = st.re_c = np.zeros(st.re_shape, np.float32)
-        st.ar = ar
+            if st.warm_h is None:
+                warm.append(st)
+            else:  # re-warmed frame by frame already (_advance_warm)
+                st.re_h, st.re_c, st.warm_h, st.warm_c = st.warm_h, st.warm_c, None, None
         hists.append(np.broadcast_to(hist, (K, H, MOTION_DIM)))
-        ars.append(float(ar))
-    ready = [p for p in warm if p._st.warm_h is not None]  # re-warmed frame by frame already (_advance_warm)
-    for p in ready:
-        p._st.re_h, p._st.re_c, p._st.warm_h, p._st.warm_c = p._st.warm_h, p._st.warm_c, None, None
-    warm = [p for p in warm if p not in ready]
+        ars.append(float(st.ar))
     if warm:
-        feat, X, Xb = (np.stack([np.stack([h[i] for h in p._st.hist_in[-H:]]) for p in warm]) for i in range(3))
+        feat, X, Xb = (np.stack([np.stack([h[i] for h in st.hist_in[-H:]]) for st in warm]) for i in range(3))
         z = np.zeros((p0._st.re_shape[0], len(warm), p0._st.re_shape[2]), np.float32)
         _, _, h, c = model.run_estimator(feat, X, Xb, z, z)
-        for j, p in enumerate(warm):
-            p._st.re_h, p._st.re_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
+        for st, hj, cj in zip(warm, _split(h, 1), _split(c, 1)):
+            st.re_h, st.re_c = hj, cj
     h, c = model.run_prefix(np.tile(p0.timesteps, len(posers)), np.concatenate(hists), np.repeat(ars, K))
     for j, p in enumerate(posers):  # (layers, B·K, L) -> this stream's (K, layers, 1, L)
         p._st.den_h = np.ascontiguousarray(np.swapaxes(h[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
@@ -471,11 +479,11 @@ def _advance_warm(posers: list, feat: list, pre: list) -> None:
         z = np.zeros((st[0].re_shape[0], len(posers), st[0].re_shape[2]), np.float32)
         h0, c0 = z, z
     else:
-        h0, c0 = np.concatenate([x.warm_h for x in st], 1), np.concatenate([x.warm_c for x in st], 1)
+        h0, c0 = _join([x.warm_h for x in st], 1), _join([x.warm_c for x in st], 1)
     _, _, h, c = p0.model.run_estimator(np.stack([f[i0:] for f in feat]), np.stack([q[1].resolved[i0:] for q in pre]),
                                         np.stack([q[1].mirrored[i0:] for q in pre]), h0, c0)
-    for j, x in enumerate(st):
-        x.warm_h, x.warm_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
+    for x, hj, cj in zip(st, _split(h, 1), _split(c, 1)):
+        x.warm_h, x.warm_c = hj, cj
 
 
 def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
@@ -493,13 +501,14 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, _, _ in pre]
     st = [p._st for p in posers]
     P, Pb, h, c = posers[0].model.run_estimator(np.stack(feat), np.stack([q[1].resolved for q in pre]),
-                                                np.stack([q[1].mirrored for q in pre]), np.concatenate([x.re_h for x in st], 1),
-                                                np.concatenate([x.re_c for x in st], 1))
+                                                np.stack([q[1].mirrored for q in pre]), _join([x.re_h for x in st], 1),
+                                                _join([x.re_c for x in st], 1))
     if posers[0].model.estimator_per_frame:
         _advance_warm(posers, feat, pre)
+    for x, hj, cj in zip(st, _split(h, 1), _split(c, 1)):
+        x.re_h, x.re_c = hj, cj
     out = []
     for j, (p, (x_imu, lay, m, tag_ok)) in enumerate(zip(posers, pre)):
-        st[j].re_h, st[j].re_c = np.ascontiguousarray(h[:, j : j + 1]), np.ascontiguousarray(c[:, j : j + 1])
         cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
         dp = np.where(pm, np.nan_to_num(lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]]), 0.0)

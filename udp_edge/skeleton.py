@@ -200,22 +200,25 @@ def forward_kinematics(local_rot: np.ndarray, root_pos: np.ndarray | None = None
     T[..., 0, :3, 3] = root_pos
     T[..., 3, 3] = 1.0
     for anc, has in _JUMPS:
-        T = np.where(has, T[..., anc, :, :] @ T, T)
+        T = np.where(has[:, None, None], T[..., anc, :, :] @ T, T)
     return T[..., :3, :3], T[..., :3, 3]
 
 
-def _jumps() -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per pointer-jumping round: each joint's 2^k-th ancestor and whether it has one ``(24, 1, 1)``."""
-    anc = np.where(PARENTS < 0, 0, PARENTS)
-    has = PARENTS >= 0
+def pointer_jumps(parents: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Rounds of pointer jumping over a tree ``parents (J,)`` (−1 at the root): per round k, each node's
+    2^k-th ancestor (0 where there is none) and whether it has one. Composing ``A_j ← A_anc(j) · A_j`` over
+    the rounds turns local transforms into global ones in ⌈log₂(depth + 1)⌉ batched steps."""
+    parents = np.asarray(parents)
+    anc = np.where(parents < 0, 0, parents)
+    has = parents >= 0
     out = []
     while has.any():
-        out.append((anc.copy(), has[:, None, None].copy()))
+        out.append((np.where(has, anc, 0), has.copy()))
         anc, has = anc[anc], has & has[anc]
     return out
 
 
-_JUMPS = _jumps()
+_JUMPS = pointer_jumps(PARENTS)
 
 
 def global_to_local(global_rot: np.ndarray) -> np.ndarray:
