@@ -1,6 +1,7 @@
 """Poser speed on 2 cores (onnxruntime intra-op threads = 2), side by side with a reference-style run.
 
-    taskset -c 0,1 python benchmarks/bench_poser.py --model udp_edge/models/default [--paper] [--json out.json]
+    taskset -c 0,1 python benchmarks/bench_poser.py --model udp_edge/models/default --run runs/edge \
+        [--paper] [--targets-only] [--smpl SMPL_NEUTRAL.npz] [--json out.json]
 
 Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
@@ -8,8 +9,10 @@ Measures, on the same synthesized clip and the same weights:
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads;
 * the same DDIM-5 guided streaming and offline runs with the model's float32 sequence graphs
   (``precision='fp32'``) against its default 8-bit per-frame ones;
-* reference-style procedure (spec §3.3/§10): 170-frame chunks, DDPM 50, torch eager, batch 1, x̂₀ guidance
-  by autograd for t ≤ 20; its latency is the chunk length plus the chunk's compute.
+* reference-style procedure (``export.reference``, spec §3.3/§7.3/§10; needs the torch weights, ``--run``):
+  170-frame chunks, DDPM 50, torch eager, batch 1, x̂₀ guidance by autograd for t ≤ 20 through full-mesh
+  skinning as the authors' code (SMPL's size: a stand-in mesh, or ``--smpl``) and, side by side, through the
+  6 sensor points only; its latency is the chunk length plus the chunk's compute.
 ``--paper`` adds the ``paper`` config (512 × 2 denoiser, 512 × 3 estimator) with untrained weights.
 """
 from __future__ import annotations
@@ -31,8 +34,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8", passes=3):
-    """``passes`` runs over the clip from a fresh stream (this VM's speed drifts by 10-40 %): p50 / p99 are
-    the medians over the passes, with the passes' lowest and highest p50; min / max over all frames."""
+    """``passes`` runs over the clip from a fresh stream (this VM's speed drifts by 10-40 %): p50 / p99 / mean
+    are the medians over the passes, with the passes' lowest and highest p50; min / max over all frames. The
+    mean includes the segment starts: it is the compute per frame of a long stream."""
     p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
                    fused=fused, precision=precision)
     runs = []
@@ -46,6 +50,7 @@ def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=T
         runs.append(np.array(ms[5:]))
     p50 = [float(np.percentile(r, 50)) for r in runs]
     return {"p50_ms": float(np.median(p50)), "p99_ms": float(np.median([np.percentile(r, 99) for r in runs])),
+            "mean_ms": float(np.median([r.mean() for r in runs])),
             "p50_ms_passes_min": min(p50), "p50_ms_passes_max": max(p50), "passes": passes,
             "max_ms": float(max(r.max() for r in runs)), "min_ms": float(min(r.min() for r in runs))}
 
@@ -77,59 +82,97 @@ def offline_batch(model_dir, seqs, guided, repeats=3, workers=1, precision="int8
             "max": float(max(r))}
 
 
-def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2):
-    """Torch eager, batch 1, DDPM over 170-frame chunks with the full-window denoiser (prefix recomputed)."""
+def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2, guidance="mesh", mesh=None):
+    """The authors' procedure (``export.reference``): torch eager, batch 1, DDPM over 170-frame chunks with the
+    whole-window denoiser, guidance by autograd through full-mesh skinning (``guidance='mesh'``) or the 6 sensor
+    points only (``'sensors'``). Whole-sequence preprocessing (layout, x_imu) is done before and not timed."""
     import torch
 
-    from export.fk_jacobian import FKJacobian
-    from udp_edge.diffusion import Schedule
-    from udp_edge.features import estimator_input, imu_features
+    from export.reference import reference_sample
+    from udp_edge.features import imu_features
     from udp_edge.layout import spatial_layout
 
     torch.set_num_threads(2)
-    model = run_or_model.eval()
-    sch = Schedule.linear_alpha_bar(T)
     lay = spatial_layout(seq.dist, seq.mask)
     x_imu = imu_features(seq.acc, seq.ori, lay.dist)
-    feat = estimator_input(x_imu, lay.resolved, lay.mirrored, np.float64(1.0))
-    fk = FKJacobian()
-    H = model.cfg.history
-    times = []
-    gen = torch.Generator().manual_seed(0)
-    for c in range(chunks):
-        sl = slice(c * chunk, (c + 1) * chunk)
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            f = torch.as_tensor(feat[sl][None], dtype=torch.float32)
-            X = torch.as_tensor(lay.resolved[sl][None], dtype=torch.float32)
-            Xb = torch.as_tensor(lay.mirrored[sl][None], dtype=torch.float32)
-            h0 = torch.zeros(model.estimator.layers, 1, model.estimator.hidden)
-            P, Pb, _, _ = model.estimator(f, X, Xb, h0, h0)
-            from export.models import condition as tcond
-            cond = tcond(torch.as_tensor(x_imu[sl][None], dtype=torch.float32), P, Pb, torch.ones(1))
-        hist = torch.zeros(1, H, 147)
-        ar = torch.tensor([float(c > 0)])
-        x = torch.randn(1, chunk, 147, generator=gen)
-        d = torch.as_tensor(np.nan_to_num(lay.dist[sl]), dtype=torch.float32)
-        for t in range(T - 1, -1, -1):
-            tt = torch.tensor([t])
-            with torch.no_grad():
-                x0 = model.denoiser(x, cond, tt, hist, ar)
-            mu = sch.c1[t] * x0 + sch.c2[t] * x
-            if guided and 0 < t <= 20:
-                leaf = x0.detach().requires_grad_(True)
-                ps, _ = fk(leaf[0, :, :144], torch.ones(chunk, 1))
-                dh = (ps[:, :, None] - ps[:, None]).norm(dim=-1)
-                loss = ((dh - d) ** 2).sum()
-                g = -torch.autograd.grad(loss, leaf)[0]
-                g[..., :6] = 0
-                g[..., 144:] = 0
-                mu = mu + 800.0 * sch.posterior_var[t] * g
-            x = mu + (float(np.sqrt(sch.posterior_var[t])) * torch.randn(x.shape, generator=gen) if t > 0 else 0.0)
-        times.append(time.perf_counter() - t0)
-    per_frame_ms = np.array(times) / chunk * 1e3
-    return {"chunk_compute_s_median": float(np.median(times)), "per_frame_compute_ms": float(np.median(per_frame_ms)),
+    r = reference_sample(run_or_model, x_imu, lay.resolved, lay.mirrored, lay.dist, chunk=chunk, T=T, guided=guided,
+                         guidance=guidance, mesh=mesh, chunks=chunks)
+    times = r["chunk_s"]
+    return {"guidance": guidance if guided else "none", "chunks": int(len(times)),
+            "chunk_compute_s_median": float(np.median(times)), "chunk_compute_s_min": float(times.min()),
+            "chunk_compute_s_max": float(times.max()), "per_frame_compute_ms": float(np.median(times) / chunk * 1e3),
             "latency_worst_s": float(chunk / 60.0 + max(times)), "latency_mean_s": float(chunk / 2 / 60.0 + np.median(times))}
+
+
+def _batch_recordings():
+    """16 independent 12 s recordings for the batched offline rows."""
+    return [synthesize(generate(k, seconds=12, seed=10 + i), noise="uip", seed=i)
+            for i, k in enumerate(["walk", "mix", "arms", "squat", "turn", "mix", "walk", "arms"] * 2)]
+
+
+def _put(res: dict, key: str, row: dict) -> None:
+    res[key] = row
+    print(key, json.dumps(row), flush=True)
+
+
+def target_rows(res, mdir, seq, frames):
+    """Only the rows the runtime targets are stated on (``--targets-only``)."""
+    _put(res, "ddim5_guided", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames)})
+    _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
+    _put(res, "ddim5_guided_batch16_2workers_fp32",
+         {"offline": offline_batch(mdir, _batch_recordings(), True, workers=2, precision="fp32")})
+
+
+def sweep_rows(res, mdir, seq, frames):
+    """DDIM 5/10/25 and DDPM 50, guided and not, streaming and offline."""
+    for sampler, steps in (("ddim", 5), ("ddim", 10), ("ddim", 25), ("ddpm", 50)):
+        for guided in (True, False):
+            n = frames if steps <= 10 else frames // 4
+            reps = 3 if steps <= 10 else 1
+            _put(res, f"{sampler}{steps}_{'guided' if guided else 'unguided'}",
+                 {"streaming": streaming(mdir, seq, steps, sampler, guided, n, passes=reps),
+                  "offline": offline(mdir, seq, steps, sampler, guided, repeats=reps)})
+
+
+def full_rows(res, mdir, seq, frames):
+    """Besides the sweep: the per-step loop, 1 vs 2 onnxruntime threads, batched offline, and the same weights
+    through the float32 sequence graphs (``precision='fp32'``), side by side."""
+    batch = _batch_recordings()
+    _put(res, "ddim5_guided_loop", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, fused=False),
+                                    "offline": offline(mdir, seq, 5, "ddim", True, fused=False)})
+    _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
+    _put(res, "ddim5_unguided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", False, frames, threads=1)})
+    _put(res, "ddim5_guided_batch16", {"offline": offline_batch(mdir, batch, True)})
+    _put(res, "ddim5_unguided_batch16", {"offline": offline_batch(mdir, batch, False)})
+    _put(res, "ddim5_guided_batch16_2workers", {"offline": offline_batch(mdir, batch, True, workers=2)})
+    _put(res, "ddim5_guided_loop_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1,
+                                                                   fused=False)})
+    _put(res, "ddim5_guided_1thread_fp32", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1,
+                                                                   precision="fp32"),
+                                            "offline": offline(mdir, seq, 5, "ddim", True, precision="fp32")})
+    _put(res, "ddim5_guided_batch16_fp32", {"offline": offline_batch(mdir, batch, True, precision="fp32")})
+    _put(res, "ddim5_guided_batch16_2workers_fp32",
+         {"offline": offline_batch(mdir, batch, True, workers=2, precision="fp32")})
+
+
+def ratios(ref: dict, res: dict) -> dict:
+    """Reference-style compute and latency over this run's rows (all measured in the same process)."""
+    per_frame = lambda row: 1e3 / res[row]["offline"]["frames_per_s_median"]  # noqa: E731
+    s5, s1 = res["ddim5_guided"]["streaming"], res["ddim5_guided_1thread"]["streaming"]
+    out = {"latency_x": ref["latency_mean_s"] * 1e3 / s5["p50_ms"],
+           # the reference's compute per frame is a chunk's total / 170: compare it with the streaming mean
+           "compute_per_frame_x": ref["per_frame_compute_ms"] / s5["mean_ms"],
+           "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["mean_ms"],
+           "compute_per_frame_x_1thread_p50": ref["per_frame_compute_ms"] / s1["p50_ms"],
+           "compute_per_frame_x_1thread_p99": ref["per_frame_compute_ms"] / s1["p99_ms"]}
+    for row in ("ddim5_guided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_batch16_2workers_fp32"):
+        if row in res:
+            out["compute_per_frame_x_offline_" + row.removeprefix("ddim5_guided_")] = ref["per_frame_compute_ms"] / per_frame(row)
+    if "ddpm50_guided" in res:
+        out["compute_per_frame_x_same_sampler_ddpm50"] = ref["per_frame_compute_ms"] / res["ddpm50_guided"]["streaming"]["mean_ms"]
+    if "ddim5_guided_1thread_fp32" in res:
+        out["int8_vs_fp32_streaming_p50_x"] = res["ddim5_guided_1thread_fp32"]["streaming"]["p50_ms"] / s1["p50_ms"]
+    return out
 
 
 def export_untrained(cfg_name):
@@ -163,7 +206,16 @@ def main(argv=None):
     ap.add_argument("--paper", action="store_true")
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--smpl", default=None, help="SMPL model .npz (smplx layout) for the reference's full-mesh guidance "
+                    "(default: a stand-in mesh of SMPL's size, export.reference.stand_in_mesh)")
+    ap.add_argument("--targets-only", action="store_true",
+                    help="only the rows the runtime targets are stated on (DDIM-5 guided) and the reference")
     a = ap.parse_args(argv)
+    mesh = None
+    if a.smpl:
+        from export.reference import load_smpl_npz
+
+        mesh = load_smpl_npz(a.smpl)
     seq = synthesize(generate("mix", seconds=12, seed=3), noise="uip", seed=1)
     models = {"edge": (a.model, None)}
     if a.run:
@@ -176,54 +228,19 @@ def main(argv=None):
     out = {"cpu_affinity": sorted(os.sched_getaffinity(0)), "ort_threads": 2, "clip_frames": len(seq)}
     for name, (mdir, tmodel) in models.items():
         res = {}
-        for sampler, steps in (("ddim", 5), ("ddim", 10), ("ddim", 25), ("ddpm", 50)):
-            for guided in (True, False):
-                key = f"{sampler}{steps}_{'guided' if guided else 'unguided'}"
-                n = a.frames if steps <= 10 else a.frames // 4
-                res[key] = {"streaming": streaming(mdir, seq, steps, sampler, guided, n, passes=3 if steps <= 10 else 1),
-                            "offline": offline(mdir, seq, steps, sampler, guided, repeats=3 if steps <= 10 else 1)}
-                print(name, key, json.dumps(res[key]), flush=True)
-        # the fused per-frame graph against the per-step loop, and 1 vs 2 onnxruntime threads
-        res["ddim5_guided_loop"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, fused=False),
-                                    "offline": offline(mdir, seq, 5, "ddim", True, fused=False)}
-        res["ddim5_guided_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1)}
-        res["ddim5_unguided_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", False, a.frames, threads=1)}
-        batch = [synthesize(generate(k, seconds=12, seed=10 + i), noise="uip", seed=i)
-                 for i, k in enumerate(["walk", "mix", "arms", "squat", "turn", "mix", "walk", "arms"] * 2)]
-        res["ddim5_guided_batch16"] = {"offline": offline_batch(mdir, batch, True)}
-        res["ddim5_unguided_batch16"] = {"offline": offline_batch(mdir, batch, False)}
-        res["ddim5_guided_batch16_2workers"] = {"offline": offline_batch(mdir, batch, True, workers=2)}
-        res["ddim5_guided_loop_1thread"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1,
-                                                                   fused=False)}
-        extra = ["ddim5_guided_loop", "ddim5_guided_1thread", "ddim5_unguided_1thread", "ddim5_guided_batch16",
-                 "ddim5_unguided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_loop_1thread"]
-        # the same weights through the float32 sequence graphs (precision='fp32'), side by side
-        res["ddim5_guided_1thread_fp32"] = {"streaming": streaming(mdir, seq, 5, "ddim", True, a.frames, threads=1, precision="fp32"),
-                                            "offline": offline(mdir, seq, 5, "ddim", True, precision="fp32")}
-        res["ddim5_guided_batch16_fp32"] = {"offline": offline_batch(mdir, batch, True, precision="fp32")}
-        res["ddim5_guided_batch16_2workers_fp32"] = {"offline": offline_batch(mdir, batch, True, workers=2, precision="fp32")}
-        extra += ["ddim5_guided_1thread_fp32", "ddim5_guided_batch16_fp32", "ddim5_guided_batch16_2workers_fp32"]
-        for k in extra:
-            print(name, k, json.dumps(res[k]), flush=True)
+        print(f"== {name}", flush=True)
+        if a.targets_only:
+            target_rows(res, mdir, seq, a.frames)
+        else:
+            sweep_rows(res, mdir, seq, a.frames)
+            full_rows(res, mdir, seq, a.frames)
         if tmodel is not None:
-            ref = reference_style(tmodel, seq)
-            res["reference_style_ddpm50_torch_b1"] = ref
-            s5 = res["ddim5_guided"]["streaming"]
-            s1 = res["ddim5_guided_1thread"]["streaming"]
-            res["ratios_vs_reference"] = {
-                "latency_x": ref["latency_mean_s"] * 1e3 / s5["p50_ms"],
-                "compute_per_frame_x": ref["per_frame_compute_ms"] / s5["p50_ms"],
-                "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["p50_ms"],
-                "compute_per_frame_x_offline_batch": ref["per_frame_compute_ms"]
-                / (1e3 / res["ddim5_guided_batch16"]["offline"]["frames_per_s_median"]),
-                "compute_per_frame_x_offline_batch_2workers": ref["per_frame_compute_ms"]
-                / (1e3 / res["ddim5_guided_batch16_2workers"]["offline"]["frames_per_s_median"]),
-                "compute_per_frame_x_offline_batch_2workers_fp32": ref["per_frame_compute_ms"]
-                / (1e3 / res["ddim5_guided_batch16_2workers_fp32"]["offline"]["frames_per_s_median"]),
-                "compute_per_frame_x_same_sampler_ddpm50": ref["per_frame_compute_ms"] / res["ddpm50_guided"]["streaming"]["p50_ms"],
-                "int8_vs_fp32_streaming_p50_x": res["ddim5_guided_1thread_fp32"]["streaming"]["p50_ms"] / s1["p50_ms"],
-            }
-            print(name, "reference", json.dumps(ref), json.dumps(res["ratios_vs_reference"]), flush=True)
+            # the authors' full-mesh guidance, and the same procedure guiding only the 6 sensor points
+            for suffix, guidance in (("", "mesh"), ("_sensors", "sensors")):
+                ref = reference_style(tmodel, seq, guidance=guidance, mesh=mesh)
+                res["reference_style_ddpm50_torch_b1" + suffix] = ref
+                res["ratios_vs_reference" + suffix] = ratios(ref, res)
+                print("reference" + suffix, json.dumps(ref), json.dumps(res["ratios_vs_reference" + suffix]), flush=True)
         out[name] = res
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1))
