@@ -203,7 +203,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=str(ROOT / "udp_edge" / "models" / "default"))
     ap.add_argument("--run", default=None, help="training run dir of --model (for the torch reference-style run)")
-    ap.add_argument("--paper", action="store_true")
+    ap.add_argument("--paper", action="store_true", help="also the paper-size config, untrained (speed only)")
+    ap.add_argument("--paper-only", action="store_true", help="only the paper-size config")
     ap.add_argument("--frames", type=int, default=400)
     ap.add_argument("--json", default=None)
     ap.add_argument("--smpl", default=None, help="SMPL model .npz (smplx layout) for the reference's full-mesh guidance "
@@ -217,12 +218,12 @@ def main(argv=None):
 
         mesh = load_smpl_npz(a.smpl)
     seq = synthesize(generate("mix", seconds=12, seed=3), noise="uip", seed=1)
-    models = {"edge": (a.model, None)}
-    if a.run:
+    models = {} if a.paper_only else {"edge": (a.model, None)}
+    if a.run and not a.paper_only:
         from export.onnx import load_run
 
         models["edge"] = (a.model, load_run(Path(a.run))[0])
-    if a.paper:
+    if a.paper or a.paper_only:
         tm, d = export_untrained("paper")
         models["paper"] = (d, tm)
     out = {"cpu_affinity": sorted(os.sched_getaffinity(0)), "ort_threads": 2, "clip_frames": len(seq)}

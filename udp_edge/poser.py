@@ -303,7 +303,8 @@ class Poser:
         """Hold invalid tag samples, build layout and x_imu for ``S`` frames."""
         st = self._st
         a_ok = np.all(np.isfinite(acc), -1)
-        o_ok = np.all(np.isfinite(ori), (-1, -2)) & (np.abs(np.linalg.det(np.nan_to_num(ori)) - 1.0) < 0.1)
+        o_fin = np.isfinite(ori)
+        o_ok = np.all(o_fin, (-1, -2)) & (np.abs(np.linalg.det(np.where(o_fin, ori, 0.0)) - 1.0) < 0.1)
         tag_ok = a_ok & o_ok
         acc = forward_fill(np.where(tag_ok[..., None], acc, 0.0), tag_ok[..., None].repeat(3, -1), st.last_acc)
         ori = forward_fill(np.where(tag_ok[..., None, None], ori, 0.0),
@@ -383,7 +384,7 @@ class Poser:
         sensors = out.sensors
         dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
         n_valid = m.sum((1, 2))
-        resid_sum = np.where(m, np.abs(dh - np.nan_to_num(lay.dist)), 0.0).sum((1, 2))
+        resid_sum = np.where(m, np.abs(dh - lay.dist), 0.0).sum((1, 2))
         resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
         # bookkeeping
         st.hist_out.extend(out_vec)
@@ -405,11 +406,13 @@ class Poser:
 
 def _join(states: list, axis: int) -> np.ndarray:
     """Per-stream LSTM states (batch 1 along ``axis``) -> one batch for an onnxruntime call."""
-    return np.concatenate(states, axis)
+    return states[0] if len(states) == 1 else np.concatenate(states, axis)
 
 
 def _split(batch: np.ndarray, axis: int) -> list:
     """One call's batched LSTM state -> each stream's own (batch 1 along ``axis``, contiguous)."""
+    if batch.shape[axis] == 1:  # streaming: onnxruntime's output is a fresh array already
+        return [batch]
     return [np.ascontiguousarray(np.take(batch, [j], axis)) for j in range(batch.shape[axis])]
 
 
@@ -511,7 +514,7 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     for j, (p, (x_imu, lay, m, tag_ok)) in enumerate(zip(posers, pre)):
         cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
-        dp = np.where(pm, np.nan_to_num(lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]]), 0.0)
+        dp = np.where(pm, lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)  # completed distances: finite
         out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts, pm, dp))
     return out
 

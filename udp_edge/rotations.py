@@ -122,17 +122,20 @@ def rotation_6d_to_matrix(d6: np.ndarray) -> np.ndarray:
     """
     d6 = np.asarray(d6, dtype=np.float64)
     a, b = d6[..., 0:3], d6[..., 3:6]
-    na = np.linalg.norm(a, axis=-1, keepdims=True)
-    ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), a.shape)
-    ey = np.broadcast_to(np.array([0.0, 1.0, 0.0]), a.shape)
-    c0 = np.where(na > _EPS, a / np.maximum(na, _EPS), ex)
-    b = b - np.sum(c0 * b, -1, keepdims=True) * c0
-    nb = np.linalg.norm(b, axis=-1, keepdims=True)
-    if np.all(nb > _EPS):  # the usual case: no fallback axis needed
+    na = np.sqrt(np.sum(a * a, -1, keepdims=True))
+    if np.all(na > _EPS):  # the usual case: no fallback axes needed (and no broadcast constants to build)
+        c0 = a / na
+        b = b - np.sum(c0 * b, -1, keepdims=True) * c0
+        nb = np.sqrt(np.sum(b * b, -1, keepdims=True))
+    else:
+        c0 = np.where(na > _EPS, a / np.maximum(na, _EPS), np.array([1.0, 0.0, 0.0]))
+        b = b - np.sum(c0 * b, -1, keepdims=True) * c0
+        nb = np.sqrt(np.sum(b * b, -1, keepdims=True))
+    if np.all(nb > _EPS):
         c1 = b / nb
     else:
         # Fallback second axis: whichever of y/x is least parallel to c0.
-        alt = np.where(np.abs(c0[..., 1:2]) < 0.9, ey, ex)
+        alt = np.where(np.abs(c0[..., 1:2]) < 0.9, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
         alt = alt - np.sum(c0 * alt, -1, keepdims=True) * c0
         c1 = np.where(nb > _EPS, b / np.maximum(nb, _EPS), _normalize(alt))
     # c0 × c1, written out (np.cross costs more than the arithmetic for small batches)
