@@ -1,4 +1,6 @@
 """The authors' procedure used as the benchmarks' baseline: full-mesh skinning guidance, SMPL .npz loading."""
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -99,3 +101,20 @@ def test_reference_sample_runs_chunks_with_history_and_both_guidance_modes(tiny_
     assert np.median(np.abs(a["x"] - c["x"])) > 0.05  # guidance does act
     with pytest.raises(ValueError, match="guidance: expected 'mesh' or 'sensors', got 'smpl'"):
         reference_sample(model, x_imu, lay.resolved, lay.mirrored, lay.dist, guidance="smpl", **kw)
+
+
+def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(tiny_run, tmp_path, capsys):
+    from udp_edge.cli import main
+
+    assert main(["bench", "--model", str(tiny_run["model_dir"]), "--run", str(tiny_run["run"]), "--targets-only",
+                 "--frames", "30", "--json", str(tmp_path / "b.json")]) == 0
+    r = json.loads((tmp_path / "b.json").read_text())["edge"]
+    assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_batch16_2workers_fp32",
+                      "reference_style_ddpm50_torch_b1", "ratios_vs_reference",
+                      "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors"}
+    ref, s1 = r["reference_style_ddpm50_torch_b1"], r["ddim5_guided_1thread"]["streaming"]
+    assert ref["guidance"] == "mesh" and r["reference_style_ddpm50_torch_b1_sensors"]["guidance"] == "sensors"
+    assert ref["per_frame_compute_ms"] == pytest.approx(ref["chunk_compute_s_median"] / 170 * 1e3)
+    assert r["ratios_vs_reference"]["compute_per_frame_x_1thread"] == pytest.approx(ref["per_frame_compute_ms"] / s1["mean_ms"])
+    assert s1["passes"] == 3 and s1["min_ms"] <= s1["p50_ms"] <= s1["p99_ms"] <= s1["max_ms"]
+    assert "reference_sensors {" in capsys.readouterr().out

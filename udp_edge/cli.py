@@ -119,8 +119,14 @@ def _cmd_bench(args) -> int:
     script = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_poser.py"
     if not script.is_file():
         raise CliError("udp-edge bench runs benchmarks/bench_poser.py from a source checkout")
-    _sys.argv = [str(script)] + (["--model", args.model] if args.model else []) + ["--frames", str(args.frames)]
-    runpy.run_path(str(script), run_name="__main__")
+    argv = ([str(script)] + (["--model", args.model] if args.model else []) + ["--frames", str(args.frames)]
+            + (["--run", args.run] if args.run else []) + (["--targets-only"] if args.targets_only else [])
+            + (["--json", args.json] if args.json else []))
+    saved, _sys.argv = _sys.argv, argv
+    try:
+        runpy.run_path(str(script), run_name="__main__")
+    finally:
+        _sys.argv = saved
     return 0
 
 
@@ -269,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
     s.add_argument("--model", default=None)
     s.add_argument("--frames", type=int, default=300)
+    s.add_argument("--run", default=None, help="the model's training run (torch weights): adds the reference-style baseline")
+    s.add_argument("--targets-only", action="store_true", help="only the DDIM-5 guided rows the targets are stated on")
+    s.add_argument("--json", default=None, help="write the results here")
     s.set_defaults(func=_cmd_bench)
     s = sub.add_parser("render", help="render a motion file (skeleton + sensors) to GIF or PNG")
     s.add_argument("motion", help="motion file (.bvh[.xz], .npz, DeepMimic/exp-map .txt[.xz])")
