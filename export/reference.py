@@ -22,9 +22,11 @@ import numpy as np
 import torch
 
 from udp_edge.diffusion import Schedule
+from udp_edge.features import estimator_input
 from udp_edge.placement import DEFAULT_PLACEMENT, Placement
 from udp_edge.skeleton import PARENTS, REST_OFFSETS, forward_kinematics as np_forward_kinematics
 
+from .models import condition as tcond
 from .torch_math import forward_kinematics, rotation_6d_to_matrix, sensor_positions
 
 SMPL_VERTICES = 6890
@@ -58,11 +60,12 @@ def load_smpl_npz(path, sensor_vertices=SENSOR_VERTICES) -> Mesh:
         raise ValueError(f"{path}: SMPL .npz lacks {', '.join(missing)} (expected keys {', '.join(SMPL_NPZ_KEYS)})")
     v, sd, jr, w = (np.asarray(z[k], np.float32) for k in SMPL_NPZ_KEYS)
     V = v.shape[0] if v.ndim == 2 else -1
-    want = {"v_template": (V, 3), "shapedirs": (V, 3), "J_regressor": (24, V), "weights": (V, 24)}
+    want = {"v_template": ((V, 3), "(V, 3)"), "shapedirs": ((V, 3), "(V, 3, S)"), "J_regressor": ((24, V), "(24, V)"),
+            "weights": ((V, 24), "(V, 24)")}
     for k, a in zip(SMPL_NPZ_KEYS, (v, sd, jr, w)):
-        if V < 0 or a.shape[: len(want[k])] != want[k] or (k == "shapedirs" and a.ndim != 3):
-            shape = "(V, 3, S)" if k == "shapedirs" else str(want[k]).replace(str(V), "V")
-            raise ValueError(f"{path}: {k}: expected shape {shape}, got {a.shape}")
+        shape, text = want[k]
+        if V < 0 or a.shape[: len(shape)] != shape or a.ndim != len(text.split(",")):
+            raise ValueError(f"{path}: {k}: expected shape {text} with V = {V} vertices, got {a.shape}")
     if "kintree_table" in z.files:
         par = np.asarray(z["kintree_table"])[0, 1:]
         if len(par) != 23 or np.any(par != PARENTS[1:]):
@@ -166,8 +169,6 @@ def reference_sample(model, x_imu, layout, mirrored, dist, *, chunk: int = 170, 
     ``x_imu (F, 72)``, ``layout``/``mirrored (F, 6, 3)`` (whole-sequence preprocessing, spec §3.3),
     ``dist (F, 6, 6)`` m. Returns the raw samples ``x (n·chunk, 147)`` and each chunk's compute in seconds.
     """
-    from .models import condition as tcond
-
     if guidance not in ("mesh", "sensors"):
         raise ValueError(f"guidance: expected 'mesh' or 'sensors', got {guidance!r}")
     points = MeshSkinning(mesh or stand_in_mesh()) if guidance == "mesh" else SensorPoints()
@@ -177,8 +178,6 @@ def reference_sample(model, x_imu, layout, mirrored, dist, *, chunk: int = 170, 
     n = len(x_imu) // chunk if chunks is None else chunks
     gen = torch.Generator().manual_seed(seed)
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    from udp_edge.features import estimator_input
-
     times, outs = [], []
     hist = torch.zeros(1, H, 147)
     for c in range(n):

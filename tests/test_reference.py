@@ -75,8 +75,11 @@ def test_load_smpl_npz_reads_a_user_file_and_names_what_is_wrong(tmp_path):
     with pytest.raises(ValueError, match=r"a\.npz: SMPL \.npz lacks weights"):
         load_smpl_npz(tmp_path / "a.npz", sensor_vertices=range(6))
     _write_npz(tmp_path / "b.npz", 40, J_regressor=np.zeros((23, 40)))
-    with pytest.raises(ValueError, match=r"b\.npz: J_regressor: expected shape \(24, V\), got \(23, 40\)"):
+    with pytest.raises(ValueError, match=r"b\.npz: J_regressor: expected shape \(24, V\) with V = 40 vertices, got \(23, 40\)"):
         load_smpl_npz(tmp_path / "b.npz", sensor_vertices=range(6))
+    _write_npz(tmp_path / "s.npz", 40, shapedirs=np.zeros((40, 3)))
+    with pytest.raises(ValueError, match=r"s\.npz: shapedirs: expected shape \(V, 3, S\) with V = 40 vertices, got \(40, 3\)"):
+        load_smpl_npz(tmp_path / "s.npz", sensor_vertices=range(6))
     _write_npz(tmp_path / "c.npz", 40, kintree_table=np.zeros((2, 24), int))
     with pytest.raises(ValueError, match=r"c\.npz: kintree_table: expected the SMPL-24 tree"):
         load_smpl_npz(tmp_path / "c.npz", sensor_vertices=range(6))
