@@ -45,10 +45,13 @@ INVERSE_DOMAIN = "com.microsoft"
 
 
 def _expand(src: tuple, dst: tuple, pick) -> torch.Tensor:
-    """0/1 matrix ``(prod src, prod dst)`` sending source entry ``pick(*dst_index)`` to each destination slot."""
+    """0/1 matrix ``(prod src, prod dst)`` sending source entry ``pick(*dst_index)`` to each destination slot
+    (none where ``pick`` returns None: that slot stays 0)."""
     out = torch.zeros(int(np.prod(src)), int(np.prod(dst)))
     for n, idx in enumerate(np.ndindex(*dst)):
-        out[int(np.ravel_multi_index(pick(*idx), src)), n] = 1.0
+        k = pick(*idx)
+        if k is not None:
+            out[int(np.ravel_multi_index(k, src)), n] = 1.0
     return out
 
 
@@ -94,7 +97,11 @@ class DistanceJacobian(nn.Module):
         for i, j in enumerate(order):
             if j != 0:
                 last[i, 3, :3] = torch.as_tensor(offsets[j], dtype=torch.float32)
-        self.register_buffer("last", last, persistent=False)
+        self.register_buffer("last", last.reshape(J, 16), persistent=False)
+        # rows [c0; c1; c2] (9 values) into the top-left 3 × 3 of a flattened 4 × 4: a MatMul, where F.pad
+        # exports as a dozen shape nodes
+        self.register_buffer("rot_to_m", _expand((3, 3), (4, 4), lambda r, c: (r, c) if r < 3 and c < 3 else None),
+                             persistent=False)
         self.jumps = []  # per pointer-jumping round: the 2^k-th ancestor (identity where there is none)
         for k, (anc, has) in enumerate(pointer_jumps([pos[int(PARENTS[j])] if j != 0 else -1 for j in order])):
             v = torch.as_tensor(has, dtype=torch.float32)[:, None]
@@ -139,7 +146,9 @@ class DistanceJacobian(nn.Module):
         self.register_buffer("row_sum", torch.eye(4).repeat(4, 1)[:, :3].contiguous(), persistent=False)  # (16, 3)
         # Z[r, q] = Σ_k G[r, k] W[k, q] with G[r, k] = M[4k + r] (M holds Gᵀ) and W[k, q] = W[6k + q]
         self.register_buffer("gw_g", _expand((4, 4), (3, 3, 6), lambda r, k, q: (k, r)), persistent=False)
-        self.register_buffer("gw_w", _expand((3, 6), (3, 3, 6), lambda r, k, q: (k, q)), persistent=False)
+        # W's rows [w0 (6)], [w1 (3), 0, 0, 0], [w2 (3), 0, 0, 0]: only the 12 non-zero entries go in
+        gw_w = _expand((3, 6), (3, 3, 6), lambda r, k, q: (k, q))
+        self.register_buffer("gw_w", gw_w[[q for q in range(18) if q % 6 < 3 or q < 6]].contiguous(), persistent=False)
         self.register_buffer("gw_sum", _reduce((3, 3, 6), (3, 6), lambda r, k, q: (r, q)), persistent=False)
         self.pa, self.pb = [int(a) for a in PAIRS[:, 0]], [int(b) for b in PAIRS[:, 1]]
 
@@ -152,8 +161,9 @@ class DistanceJacobian(nn.Module):
 
     def forward(self, x0: torch.Tensor):
         """``x0 (N, 147)`` -> ``dh (N, 15)`` pair distances and ``Jd (N, 15, J·6)`` at unit scale."""
-        N, J, E = x0.shape[0], len(self.order), len(PAIRS)
-        d6 = (x0 @ self.sel).reshape(N, J, 6)
+        # shapes written with -1 for the batch: a dynamic size costs a chain of Shape/Gather/Concat nodes
+        J, E = len(self.order), len(PAIRS)
+        d6 = (x0 @ self.sel).reshape(-1, J, 6)
         a, b = d6[..., :3], d6[..., 3:]
         na = a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         c0 = a / na
@@ -163,7 +173,7 @@ class DistanceJacobian(nn.Module):
         c1 = e / ne
         c2 = self._cross(c0, c1)
         # row-vector local transforms [[Rᵀ, 0], [offset, 1]], then products up the chains
-        M = (nn.functional.pad(torch.cat([c0, c1, c2], -1).reshape(N, J, 3, 3), (0, 1, 0, 1)) + self.last).reshape(N, J, 16)
+        M = torch.cat([c0, c1, c2], -1) @ self.rot_to_m + self.last  # (N, J, 16)
         for k, idx in enumerate(self.jumps):
             M = self._mm4(M, M[:, idx] * getattr(self, f"jump_v{k}") + getattr(self, f"jump_i{k}"))
         ps = (M[:, self.sensor_pos] * self.mount_x) @ self.row_sum  # [mount, 1] @ M_s: (N, 6, 3)
@@ -171,13 +181,12 @@ class DistanceJacobian(nn.Module):
         dh = diff.norm(dim=-1)
         u = diff / dh.clamp_min(1e-6)[..., None]  # (N, 15, 3)
         # W_j rows (ω's coefficients of k = G_jᵀ w): [−(c0·b)/(|a||e|) c2, c2/|e|], [−c2/|a|, 0], [c1/|a|, 0]
-        z = torch.zeros_like(c2)
-        W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, z, c1 / na, z], -1).reshape(N, J, 3, 6)
-        Z = ((M @ self.gw_g) * (W.reshape(N, J, 18) @ self.gw_w)) @ self.gw_sum  # G_j W_j: (N, J, 18)
+        W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, c1 / na], -1)  # W's non-zero entries (N, J, 12)
+        Z = ((M @ self.gw_g) * (W @ self.gw_w)) @ self.gw_sum  # G_j W_j: (N, J, 18)
         r = (ps[:, self.c_sensor] - M[:, self.c_joint, 12:15]) * self.c_sign  # (N, P, 3)
         w = self._cross(r, u[:, self.c_pair])
         Jc = ((w @ self.vec_expand) * Z[:, self.c_joint]) @ self.vec_sum  # (N, P, 6)
-        Jd = nn.functional.pad(Jc, (0, 0, 0, 1))[:, self.dense_index].reshape(N, E, J * 6)
+        Jd = torch.cat([Jc, Jc[:, :1] * 0.0], 1)[:, self.dense_index].reshape(-1, E, J * 6)  # zero row for the rest
         return dh, Jd
 
 
@@ -271,10 +280,9 @@ class GuidedDDIM(nn.Module):
     def correction(self, x0, dist, pmask, damping, scale):
         """Gauss–Newton x̂₀ step ``(B, S, 147)``; mirrors :func:`udp_edge.diffusion.gauss_newton_step`."""
         dh, Jd = self.jac(x0.reshape(-1, 147))
-        s = scale[:, None].expand(x0.shape[:2]).reshape(-1, 1)
-        m = pmask.reshape(-1, 15)
-        r = (dh * s - dist.reshape(-1, 15)) * m
-        Jd = Jd * (s * m)[..., None]
+        sm = (scale[:, None, None] * pmask).reshape(-1, 15)  # body scale on the valid pairs, 0 elsewhere
+        r = dh * sm - dist.reshape(-1, 15) * pmask.reshape(-1, 15)
+        Jd = Jd * sm[..., None]
         # The 15 × 15 solve in float64, as the numpy reference: with μ = 1e-3 the system can be
         # ill-conditioned enough for float32 to flip the step on odd poses.
         A = (Jd @ Jd.transpose(-1, -2)).double() + damping.reshape(-1, 15, 1).double() * torch.eye(15, dtype=torch.float64)
