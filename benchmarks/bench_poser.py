@@ -6,7 +6,9 @@
 Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
-* DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads;
+* DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads
+  (with 2, a streamed frame's calls run on one-thread twins of the sessions, the default; ``_2thread_frames``
+  runs them on the 2-thread sessions too);
 * the same DDIM-5 guided streaming and offline runs with the model's float32 sequence graphs
   (``precision='fp32'``) against its default 8-bit per-frame ones;
 * reference-style procedure (``export.reference``, spec §3.3/§7.3/§10; needs the torch weights, ``--run``):
@@ -33,12 +35,13 @@ from udp_edge.synthesis import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8", passes=3):
+def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8", passes=3,
+              frame_threads=1):
     """``passes`` runs over the clip from a fresh stream (this VM's speed drifts by 10-40 %): p50 / p99 / mean
     are the medians over the passes, with the passes' lowest and highest p50; min / max over all frames. The
     mean includes the segment starts: it is the compute per frame of a long stream."""
     p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                   fused=fused, precision=precision)
+                   fused=fused, precision=precision, frame_threads=min(frame_threads, threads))
     runs = []
     for _ in range(passes):
         p.reset()
@@ -119,6 +122,7 @@ def target_rows(res, mdir, seq, frames):
     """Only the rows the runtime targets are stated on (``--targets-only``)."""
     _put(res, "ddim5_guided", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames)})
     _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
+    _put(res, "ddim5_guided_2thread_frames", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, frame_threads=2)})
     _put(res, "ddim5_guided_batch16_2workers_fp32",
          {"offline": offline_batch(mdir, _batch_recordings(), True, workers=2, precision="fp32")})
 
@@ -142,6 +146,7 @@ def full_rows(res, mdir, seq, frames):
                                     "offline": offline(mdir, seq, 5, "ddim", True, fused=False)})
     _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
     _put(res, "ddim5_unguided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", False, frames, threads=1)})
+    _put(res, "ddim5_guided_2thread_frames", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, frame_threads=2)})
     _put(res, "ddim5_guided_batch16", {"offline": offline_batch(mdir, batch, True)})
     _put(res, "ddim5_unguided_batch16", {"offline": offline_batch(mdir, batch, False)})
     _put(res, "ddim5_guided_batch16_2workers", {"offline": offline_batch(mdir, batch, True, workers=2)})

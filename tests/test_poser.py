@@ -255,3 +255,43 @@ def test_precision_choice_float32_graphs_on_the_packaged_model(seq):
     assert 0 < err.mean() <= 5e-3
     with pytest.raises(ModelError, match=r"precision: expected one of \('int8', 'fp32'\), got 'fp16'"):
         OrtModel.load(None, precision="fp16")
+
+
+@pytest.mark.parametrize("precision", ["int8", "fp32"])
+def test_two_threads_run_streamed_frames_on_a_one_thread_twin_with_the_same_poses(seq, precision):
+    """threads=2: one-row calls (a streamed frame) go to a one-thread twin of each session, batched and
+    sequence calls to the 2-thread session; the poses are those of one thread throughout."""
+    from udp_edge.model import _Session
+
+    m = OrtModel.load(None, threads=2, precision=precision)
+    assert isinstance(m.estimator, _Session) and all(isinstance(s, _Session) for _, s in m.samplers)
+    calls = {"one": 0, "many": 0}
+
+    class Counted:  # counts which twin each call lands on
+        def __init__(self, sess, name):
+            self.sess, self.name = sess, name
+
+        def __getattr__(self, k):
+            return getattr(self.sess, k)
+
+        def run(self, outputs, feed):
+            calls[self.name] += 1
+            return self.sess.run(outputs, feed)
+
+    for name in calls:
+        setattr(m.estimator, name, Counted(getattr(m.estimator, name), name))
+    p = Poser(m, seed=3)
+    streamed = _push_all(p, seq)
+    # every frame on the twin; the one sequence call is the estimator's re-warm over the 30 history frames at
+    # the second segment's start (frame 120 of 180)
+    assert calls["one"] == len(seq) and calls["many"] == 1
+    p.reset()
+    whole = p.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    assert calls["many"] > 0
+    assert np.abs(streamed.joints - whole.joints).max() <= 1e-4
+    single = Poser(OrtModel.load(None, threads=1, precision=precision), seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    assert np.abs(single.joints - whole.joints).max() <= 1e-4
+    same = OrtModel.load(None, threads=2, precision=precision, frame_threads=2)
+    assert not isinstance(same.estimator, _Session)
+    with pytest.raises(ModelError, match=r"threads: expected >= 1, got threads=2, frame_threads=0"):
+        OrtModel.load(None, threads=2, frame_threads=0)

@@ -24,6 +24,31 @@ PRECISIONS = ("int8", "fp32")
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 
 
+class _Session:
+    """A graph on ``threads`` intra-op threads with a one-thread twin for one-row calls (one stream, one frame).
+
+    A streamed frame's nodes are too small to split: waking the second thread for each parallel node costs
+    more than it saves (edge, 2 cores: 2.45 ms per frame with both sessions of a frame on 2 threads, 1.80
+    with the twins; BENCHMARKS.md), while batched and sequence calls do gain from the threads. Same graph,
+    same arithmetic per row, so both give the same results.
+    """
+
+    def __init__(self, path: Path, opts, one_opts):
+        import onnxruntime as ort
+
+        self.many = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.one = ort.InferenceSession(str(path), one_opts, providers=["CPUExecutionProvider"])
+        self.first = self.many.get_inputs()[0].name
+
+    def get_inputs(self):
+        return self.many.get_inputs()
+
+    def run(self, outputs, feed: dict):
+        x = feed[self.first]
+        rows = int(np.prod(x.shape[:-1])) if x.ndim > 1 else len(x)
+        return (self.one if rows == 1 else self.many).run(outputs, feed)
+
+
 class ModelError(ValueError):
     """A model directory that cannot be used (missing file, bad manifest, checksum mismatch)."""
 
@@ -88,7 +113,9 @@ class OrtModel:
     estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
 
     @classmethod
-    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8") -> "OrtModel":
+    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
+        """Sessions with ``threads`` intra-op threads; calls of one row (a streamed frame) run on
+        ``frame_threads`` (:class:`_Session`; ``frame_threads=threads`` runs them on the same threads)."""
         import onnxruntime as ort
 
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
@@ -104,7 +131,19 @@ class OrtModel:
             # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
 
+        if frame_threads < 1 or threads < 1:
+            raise ModelError(f"threads: expected >= 1, got threads={threads}, frame_threads={frame_threads}")
+        one = ort.SessionOptions()
+        one.intra_op_num_threads = frame_threads
+        one.inter_op_num_threads = 1
+        one.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        one.log_severity_level = 3
+        if frame_threads > 1:
+            one.add_session_config_entry("session.intra_op.allow_spinning", "0")
+
         def sess(name):
+            if frame_threads != threads:
+                return _Session(model_dir / name, opts, one)
             return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
 
         if precision not in PRECISIONS:

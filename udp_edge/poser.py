@@ -123,11 +123,12 @@ class Poser:
 
     @classmethod
     def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
-             threads: int = 1, precision: str = "int8", **kwargs) -> "Poser":
+             threads: int = 1, precision: str = "int8", frame_threads: int = 1, **kwargs) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
-        ``threads`` is onnxruntime's intra-op thread count: 1 gives the lowest per-frame latency for
-        streaming (the per-frame graphs are tiny; BENCHMARKS.md), 2 helps long offline ``estimate`` calls.
+        ``threads`` is onnxruntime's intra-op thread count for batched and sequence calls (2 helps long
+        offline ``estimate`` calls); a streamed frame's calls run on ``frame_threads`` (default 1: a frame's
+        nodes are too small to split, BENCHMARKS.md).
         ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
         0 disables guidance. ``uwb_noise`` is the UWB error the DDIM guidance expects (``'clean'``,
         ``'uip'``: the UIP-DB per-pair table, a float scaling it, or a ``(6, 6)`` std array in m; None: the
@@ -136,8 +137,8 @@ class Poser:
         graphs (fastest :meth:`estimate_batch`); their poses differ by the quantization (~2 mm), while
         ``push`` and ``estimate`` of one Poser always agree.
         """
-        return cls(OrtModel.load(model_dir, threads=threads, precision=precision), steps=steps, guidance=guidance, seed=seed,
-                   **kwargs)
+        model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
+        return cls(model, steps=steps, guidance=guidance, seed=seed, **kwargs)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
