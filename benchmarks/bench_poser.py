@@ -35,27 +35,55 @@ from udp_edge.synthesis import synthesize
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def streaming(model_dir, seq, steps, sampler, guided, frames, threads=2, fused=True, precision="int8", passes=3,
-              frame_threads=1):
-    """``passes`` runs over the clip from a fresh stream (this VM's speed drifts by 10-40 %): p50 / p99 / mean
-    are the medians over the passes, with the passes' lowest and highest p50; min / max over all frames. The
-    mean includes the segment starts: it is the compute per frame of a long stream."""
-    p = Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                   fused=fused, precision=precision, frame_threads=min(frame_threads, threads))
-    runs = []
-    for _ in range(passes):
-        p.reset()
-        ms = []
-        for i in range(frames):
-            t = time.perf_counter()
-            p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
-            ms.append((time.perf_counter() - t) * 1e3)
-        runs.append(np.array(ms[5:]))
+def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
+                  frame_threads=1):
+    return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
+                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads))
+
+
+def _stream_pass(p, seq, frames) -> np.ndarray:
+    """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first 5 frames dropped."""
+    p.reset()
+    ms = []
+    for i in range(frames):
+        t = time.perf_counter()
+        p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+        ms.append((time.perf_counter() - t) * 1e3)
+    return np.array(ms[5:])
+
+
+def _stream_stats(runs: list) -> dict:
+    """p50 / p99 / mean: medians over the passes (with the passes' lowest and highest p50); min / max over all
+    frames. The mean includes the segment starts: it is the compute per frame of a long stream."""
     p50 = [float(np.percentile(r, 50)) for r in runs]
     return {"p50_ms": float(np.median(p50)), "p99_ms": float(np.median([np.percentile(r, 99) for r in runs])),
             "mean_ms": float(np.median([r.mean() for r in runs])),
-            "p50_ms_passes_min": min(p50), "p50_ms_passes_max": max(p50), "passes": passes,
+            "p50_ms_passes_min": min(p50), "p50_ms_passes_max": max(p50), "passes": len(runs),
             "max_ms": float(max(r.max() for r in runs)), "min_ms": float(min(r.min() for r in runs))}
+
+
+def streaming(model_dir, seq, steps, sampler, guided, frames, passes=3, **kw):
+    """``passes`` runs over the clip (this VM's speed drifts by 10-40 %), see :func:`_stream_stats`."""
+    p = _stream_poser(model_dir, steps, sampler, guided, **kw)
+    return _stream_stats([_stream_pass(p, seq, frames) for _ in range(passes)])
+
+
+def streaming_side_by_side(model_dir, seq, frames, configs: dict, passes=5) -> dict:
+    """DDIM-5 guided streaming for several Poser settings ``{key: kwargs}``, their passes interleaved (one pass
+    of each in turn), so that the VM's drift falls on all of them alike -> ``{key: stats}``."""
+    posers = {k: _stream_poser(model_dir, **kw) for k, kw in configs.items()}
+    runs = {k: [] for k in posers}
+    for _ in range(passes):
+        for k, p in posers.items():
+            runs[k].append(_stream_pass(p, seq, frames))
+    return {k: _stream_stats(r) for k, r in runs.items()}
+
+
+# the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 (a streamed frame on one-thread
+# twins, the default), one thread, 2 threads for the frame calls too, and the float32 graphs
+SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
+                "ddim5_guided_2thread_frames": {"frame_threads": 2},
+                "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"}}
 
 
 def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):
@@ -120,9 +148,8 @@ def _put(res: dict, key: str, row: dict) -> None:
 
 def target_rows(res, mdir, seq, frames):
     """Only the rows the runtime targets are stated on (``--targets-only``)."""
-    _put(res, "ddim5_guided", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames)})
-    _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
-    _put(res, "ddim5_guided_2thread_frames", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, frame_threads=2)})
+    for k, st in streaming_side_by_side(mdir, seq, frames, SIDE_BY_SIDE).items():
+        _put(res, k, {"streaming": st})
     _put(res, "ddim5_guided_batch16_2workers_fp32",
          {"offline": offline_batch(mdir, _batch_recordings(), True, workers=2, precision="fp32")})
 
@@ -139,21 +166,26 @@ def sweep_rows(res, mdir, seq, frames):
 
 
 def full_rows(res, mdir, seq, frames):
-    """Besides the sweep: the per-step loop, 1 vs 2 onnxruntime threads, batched offline, and the same weights
-    through the float32 sequence graphs (``precision='fp32'``), side by side."""
+    """Besides the sweep: DDIM-5 guided streaming side by side (:data:`SIDE_BY_SIDE`, 5 interleaved passes; it
+    replaces the sweep's own ``ddim5_guided`` streaming numbers, kept as ``streaming_in_sweep``), the per-step
+    loop, batched offline, and the same weights through the float32 sequence graphs (``precision='fp32'``)."""
     batch = _batch_recordings()
+    sbs = streaming_side_by_side(mdir, seq, frames, SIDE_BY_SIDE)
+    res["ddim5_guided"]["streaming_in_sweep"] = res["ddim5_guided"]["streaming"]
+    res["ddim5_guided"]["streaming"] = sbs.pop("ddim5_guided")
+    print("ddim5_guided", json.dumps(res["ddim5_guided"]), flush=True)
+    fp32 = sbs.pop("ddim5_guided_1thread_fp32")
+    for k, st in sbs.items():
+        _put(res, k, {"streaming": st})
     _put(res, "ddim5_guided_loop", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, fused=False),
                                     "offline": offline(mdir, seq, 5, "ddim", True, fused=False)})
-    _put(res, "ddim5_guided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1)})
     _put(res, "ddim5_unguided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", False, frames, threads=1)})
-    _put(res, "ddim5_guided_2thread_frames", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, frame_threads=2)})
     _put(res, "ddim5_guided_batch16", {"offline": offline_batch(mdir, batch, True)})
     _put(res, "ddim5_unguided_batch16", {"offline": offline_batch(mdir, batch, False)})
     _put(res, "ddim5_guided_batch16_2workers", {"offline": offline_batch(mdir, batch, True, workers=2)})
     _put(res, "ddim5_guided_loop_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1,
                                                                    fused=False)})
-    _put(res, "ddim5_guided_1thread_fp32", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, threads=1,
-                                                                   precision="fp32"),
+    _put(res, "ddim5_guided_1thread_fp32", {"streaming": fp32,
                                             "offline": offline(mdir, seq, 5, "ddim", True, precision="fp32")})
     _put(res, "ddim5_guided_batch16_fp32", {"offline": offline_batch(mdir, batch, True, precision="fp32")})
     _put(res, "ddim5_guided_batch16_2workers_fp32",
