@@ -55,6 +55,8 @@ def load_smpl_npz(path, sensor_vertices=SENSOR_VERTICES) -> Mesh:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"{path}: not a readable SMPL .npz ({e})") from None
+    if not hasattr(z, "files"):
+        raise ValueError(f"{path}: not a readable SMPL .npz (one array, expected an archive of {', '.join(SMPL_NPZ_KEYS)})")
     missing = [k for k in SMPL_NPZ_KEYS if k not in z.files]
     if missing:
         raise ValueError(f"{path}: SMPL .npz lacks {', '.join(missing)} (expected keys {', '.join(SMPL_NPZ_KEYS)})")

@@ -83,6 +83,9 @@ def test_load_smpl_npz_reads_a_user_file_and_names_what_is_wrong(tmp_path):
     _write_npz(tmp_path / "c.npz", 40, kintree_table=np.zeros((2, 24), int))
     with pytest.raises(ValueError, match=r"c\.npz: kintree_table: expected the SMPL-24 tree"):
         load_smpl_npz(tmp_path / "c.npz", sensor_vertices=range(6))
+    np.save(tmp_path / "e.npy", np.zeros(3))
+    with pytest.raises(ValueError, match=r"e\.npy: not a readable SMPL \.npz \(one array"):
+        load_smpl_npz(tmp_path / "e.npy")
     (tmp_path / "d.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match=r"d\.npz: not a readable SMPL \.npz"):
         load_smpl_npz(tmp_path / "d.npz")
