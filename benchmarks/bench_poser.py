@@ -225,17 +225,6 @@ def export_untrained(cfg_name):
     return m, d
 
 
-def load_torch(model_dir):
-    """Torch weights matching an exported model: from the run named in its manifest, else None."""
-    man = json.loads((Path(model_dir) / "manifest.json").read_text())
-    run = man.get("training", {}).get("run_dir")
-    if run and (Path(run) / "best.pt").is_file():
-        from export.onnx import load_run
-
-        return load_run(Path(run))[0]
-    return None
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", default=str(ROOT / "udp_edge" / "models" / "default"))
