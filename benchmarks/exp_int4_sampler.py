@@ -1,0 +1,78 @@
+"""Experiment (not shipped): the `paper`-size 8-bit sampler graph with its cell products re-packed to 4 bits.
+
+    taskset -c 0,1 python benchmarks/exp_int4_sampler.py
+
+Speed only, on untrained weights: whether 4-bit ``MatMulNBits`` (half the weight bytes per frame) would close
+the paper-size streaming compute gap. Accuracy would have to be measured on a trained model before any use.
+The 8-bit blocks are dequantized and re-quantized per block of 32 (peak -> -8, zero point 8, low nibble first).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+from onnx import numpy_helper
+
+from bench_poser import export_untrained
+
+
+def pack4(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``w (N, blocks, 32)`` float -> 4-bit ``B (N, blocks, 16)`` uint8 and ``scales (N · blocks,)``."""
+    peak = np.take_along_axis(w, np.abs(w).argmax(-1)[..., None], -1)[..., 0]
+    scale = (peak / np.float32(-8.0)).astype(np.float32)
+    inv = np.where(scale != 0, 1.0 / np.where(scale != 0, scale, 1.0), 0.0).astype(np.float32)
+    q = (np.clip(np.rint(w * inv[..., None]), -8, 7).astype(np.int16) + 8).astype(np.uint8)
+    return (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8), scale.reshape(-1)
+
+
+def to_int4(src: str, dst: str) -> None:
+    m = onnx.load(src)
+    inits = {i.name: i for i in m.graph.initializer}
+    done = set()
+    for n in m.graph.node:
+        if n.op_type != "MatMulNBits":
+            continue
+        b, s = n.input[1], n.input[2]
+        if b not in done:
+            q = numpy_helper.to_array(inits[b]).astype(np.float32) - 128.0
+            w = q * numpy_helper.to_array(inits[s]).reshape(q.shape[:2])[..., None]
+            p4, s4 = pack4(w)
+            inits[b].CopyFrom(numpy_helper.from_array(p4, b))
+            inits[s].CopyFrom(numpy_helper.from_array(s4, s))
+            done.add(b)
+        for a in n.attribute:
+            if a.name == "bits":
+                a.i = 4
+    onnx.save(m, dst)
+
+
+def main() -> None:
+    _, d = export_untrained("paper")
+    src = str(d / "sampler_ddim5_int8.onnx")
+    dst = src.replace("int8", "int4")
+    to_int4(src, dst)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = {k: ort.InferenceSession(p, so, providers=["CPUExecutionProvider"]) for k, p in (("int8", src), ("int4", dst))}
+    h = sess["int8"].get_inputs()[2].shape
+    hd = np.zeros((5, h[1], 1, h[3]), np.float32)
+    rng = np.random.default_rng(0)
+    feed = {"x_T": rng.standard_normal((1, 1, 147), np.float32), "cond": rng.standard_normal((1, 1, 145), np.float32),
+            "h0": hd, "c0": hd, "dist": (rng.random((1, 1, 15)) + 0.3).astype(np.float32),
+            "pmask": np.ones((1, 1, 15), np.float32), "damping": np.full((1, 1, 15), 1e-3, np.float32),
+            "fraction": np.array([0.5], np.float32), "scale": np.ones(1, np.float32)}
+    res = {k: [] for k in sess}
+    for _ in range(7):  # interleaved
+        for k, s in sess.items():
+            t = time.perf_counter()
+            for _ in range(200):
+                s.run(None, feed)
+            res[k].append((time.perf_counter() - t) / 200 * 1e3)
+    for k, v in res.items():
+        print(f"{k}: sampler call {np.median(v):.3f} ms median ({min(v):.3f}-{max(v):.3f}), 7 x 200 calls, 1 thread")
+
+
+if __name__ == "__main__":
+    main()
