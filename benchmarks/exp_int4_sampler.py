@@ -1,6 +1,7 @@
 """Experiment (not shipped): the `paper`-size 8-bit sampler graph with its cell products re-packed to 4 bits.
 
     taskset -c 0,1 python benchmarks/exp_int4_sampler.py
+    python benchmarks/exp_int4_sampler.py --copy udp_edge/models/default --out /tmp/edge_int4   # then udp-edge evaluate --model
 
 Speed only, on untrained weights: whether 4-bit ``MatMulNBits`` (half the weight bytes per frame) would close
 the paper-size streaming compute gap. Accuracy would have to be measured on a trained model before any use.
@@ -48,7 +49,34 @@ def to_int4(src: str, dst: str) -> None:
     onnx.save(m, dst)
 
 
+def copy_model(src_dir: str, out_dir: str) -> None:
+    """A copy of an exported model directory whose 8-bit sampler is re-packed to 4 bits (manifest sha256 updated)."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from udp_edge.model import _sha256
+
+    out = Path(out_dir)
+    shutil.copytree(src_dir, out, dirs_exist_ok=True)
+    man = json.loads((out / "manifest.json").read_text())
+    for e in man["samplers"]:
+        if e.get("lstm_weights") == "int8":
+            to_int4(str(Path(src_dir) / e["graph"]), str(out / e["graph"]))
+            man["graphs"][e["graph"]]["sha256"] = _sha256(out / e["graph"])
+    (out / "manifest.json").write_text(json.dumps(man, indent=1))
+
+
 def main() -> None:
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--copy", default=None, help="model directory to copy with a 4-bit sampler (instead of timing)")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    if a.copy:
+        copy_model(a.copy, a.out)
+        return
     _, d = export_untrained("paper")
     src = str(d / "sampler_ddim5_int8.onnx")
     dst = src.replace("int8", "int4")
