@@ -5,7 +5,7 @@
 
 Speed only, on untrained weights: whether 4-bit ``MatMulNBits`` (half the weight bytes per frame) would close
 the paper-size streaming compute gap. Accuracy would have to be measured on a trained model before any use.
-The 8-bit blocks are dequantized and re-quantized per block of 32 (peak -> -8, zero point 8, low nibble first).
+The 8-bit blocks are dequantized and re-packed by ``pack_matmul_nbits(..., bits=4)`` (blocks of 32).
 """
 from __future__ import annotations
 
@@ -17,15 +17,7 @@ import onnxruntime as ort
 from onnx import numpy_helper
 
 from bench_poser import export_untrained
-
-
-def pack4(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``w (N, blocks, 32)`` float -> 4-bit ``B (N, blocks, 16)`` uint8 and ``scales (N · blocks,)``."""
-    peak = np.take_along_axis(w, np.abs(w).argmax(-1)[..., None], -1)[..., 0]
-    scale = (peak / np.float32(-8.0)).astype(np.float32)
-    inv = np.where(scale != 0, 1.0 / np.where(scale != 0, scale, 1.0), 0.0).astype(np.float32)
-    q = (np.clip(np.rint(w * inv[..., None]), -8, 7).astype(np.int16) + 8).astype(np.uint8)
-    return (q[..., 0::2] | (q[..., 1::2] << 4)).astype(np.uint8), scale.reshape(-1)
+from export.sampler_graph import pack_matmul_nbits
 
 
 def to_int4(src: str, dst: str) -> None:
@@ -37,9 +29,10 @@ def to_int4(src: str, dst: str) -> None:
             continue
         b, s = n.input[1], n.input[2]
         if b not in done:
+            K = next(a.i for a in n.attribute if a.name == "K")
             q = numpy_helper.to_array(inits[b]).astype(np.float32) - 128.0
-            w = q * numpy_helper.to_array(inits[s]).reshape(q.shape[:2])[..., None]
-            p4, s4 = pack4(w)
+            w = q * numpy_helper.to_array(inits[s]).reshape(q.shape[:2])[..., None]  # (N, blocks, 32)
+            p4, s4 = pack_matmul_nbits(w.reshape(len(w), -1)[:, :K].T, bits=4)
             inits[b].CopyFrom(numpy_helper.from_array(p4, b))
             inits[s].CopyFrom(numpy_helper.from_array(s4, s))
             done.add(b)

@@ -339,23 +339,29 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
     return entry
 
 
-def pack_matmul_nbits(w: np.ndarray, block: int = CELL_BLOCK) -> tuple[np.ndarray, np.ndarray]:
-    """``w (K, N)`` float -> ``MatMulNBits`` 8-bit operands: ``B (N, ⌈K/block⌉, block)`` uint8 (value + 128,
-    the op's default zero point) and ``scales (N · ⌈K/block⌉,)``, symmetric per block of one column.
+def pack_matmul_nbits(w: np.ndarray, block: int = CELL_BLOCK, bits: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """``w (K, N)`` float -> ``MatMulNBits`` operands: ``B (N, ⌈K/block⌉, block·bits/8)`` uint8 (value + 2^(bits−1),
+    the op's default zero point; at 4 bits two values a byte, low nibble first) and ``scales (N · ⌈K/block⌉,)``,
+    symmetric per block of one column.
 
-    As onnxruntime's own blockwise quantizer: the block's largest-magnitude weight maps to −128 exactly
-    (scale = that weight / −128), the rest round to nearest, ties to even.
+    As onnxruntime's own blockwise quantizer: the block's largest-magnitude weight maps to −2^(bits−1) exactly
+    (scale = that weight / −2^(bits−1)), the rest round to nearest, ties to even.
     """
+    if bits not in (4, 8):
+        raise ValueError(f"bits: expected 4 or 8, got {bits}")
+    lo = -(1 << (bits - 1))
     K, N = w.shape
     nb = -(-K // block)
     wt = np.zeros((N, nb * block), np.float32)
     wt[:, :K] = w.T
     wt = wt.reshape(N, nb, block)
     peak = np.take_along_axis(wt, np.abs(wt).argmax(-1)[..., None], -1)[..., 0]
-    scale = (peak / np.float32(-128.0)).astype(np.float32)
+    scale = (peak / np.float32(lo)).astype(np.float32)
     inv = np.where(scale != 0, np.float32(1.0) / np.where(scale != 0, scale, 1.0), 0.0).astype(np.float32)
-    q = np.clip(np.rint(wt * inv[..., None]), -128, 127).astype(np.int16) + 128
-    return q.astype(np.uint8), scale.reshape(-1)
+    q = (np.clip(np.rint(wt * inv[..., None]), lo, -lo - 1).astype(np.int16) - lo).astype(np.uint8)
+    if bits == 4:
+        q = q[..., 0::2] | (q[..., 1::2] << 4)
+    return q, scale.reshape(-1)
 
 
 def quantize_cell_products(path) -> int:

@@ -34,10 +34,7 @@ class _Session:
     """
 
     def __init__(self, path: Path, opts, one_opts):
-        import onnxruntime as ort
-
-        self.many = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        self.one = ort.InferenceSession(str(path), one_opts, providers=["CPUExecutionProvider"])
+        self.many, self.one = _open(path, opts), _open(path, one_opts)
         self.first = self.many.get_inputs()[0].name
 
     def get_inputs(self):
@@ -47,6 +44,28 @@ class _Session:
         x = feed[self.first]
         rows = int(np.prod(x.shape[:-1])) if x.ndim > 1 else len(x)
         return (self.one if rows == 1 else self.many).run(outputs, feed)
+
+
+def _options(threads: int):
+    """Session options: ``threads`` intra-op threads, sequential, quiet, and no spinning when threads > 1."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.log_severity_level = 3
+    if threads > 1:
+        # Idle workers spinning between the many small nodes cost the caller's core: without spinning the
+        # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return opts
+
+
+def _open(path: Path, opts):
+    import onnxruntime as ort
+
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
 class ModelError(ValueError):
@@ -116,35 +135,15 @@ class OrtModel:
     def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
         """Sessions with ``threads`` intra-op threads; calls of one row (a streamed frame) run on
         ``frame_threads`` (:class:`_Session`; ``frame_threads=threads`` runs them on the same threads)."""
-        import onnxruntime as ort
-
+        if frame_threads < 1 or threads < 1:
+            raise ModelError(f"threads: expected >= 1, got threads={threads}, frame_threads={frame_threads}")
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
         manifest = read_manifest(model_dir)
         verify(model_dir, manifest)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        opts.log_severity_level = 3
-        if threads > 1:
-            # Idle workers spinning between the many small nodes cost the caller's core: without spinning the
-            # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
-            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-
-        if frame_threads < 1 or threads < 1:
-            raise ModelError(f"threads: expected >= 1, got threads={threads}, frame_threads={frame_threads}")
-        one = ort.SessionOptions()
-        one.intra_op_num_threads = frame_threads
-        one.inter_op_num_threads = 1
-        one.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        one.log_severity_level = 3
-        if frame_threads > 1:
-            one.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        opts, one = _options(threads), _options(frame_threads)
 
         def sess(name):
-            if frame_threads != threads:
-                return _Session(model_dir / name, opts, one)
-            return ort.InferenceSession(str(model_dir / name), opts, providers=["CPUExecutionProvider"])
+            return _Session(model_dir / name, opts, one) if frame_threads != threads else _open(model_dir / name, opts)
 
         if precision not in PRECISIONS:
             raise ModelError(f"precision: expected one of {PRECISIONS}, got {precision!r}")

@@ -123,14 +123,12 @@ def rotation_6d_to_matrix(d6: np.ndarray) -> np.ndarray:
     d6 = np.asarray(d6, dtype=np.float64)
     a, b = d6[..., 0:3], d6[..., 3:6]
     na = np.sqrt(np.sum(a * a, -1, keepdims=True))
-    if np.all(na > _EPS):  # the usual case: no fallback axes needed (and no broadcast constants to build)
+    if np.all(na > _EPS):  # the usual case: no fallback axes needed (and no constants to broadcast)
         c0 = a / na
-        b = b - np.sum(c0 * b, -1, keepdims=True) * c0
-        nb = np.sqrt(np.sum(b * b, -1, keepdims=True))
     else:
         c0 = np.where(na > _EPS, a / np.maximum(na, _EPS), np.array([1.0, 0.0, 0.0]))
-        b = b - np.sum(c0 * b, -1, keepdims=True) * c0
-        nb = np.sqrt(np.sum(b * b, -1, keepdims=True))
+    b = b - np.sum(c0 * b, -1, keepdims=True) * c0
+    nb = np.sqrt(np.sum(b * b, -1, keepdims=True))
     if np.all(nb > _EPS):
         c1 = b / nb
     else:
