@@ -89,13 +89,16 @@ def test_gap_reprimes_without_jump(model, seq):
     p = Poser(model, steps=5, gap_s=0.2)
     t = np.arange(len(seq)) / 60.0
     t[90:] += 2.0  # the input stalls for 2 s
+    t[150:] += 1.0  # and again, twice in a row
+    t[151:] += 1.0
     out = p.estimate(seq.acc, seq.ori, seq.dist, seq.mask, t=t)
-    assert out.quality["reprimed"].nonzero()[0].tolist() == [90]
-    assert out.quality["segment_start"][90]
+    assert out.quality["reprimed"].nonzero()[0].tolist() == [90, 150, 151]
+    assert out.quality["segment_start"][[90, 150, 151]].all()
     p.reset()
-    pushed = PoseSequence.from_poses([p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i], t=t[i]))
-                                      for i in range(len(seq))])
-    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [90]
+    poses = [p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i], t=t[i])) for i in range(len(seq))]
+    pushed = PoseSequence.from_poses(poses)
+    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [90, 150, 151]
+    assert [q.frame for q in poses] == list(range(len(seq)))  # frame numbers run on across a re-prime
     assert np.abs(pushed.local_rot - out.local_rot).max() <= 1e-4
     # translation continues from where it was (x, z), no jump back to the origin
     assert np.linalg.norm((out.translation[90] - out.translation[89])[[0, 2]]) < 0.5

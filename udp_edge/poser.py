@@ -172,6 +172,7 @@ class Poser:
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
             self._reprime()
+            st = self._st
         st.last_t = ts
         seq = self._smooth(self._run(frame.acc[None], frame.ori[None], frame.dist[None],
                                      None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts])))
