@@ -5,6 +5,8 @@
 
 Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
+* the same DDIM-5 guided ``push`` fed at 60 Hz, as a live stream, with and without the next segment's start
+  computed in the idle time after a segment (``Poser.prefetch``);
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads
   (with 2, a streamed frame's calls run on one-thread twins of the sessions, the default; ``_2thread_frames``
@@ -36,16 +38,21 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=1):
+                  frame_threads=1, prefetch=True):
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads))
+                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch)
 
 
-def _stream_pass(p, seq, frames) -> np.ndarray:
-    """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first 5 frames dropped."""
+def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
+    """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first 5 frames dropped.
+    Frames go in back to back, or with ``fps`` at that rate (sleeping until each is due, as a live stream)."""
     p.reset()
     ms = []
+    due = time.perf_counter()
     for i in range(frames):
+        if fps:
+            due += 1.0 / fps
+            time.sleep(max(0.0, due - time.perf_counter()))
         t = time.perf_counter()
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
         ms.append((time.perf_counter() - t) * 1e3)
@@ -77,6 +84,25 @@ def streaming_side_by_side(model_dir, seq, frames, configs: dict, passes=5) -> d
         for k, p in posers.items():
             runs[k].append(_stream_pass(p, seq, frames))
     return {k: _stream_stats(r) for k, r in runs.items()}
+
+
+def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
+    """DDIM-5 guided ``push`` at a live frame rate, the next segment's start computed in the idle time after a
+    segment's last frame (``prefetch``, the default) or at the segment's first frame, passes interleaved.
+    Besides the percentiles: the segment-start frames' own times and the frames over the frame period."""
+    posers = {"ddim5_guided_paced": _stream_poser(model_dir),
+              "ddim5_guided_paced_no_prefetch": _stream_poser(model_dir, prefetch=False)}
+    runs = {k: [] for k in posers}
+    for _ in range(passes):
+        for k, p in posers.items():
+            runs[k].append(_stream_pass(p, seq, frames, fps))
+    out = {}
+    for k, r in runs.items():
+        N = posers[k].N
+        start = (np.arange(5, frames) % N) == 0
+        out[k] = {**_stream_stats(r), "fps": fps, "segment_start_ms_median": float(np.median(np.concatenate([x[start] for x in r]))),
+                  "frames_over_period": int(sum((x > 1e3 / fps).sum() for x in r)), "frames": int(sum(len(x) for x in r))}
+    return out
 
 
 # the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 (a streamed frame on one-thread
@@ -190,6 +216,8 @@ def full_rows(res, mdir, seq, frames):
     _put(res, "ddim5_guided_batch16_fp32", {"offline": offline_batch(mdir, batch, True, precision="fp32")})
     _put(res, "ddim5_guided_batch16_2workers_fp32",
          {"offline": offline_batch(mdir, batch, True, workers=2, precision="fp32")})
+    for k, st in paced_side_by_side(mdir, seq, frames).items():
+        _put(res, k, {"streaming": st})
 
 
 def ratios(ref: dict, res: dict) -> dict:

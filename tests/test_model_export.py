@@ -399,7 +399,7 @@ def test_int8_estimator_graph_and_its_re_warm_spread_over_the_history_frames(pos
     assert got[0].shape == ref[0].shape == (2, 7, 6, 3) and got[2].shape == ref[2].shape
     assert 0 < np.abs(got[0] - ref[0]).max() <= 5e-2
     seq = synthesize(generate("mix", seconds=2.5, seed=4), noise="uip", seed=2)
-    p = Poser(q, seed=1)
+    p = Poser(q, seed=1, prefetch=False)  # the re-warmed state is read before the next segment starts
     N, H = p.N, p.H
     for i in range(N - 1):  # up to the last frame of the first segment
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
@@ -409,6 +409,12 @@ def test_int8_estimator_graph_and_its_re_warm_spread_over_the_history_frames(pos
     z1 = np.zeros((md["estimator_layers"], 1, md["estimator_hidden"]), np.float32)
     _, _, wh, wc = q.run_estimator(*hist, z1, z1)
     assert st.warm_h is not None and np.abs(st.warm_h - wh).max() <= 1e-6 and np.abs(st.warm_c - wc).max() <= 1e-6
+    # with the next segment started in the worker after the segment's last push, that state is its estimator's
+    pf = Poser(q, seed=1)
+    for i in range(N):
+        pf.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+    pf._st.pending.result()
+    assert pf._st.warm_h is None and np.abs(pf._st.re_h - wh).max() <= 1e-6 and np.abs(pf._st.re_c - wc).max() <= 1e-6
     # push = estimate across segment starts, and estimate_batch = one at a time
     a = Poser(q, seed=1).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     b = Poser(q, seed=1)

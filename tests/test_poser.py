@@ -298,3 +298,34 @@ def test_two_threads_run_streamed_frames_on_a_one_thread_twin_with_the_same_pose
     assert not isinstance(same.estimator, _Session)
     with pytest.raises(ModelError, match=r"threads: expected >= 1, got threads=2, frame_threads=0"):
         OrtModel.load(None, threads=2, frame_threads=0)
+
+
+def test_prefetched_segment_starts_give_the_same_poses(model, seq):
+    """A push that ends a segment starts the next one in the worker thread; the poses do not change."""
+    on, off = Poser(model, steps=5, seed=4), Poser(model, steps=5, seed=4, prefetch=False)
+    a, b = [], []
+    for i in range(len(seq)):
+        f = SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])
+        a.append(on.push(f))
+        b.append(off.push(f))
+        ends = (i + 1) % 40 == 0  # tiny config: segments of 40 frames
+        assert (on._st.pending is not None) == ends and off._st.pending is None
+        if ends:
+            on._st.pending.result()
+            assert on._st.den_h is not None and on._st.ar  # the next segment's prefix is ready
+    a, b = PoseSequence.from_poses(a), PoseSequence.from_poses(b)
+    np.testing.assert_array_equal(a.local_rot, b.local_rot)
+    np.testing.assert_array_equal(a.translation, b.translation)
+    assert a.quality["segment_start"].nonzero()[0].tolist() == list(range(0, len(seq), 40))
+    # estimate continuing a pushed stream uses the prefetched start too
+    on.reset(), off.reset()
+    for p in (on, off):
+        for i in range(40):
+            p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+    assert on._st.pending is not None
+    ea, eb = (p.estimate(seq.acc[40:100], seq.ori[40:100], seq.dist[40:100], seq.mask[40:100]) for p in (on, off))
+    np.testing.assert_array_equal(ea.local_rot, eb.local_rot)
+    # a reset with a start still pending begins a fresh stream
+    on.reset()
+    np.testing.assert_array_equal(on.push(SensorFrame(seq.acc[0], seq.ori[0], seq.dist[0], seq.mask[0])).local_rot,
+                                  a.local_rot[0])

@@ -11,6 +11,10 @@ Segments (``segment`` frames, from the model config) start from the previous ``h
 history frames' inputs, as in training. Translation is chained across segments: x, z of a segment are
 relative to the last history frame (or to its first frame when there is no history); y is absolute.
 
+Live use: a ``push`` that ends a segment hands the next segment's start (history prefix of every step, the
+estimator's state) to a worker thread and returns, so it runs in the time before the next frame arrives
+instead of stalling that frame (``prefetch=True``, the default; same arithmetic, same poses).
+
 Robustness: NaN or missing tag readings hold the tag's last valid sample; missing pairs are completed in
 the layout and skipped by the guidance; a gap longer than ``gap_s`` (by timestamps) re-primes the stream
 without history. Every pose carries :class:`Quality` flags.
@@ -72,6 +76,7 @@ class _Stream:
         self.reprimed = False
         self.noise_block: tuple[int, np.ndarray] | None = None  # (block index, (NOISE_BLOCK, 1 or K + 1, 147))
         self.warm_h = self.warm_c = None  # estimator re-warm for the next segment, advanced over its history frames
+        self.pending = None  # Future of this stream's next segment start, computed in the idle time after a push
 
 
 class Poser:
@@ -80,7 +85,7 @@ class Poser:
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
-                 prior_std: float | None = None):
+                 prior_std: float | None = None, prefetch: bool = True):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -119,6 +124,10 @@ class Poser:
         self.gap_s = float(gap_s)
         self.fps = float(fps)
         self.smoothing = smoothing
+        # Start the next segment (history prefix, estimator state) in a worker thread as soon as a push has
+        # returned the segment's last pose, in the time before the next frame arrives (live use only).
+        self.prefetch = bool(prefetch)
+        self._worker = None
         self.reset()
 
     @classmethod
@@ -176,6 +185,12 @@ class Poser:
         st.last_t = ts
         seq = self._smooth(self._run(frame.acc[None], frame.ori[None], frame.dist[None],
                                      None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts])))
+        if self.prefetch and st.n == 0:
+            if self._worker is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
+            st.pending = self._worker.submit(_start_segments, self, [st])
         if seq is None:
             return None
         p = seq[0]
@@ -431,14 +446,14 @@ def _sample_streams(posers: list, chunks: list) -> list:
     return list(x.astype(np.float64))
 
 
-def _start_segments(posers: list) -> None:
-    """Start a segment in each of these streams: history prefix of every diffusion step and the Rotation
-    Estimator re-warmed over the history inputs, in one onnxruntime call each for all of them."""
-    p0 = posers[0]
+def _start_segments(p0: Poser, streams: list) -> None:
+    """Start a segment in each of these streams (of Posers configured as ``p0``): history prefix of every
+    diffusion step and the Rotation Estimator re-warmed over the history inputs, in one onnxruntime call each
+    for all of them. Touches only the streams' segment-start fields, so it may run while the layout of the
+    segment's first frame is being built (:attr:`Poser.prefetch`)."""
     model, K, H = p0.model, len(p0.timesteps), p0.H
     hists, ars, warm = [], [], []  # warm: streams whose estimator re-warms over their history now
-    for p in posers:
-        st = p._st
+    for st in streams:
         st.ar = len(st.hist_out) >= H
         if not st.ar:
             hist = np.zeros((H, MOTION_DIM))
@@ -455,14 +470,14 @@ def _start_segments(posers: list) -> None:
         ars.append(float(st.ar))
     if warm:
         feat, X, Xb = (np.stack([np.stack([h[i] for h in st.hist_in[-H:]]) for st in warm]) for i in range(3))
-        z = np.zeros((p0._st.re_shape[0], len(warm), p0._st.re_shape[2]), np.float32)
+        z = np.zeros((streams[0].re_shape[0], len(warm), streams[0].re_shape[2]), np.float32)
         _, _, h, c = model.run_estimator(feat, X, Xb, z, z)
         for st, hj, cj in zip(warm, _split(h, 1), _split(c, 1)):
             st.re_h, st.re_c = hj, cj
-    h, c = model.run_prefix(np.tile(p0.timesteps, len(posers)), np.concatenate(hists), np.repeat(ars, K))
-    for j, p in enumerate(posers):  # (layers, B·K, L) -> this stream's (K, layers, 1, L)
-        p._st.den_h = np.ascontiguousarray(np.swapaxes(h[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
-        p._st.den_c = np.ascontiguousarray(np.swapaxes(c[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
+    h, c = model.run_prefix(np.tile(p0.timesteps, len(streams)), np.concatenate(hists), np.repeat(ars, K))
+    for j, st in enumerate(streams):  # (layers, B·K, L) -> this stream's (K, layers, 1, L)
+        st.den_h = np.ascontiguousarray(np.swapaxes(h[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
+        st.den_c = np.ascontiguousarray(np.swapaxes(c[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
 
 
 def _advance_warm(posers: list, feat: list, pre: list) -> None:
@@ -500,7 +515,13 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     S = len(ts)
     seg_start = np.zeros(S, bool)
     if posers[0]._st.n == 0:
-        _start_segments(posers)
+        streams = [p._st for p in posers]
+        if all(x.pending is not None for x in streams):  # started in the idle time after the last push
+            for x in streams:
+                x.pending.result()  # re-raises what the worker raised
+                x.pending = None
+        else:
+            _start_segments(posers[0], streams)
         seg_start[0] = True
     scale = np.float64(posers[0].scale)
     feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, _, _ in pre]
