@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_poser import sampler_replay
 from udp_edge.poser import Poser, SensorFrame
 from udp_edge.procedural import generate
 from udp_edge.synthesis import synthesize
@@ -39,13 +40,7 @@ def measure(model_dir=None, calls: int = 300, rounds: int = 3) -> dict:
     p = Poser.load(model_dir, threads=2)
     seq = synthesize(generate("mix", seconds=12, seed=3), noise="uip", seed=1)
     frames = [SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]) for i in range(len(seq.acc))]
-    for f in frames[:10]:
-        p.push(f)
-    # the sampler call of the 10th frame, replayed with the same inputs
-    c = p._prepare(seq.acc[10:11], seq.ori[10:11], seq.dist[10:11], seq.mask[10:11], np.array([10 / 60]))
-    st = p._st
-    feed = (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p.damping,
-            p.guidance, np.array([p.scale]))
+    feed = sampler_replay(p, seq)  # the sampler call of the 10th frame, replayed with the same inputs
     out = {k: {"push": [], "sampler_call": []} for k, _, _ in GAPS}
     for _ in range(rounds):
         for key, gap, how in GAPS:

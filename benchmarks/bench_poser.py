@@ -7,6 +7,8 @@ Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
 * the same DDIM-5 guided ``push`` fed at 60 Hz, as a live stream, with and without the next segment's start
   computed in the idle time after a segment (``Poser.prefetch``);
+* a speed probe at the start and the end of each config (one sampler call replayed back to back), to tell
+  the shared VM's slow phases apart;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads
   (with 2, a streamed frame's calls run on one-thread twins of the sessions, the default; ``_2thread_frames``
@@ -57,6 +59,34 @@ def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
         ms.append((time.perf_counter() - t) * 1e3)
     return np.array(ms[5:])
+
+
+def sampler_replay(p, seq, frame: int = 10) -> tuple:
+    """The arguments of ``p``'s fused sampler call for ``frame`` of the clip (after pushing the frames before
+    it), to replay the same call: ``p.model.run_sampler(*args)``."""
+    p.reset()
+    for i in range(frame):
+        p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
+    sl = slice(frame, frame + 1)
+    c = p._prepare(seq.acc[sl], seq.ori[sl], seq.dist[sl], seq.mask[sl], np.array([frame / 60.0]))
+    st = p._st
+    return (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p.damping,
+            p.guidance, np.array([p.scale]))
+
+
+def speed_probe(model_dir, seq, calls: int = 300) -> dict:
+    """This machine's speed right now: one frame's fused sampler call replayed back to back on one thread
+    (same inputs, same work every time), median / min / max ms. Recorded at the start and the end of each
+    config's rows, so that runs made in the VM's slow phases can be told apart."""
+    p = _stream_poser(model_dir, threads=1)
+    args = sampler_replay(p, seq)
+    ms = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        p.model.run_sampler(*args)
+        ms.append((time.perf_counter() - t) * 1e3)
+    ms = np.array(ms[10:])
+    return {"sampler_call_ms_median": float(np.median(ms)), "min": float(ms.min()), "max": float(ms.max())}
 
 
 def _stream_stats(runs: list) -> dict:
@@ -284,11 +314,13 @@ def main(argv=None):
     for name, (mdir, tmodel) in models.items():
         res = {}
         print(f"== {name}", flush=True)
+        _put(res, "speed_probe_start", speed_probe(mdir, seq))
         if a.targets_only:
             target_rows(res, mdir, seq, a.frames)
         else:
             sweep_rows(res, mdir, seq, a.frames)
             full_rows(res, mdir, seq, a.frames)
+        _put(res, "speed_probe_end", speed_probe(mdir, seq))
         if tmodel is not None:
             # the authors' full-mesh guidance, and the same procedure guiding only the 6 sensor points
             for suffix, guidance in (("", "mesh"), ("_sensors", "sensors")):

@@ -118,7 +118,10 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_2thread_frames", "ddim5_guided_1thread_fp32",
                       "ddim5_guided_batch16_2workers_fp32",
                       "reference_style_ddpm50_torch_b1", "ratios_vs_reference",
-                      "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors"}
+                      "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors",
+                      "speed_probe_start", "speed_probe_end"}
+    probe = r["speed_probe_start"]
+    assert 0 < probe["min"] <= probe["sampler_call_ms_median"] <= probe["max"]
     ref, s1 = r["reference_style_ddpm50_torch_b1"], r["ddim5_guided_1thread"]["streaming"]
     assert ref["guidance"] == "mesh" and r["reference_style_ddpm50_torch_b1_sensors"]["guidance"] == "sensors"
     assert ref["per_frame_compute_ms"] == pytest.approx(ref["chunk_compute_s_median"] / 170 * 1e3)
