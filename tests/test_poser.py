@@ -325,6 +325,21 @@ def test_prefetched_segment_starts_give_the_same_poses(model, seq):
     assert on._st.pending is not None
     ea, eb = (p.estimate(seq.acc[40:100], seq.ori[40:100], seq.dist[40:100], seq.mask[40:100]) for p in (on, off))
     np.testing.assert_array_equal(ea.local_rot, eb.local_rot)
+    # a start still queued when the next frame comes (back to back) is cancelled and run in place
+    import threading
+
+    gate = threading.Event()
+    on.reset(), off.reset()
+    for i in range(40):
+        f = SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])
+        if i == 39:
+            on._worker.submit(gate.wait)  # keeps the worker busy
+        on.push(f), off.push(f)
+    queued = on._st.pending
+    f = SensorFrame(seq.acc[40], seq.ori[40], seq.dist[40], seq.mask[40])
+    np.testing.assert_array_equal(on.push(f).local_rot, off.push(f).local_rot)
+    assert queued.cancelled() and on._st.pending is None
+    gate.set()
     # a reset with a start still pending begins a fresh stream
     on.reset()
     np.testing.assert_array_equal(on.push(SensorFrame(seq.acc[0], seq.ori[0], seq.dist[0], seq.mask[0])).local_rot,

@@ -449,8 +449,8 @@ def _sample_streams(posers: list, chunks: list) -> list:
 def _start_segments(p0: Poser, streams: list) -> None:
     """Start a segment in each of these streams (of Posers configured as ``p0``): history prefix of every
     diffusion step and the Rotation Estimator re-warmed over the history inputs, in one onnxruntime call each
-    for all of them. Touches only the streams' segment-start fields, so it may run while the layout of the
-    segment's first frame is being built (:attr:`Poser.prefetch`)."""
+    for all of them. Touches only the streams' segment-start fields, so it may run in a worker thread between
+    a segment's last push and the next one (:attr:`Poser.prefetch`)."""
     model, K, H = p0.model, len(p0.timesteps), p0.H
     hists, ars, warm = [], [], []  # warm: streams whose estimator re-warms over their history now
     for st in streams:
@@ -511,18 +511,22 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     each: layouts per stream, segment starts and the Rotation Estimator batched over the streams. Each
     stream's result is the one it gets alone (the graphs treat batch rows independently)."""
     t0 = time.perf_counter()
-    pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
     S = len(ts)
     seg_start = np.zeros(S, bool)
     if posers[0]._st.n == 0:
-        streams = [p._st for p in posers]
-        if all(x.pending is not None for x in streams):  # started in the idle time after the last push
-            for x in streams:
+        todo = []
+        for x in (p._st for p in posers):
+            # Started in the idle time after the last push; one the worker has not begun (frames back to back)
+            # is cancelled and run here: waiting for it while this thread holds the GIL costs up to 5 ms.
+            if x.pending is not None and not x.pending.cancel():
                 x.pending.result()  # re-raises what the worker raised
-                x.pending = None
-        else:
-            _start_segments(posers[0], streams)
+            else:
+                todo.append(x)
+            x.pending = None
+        if todo:
+            _start_segments(posers[0], todo)
         seg_start[0] = True
+    pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
     scale = np.float64(posers[0].scale)
     feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, _, _ in pre]
     st = [p._st for p in posers]
