@@ -37,6 +37,7 @@ from udp_edge.procedural import generate
 from udp_edge.synthesis import synthesize
 
 ROOT = Path(__file__).resolve().parents[1]
+WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
@@ -46,7 +47,7 @@ def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fu
 
 
 def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
-    """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first 5 frames dropped.
+    """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first :data:`WARMUP` dropped.
     Frames go in back to back, or with ``fps`` at that rate (sleeping until each is due, as a live stream)."""
     p.reset()
     ms = []
@@ -58,7 +59,7 @@ def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
         t = time.perf_counter()
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
         ms.append((time.perf_counter() - t) * 1e3)
-    return np.array(ms[5:])
+    return np.array(ms[WARMUP:])
 
 
 def sampler_replay(p, seq, frame: int = 10) -> tuple:
@@ -105,15 +106,20 @@ def streaming(model_dir, seq, steps, sampler, guided, frames, passes=3, **kw):
     return _stream_stats([_stream_pass(p, seq, frames) for _ in range(passes)])
 
 
-def streaming_side_by_side(model_dir, seq, frames, configs: dict, passes=5) -> dict:
-    """DDIM-5 guided streaming for several Poser settings ``{key: kwargs}``, their passes interleaved (one pass
-    of each in turn), so that the VM's drift falls on all of them alike -> ``{key: stats}``."""
-    posers = {k: _stream_poser(model_dir, **kw) for k, kw in configs.items()}
+def _interleaved_passes(posers: dict, seq, frames, passes, fps=None) -> dict:
+    """``passes`` streaming passes of each Poser ``{key: poser}``, one pass of each in turn, so that the VM's
+    drift falls on all of them alike -> ``{key: [per-frame ms of each pass]}``."""
     runs = {k: [] for k in posers}
     for _ in range(passes):
         for k, p in posers.items():
-            runs[k].append(_stream_pass(p, seq, frames))
-    return {k: _stream_stats(r) for k, r in runs.items()}
+            runs[k].append(_stream_pass(p, seq, frames, fps))
+    return runs
+
+
+def streaming_side_by_side(model_dir, seq, frames, configs: dict, passes=5) -> dict:
+    """DDIM-5 guided streaming for several Poser settings ``{key: kwargs}``, passes interleaved -> ``{key: stats}``."""
+    posers = {k: _stream_poser(model_dir, **kw) for k, kw in configs.items()}
+    return {k: _stream_stats(r) for k, r in _interleaved_passes(posers, seq, frames, passes).items()}
 
 
 def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
@@ -122,14 +128,9 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
     Besides the percentiles: the segment-start frames' own times and the frames over the frame period."""
     posers = {"ddim5_guided_paced": _stream_poser(model_dir),
               "ddim5_guided_paced_no_prefetch": _stream_poser(model_dir, prefetch=False)}
-    runs = {k: [] for k in posers}
-    for _ in range(passes):
-        for k, p in posers.items():
-            runs[k].append(_stream_pass(p, seq, frames, fps))
     out = {}
-    for k, r in runs.items():
-        N = posers[k].N
-        start = (np.arange(5, frames) % N) == 0
+    for k, r in _interleaved_passes(posers, seq, frames, passes, fps).items():
+        start = (np.arange(WARMUP, frames) % posers[k].N) == 0
         out[k] = {**_stream_stats(r), "fps": fps, "segment_start_ms_median": float(np.median(np.concatenate([x[start] for x in r]))),
                   "frames_over_period": int(sum((x > 1e3 / fps).sum() for x in r)), "frames": int(sum(len(x) for x in r))}
     return out

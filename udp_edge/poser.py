@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -187,8 +188,6 @@ class Poser:
                                      None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts])))
         if self.prefetch and st.n == 0:
             if self._worker is None:
-                from concurrent.futures import ThreadPoolExecutor
-
                 self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
             st.pending = self._worker.submit(_start_segments, self, [st])
         if seq is None:
@@ -243,8 +242,6 @@ class Poser:
         """
         recordings = list(recordings)
         if workers > 1 and len(recordings) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
             # balance the groups by frame count, longest recordings first
             order = sorted(range(len(recordings)), key=lambda i: -len(recordings[i][0]))
             groups: list[list[int]] = [[] for _ in range(min(workers, len(recordings)))]
@@ -480,6 +477,17 @@ def _start_segments(p0: Poser, streams: list) -> None:
         st.den_c = np.ascontiguousarray(np.swapaxes(c[:, j * K : (j + 1) * K], 0, 1)[:, :, None])
 
 
+def _claim_prefetched(st: _Stream) -> bool:
+    """Whether the worker has this stream's segment start done (waiting for it if it is running); a start the
+    worker has not begun (frames back to back) is cancelled, for the caller to run: waiting for it while this
+    thread holds the GIL costs up to 5 ms."""
+    fut, st.pending = st.pending, None
+    if fut is None or fut.cancel():
+        return False
+    fut.result()  # re-raises what the worker raised
+    return True
+
+
 def _advance_warm(posers: list, feat: list, pre: list) -> None:
     """Re-warm the Rotation Estimator for the next segment over the frames of this chunk that will be its
     history (the last ``H`` of the segment), from a zero state at the first of them.
@@ -514,15 +522,7 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     S = len(ts)
     seg_start = np.zeros(S, bool)
     if posers[0]._st.n == 0:
-        todo = []
-        for x in (p._st for p in posers):
-            # Started in the idle time after the last push; one the worker has not begun (frames back to back)
-            # is cancelled and run here: waiting for it while this thread holds the GIL costs up to 5 ms.
-            if x.pending is not None and not x.pending.cancel():
-                x.pending.result()  # re-raises what the worker raised
-            else:
-                todo.append(x)
-            x.pending = None
+        todo = [p._st for p in posers if not _claim_prefetched(p._st)]
         if todo:
             _start_segments(posers[0], todo)
         seg_start[0] = True
