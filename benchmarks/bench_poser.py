@@ -11,8 +11,9 @@ Measures, on the same synthesized clip and the same weights:
   the shared VM's slow phases apart;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads
-  (with 2, a streamed frame's calls run on one-thread twins of the sessions, the default; ``_2thread_frames``
-  runs them on the 2-thread sessions too);
+  (with 2, a streamed frame's calls run on one-thread twins of the sessions except for graphs with large
+  weights, the default; ``_1thread_frames`` runs all on one-thread twins, ``_2thread_frames`` all on 2
+  spinning threads);
 * the same DDIM-5 guided streaming and offline runs with the model's float32 sequence graphs
   (``precision='fp32'``) against its default 8-bit per-frame ones;
 * reference-style procedure (``export.reference``, spec §3.3/§7.3/§10; needs the torch weights, ``--run``):
@@ -41,9 +42,9 @@ WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=1, prefetch=True):
+                  frame_threads=None, prefetch=True):
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch)
+                      fused=fused, precision=precision, frame_threads=frame_threads, prefetch=prefetch)
 
 
 def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
@@ -136,10 +137,12 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
     return out
 
 
-# the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 (a streamed frame on one-thread
-# twins, the default), one thread, 2 threads for the frame calls too, and the float32 graphs
-SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
-                "ddim5_guided_2thread_frames": {"frame_threads": 2},
+# the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 with the automatic frame threads
+# (the default: a streamed frame's calls on one-thread twins, or on 2 spinning threads for graphs with large
+# weights, udp_edge.model.FRAME_SPLIT_BYTES), every frame call on one-thread twins, every frame call on 2
+# threads, one thread, and the float32 graphs
+SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread_frames": {"frame_threads": 1},
+                "ddim5_guided_1thread": {"threads": 1}, "ddim5_guided_2thread_frames": {"frame_threads": 2},
                 "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"}}
 
 
@@ -261,6 +264,8 @@ def ratios(ref: dict, res: dict) -> dict:
            "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["mean_ms"],
            "compute_per_frame_x_1thread_p50": ref["per_frame_compute_ms"] / s1["p50_ms"],
            "compute_per_frame_x_1thread_p99": ref["per_frame_compute_ms"] / s1["p99_ms"]}
+    if "ddim5_guided_1thread_frames" in res:  # threads = 2, every frame call on one thread
+        out["compute_per_frame_x_1thread_frames"] = ref["per_frame_compute_ms"] / res["ddim5_guided_1thread_frames"]["streaming"]["mean_ms"]
     for row in ("ddim5_guided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_batch16_2workers_fp32"):
         if row in res:
             out["compute_per_frame_x_offline_" + row.removeprefix("ddim5_guided_")] = ref["per_frame_compute_ms"] / per_frame(row)

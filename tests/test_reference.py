@@ -115,7 +115,8 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     assert main(["bench", "--model", str(tiny_run["model_dir"]), "--run", str(tiny_run["run"]), "--targets-only",
                  "--frames", "30", "--json", str(tmp_path / "b.json")]) == 0
     r = json.loads((tmp_path / "b.json").read_text())["edge"]
-    assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_2thread_frames", "ddim5_guided_1thread_fp32",
+    assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_1thread_frames", "ddim5_guided_2thread_frames",
+                      "ddim5_guided_1thread_fp32",
                       "ddim5_guided_batch16_2workers_fp32",
                       "reference_style_ddpm50_torch_b1", "ratios_vs_reference",
                       "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors",
@@ -126,5 +127,7 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     assert ref["guidance"] == "mesh" and r["reference_style_ddpm50_torch_b1_sensors"]["guidance"] == "sensors"
     assert ref["per_frame_compute_ms"] == pytest.approx(ref["chunk_compute_s_median"] / 170 * 1e3)
     assert r["ratios_vs_reference"]["compute_per_frame_x_1thread"] == pytest.approx(ref["per_frame_compute_ms"] / s1["mean_ms"])
+    s1f = r["ddim5_guided_1thread_frames"]["streaming"]
+    assert r["ratios_vs_reference"]["compute_per_frame_x_1thread_frames"] == pytest.approx(ref["per_frame_compute_ms"] / s1f["mean_ms"])
     assert s1["passes"] == 5 and s1["min_ms"] <= s1["p50_ms"] <= s1["p99_ms"] <= s1["max_ms"]
     assert "reference_sensors {" in capsys.readouterr().out

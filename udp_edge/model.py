@@ -25,12 +25,14 @@ DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 
 
 class _Session:
-    """A graph on ``threads`` intra-op threads with a one-thread twin for one-row calls (one stream, one frame).
+    """A graph on ``threads`` intra-op threads with a twin for one-row calls (one stream, one frame).
 
-    A streamed frame's nodes are too small to split: waking the second thread for each parallel node costs
-    more than it saves (edge, 2 cores: 2.45 ms per frame with both sessions of a frame on 2 threads, 1.80
-    with the twins; BENCHMARKS.md), while batched and sequence calls do gain from the threads. Same graph,
-    same arithmetic per row, so both give the same results.
+    A streamed frame's nodes are small: for most graphs waking a second thread for each parallel node costs
+    more than it saves (edge, 2 cores: 2.45 ms per frame with both sessions of a frame on the non-spinning
+    2-thread sessions, 1.80 with one-thread twins; BENCHMARKS.md), while batched and sequence calls do gain
+    from the threads. A graph whose weights are large (:data:`FRAME_SPLIT_BYTES`) gains from splitting even a
+    frame's products over two cores; its twin then runs on 2 threads that spin between the frame's nodes and
+    stop when the call returns (:func:`_options`). Same graph, same arithmetic per row, same results.
     """
 
     def __init__(self, path: Path, opts, one_opts):
@@ -46,8 +48,17 @@ class _Session:
         return (self.one if rows == 1 else self.many).run(outputs, feed)
 
 
-def _options(threads: int):
-    """Session options: ``threads`` intra-op threads, sequential, quiet, and no spinning when threads > 1."""
+# A graph file over this size (its weights, nearly all of it) gets its one-row calls split over the intra-op
+# threads when ``frame_threads`` is automatic: each LSTM step of a frame reads all of the cell's weights, and
+# beyond a core's L2 two cores' bandwidth outweighs waking the second thread. Measured on 2 cores: the
+# `paper` config's 8-bit sampler (8.4 MB) and estimator (7.5 MB) gain 0.5-0.9 ms per frame; the `edge`
+# sampler (2.8 MB) loses 0.1 ms (BENCHMARKS.md).
+FRAME_SPLIT_BYTES = 4 << 20
+
+
+def _options(threads: int, frame: bool = False):
+    """Session options: ``threads`` intra-op threads, sequential, quiet. With threads > 1 the workers do not
+    spin between runs; a ``frame`` session's spin within a run and stop when it returns."""
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -55,7 +66,13 @@ def _options(threads: int):
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.log_severity_level = 3
-    if threads > 1:
+    if threads > 1 and frame:
+        # A frame call is a chain of small nodes: a sleeping worker woken for each parallel node costs more
+        # than the split saves (paper sampler: 1.77 ms vs 1.72 on one thread; spinning: 1.22), and a worker
+        # still spinning after the call would take the core from the caller's numpy and the next session.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
+        opts.add_session_config_entry("session.force_spinning_stop", "1")
+    elif threads > 1:
         # Idle workers spinning between the many small nodes cost the caller's core: without spinning the
         # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
@@ -132,18 +149,21 @@ class OrtModel:
     estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
 
     @classmethod
-    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
-        """Sessions with ``threads`` intra-op threads; calls of one row (a streamed frame) run on
-        ``frame_threads`` (:class:`_Session`; ``frame_threads=threads`` runs them on the same threads)."""
-        if frame_threads < 1 or threads < 1:
+    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int | None = None) -> "OrtModel":
+        """Sessions with ``threads`` intra-op threads; calls of one row (a streamed frame) run on a twin with
+        ``frame_threads`` (:class:`_Session`). ``None`` (automatic): ``threads`` for graphs over
+        :data:`FRAME_SPLIT_BYTES`, one thread for the others."""
+        if (frame_threads is not None and frame_threads < 1) or threads < 1:
             raise ModelError(f"threads: expected >= 1, got threads={threads}, frame_threads={frame_threads}")
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
         manifest = read_manifest(model_dir)
         verify(model_dir, manifest)
-        opts, one = _options(threads), _options(frame_threads)
+        opts = _options(threads)
 
         def sess(name):
-            return _Session(model_dir / name, opts, one) if frame_threads != threads else _open(model_dir / name, opts)
+            path = model_dir / name
+            ft = frame_threads or (threads if path.stat().st_size > FRAME_SPLIT_BYTES else 1)
+            return _open(path, opts) if ft == threads == 1 else _Session(path, opts, _options(ft, frame=True))
 
         if precision not in PRECISIONS:
             raise ModelError(f"precision: expected one of {PRECISIONS}, got {precision!r}")
