@@ -11,9 +11,8 @@ Measures, on the same synthesized clip and the same weights:
   the shared VM's slow phases apart;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
 * DDIM-5 guided with the fused per-frame graph (default) and with the per-step loop, 1 and 2 ORT threads
-  (with 2, a streamed frame's calls run on one-thread twins of the sessions except for graphs with large
-  weights, the default; ``_1thread_frames`` runs all on one-thread twins, ``_2thread_frames`` all on 2
-  spinning threads);
+  (with 2, a streamed frame's calls run on one-thread twins of the sessions, the default; ``_2thread_frames``
+  runs them on 2 threads that spin within each call);
 * the same DDIM-5 guided streaming and offline runs with the model's float32 sequence graphs
   (``precision='fp32'``) against its default 8-bit per-frame ones;
 * reference-style procedure (``export.reference``, spec §3.3/§7.3/§10; needs the torch weights, ``--run``):
@@ -42,12 +41,19 @@ WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=None, prefetch=True):
+                  frame_threads=1, prefetch=True):
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                      fused=fused, precision=precision, frame_threads=frame_threads, prefetch=prefetch)
+                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch)
 
 
-def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
+class Pass(np.ndarray):
+    """One streaming pass: per-frame ``push`` wall ms, with ``cpu_ms``: the process's CPU time per frame over
+    the same frames (all threads: onnxruntime's, the prefetch worker's)."""
+
+    cpu_ms: float = float("nan")
+
+
+def _stream_pass(p, seq, frames, fps=None) -> Pass:
     """One pass over the clip from a fresh stream: per-frame ``push`` ms, the first :data:`WARMUP` dropped.
     Frames go in back to back, or with ``fps`` at that rate (sleeping until each is due, as a live stream)."""
     p.reset()
@@ -57,10 +63,14 @@ def _stream_pass(p, seq, frames, fps=None) -> np.ndarray:
         if fps:
             due += 1.0 / fps
             time.sleep(max(0.0, due - time.perf_counter()))
+        if i == WARMUP:
+            cpu0 = time.process_time()
         t = time.perf_counter()
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
         ms.append((time.perf_counter() - t) * 1e3)
-    return np.array(ms[WARMUP:])
+    out = np.array(ms[WARMUP:]).view(Pass)
+    out.cpu_ms = (time.process_time() - cpu0) * 1e3 / len(out)
+    return out
 
 
 def sampler_replay(p, seq, frame: int = 10) -> tuple:
@@ -93,10 +103,12 @@ def speed_probe(model_dir, seq, calls: int = 300) -> dict:
 
 def _stream_stats(runs: list) -> dict:
     """p50 / p99 / mean: medians over the passes (with the passes' lowest and highest p50); min / max over all
-    frames. The mean includes the segment starts: it is the compute per frame of a long stream."""
+    frames. The mean includes the segment starts: it is the compute per frame of a long stream; ``cpu_mean_ms``
+    is the process's CPU time per frame (median over the passes; with a live pace it includes the idle
+    prefetch work between frames)."""
     p50 = [float(np.percentile(r, 50)) for r in runs]
     return {"p50_ms": float(np.median(p50)), "p99_ms": float(np.median([np.percentile(r, 99) for r in runs])),
-            "mean_ms": float(np.median([r.mean() for r in runs])),
+            "mean_ms": float(np.median([r.mean() for r in runs])), "cpu_mean_ms": float(np.median([r.cpu_ms for r in runs])),
             "p50_ms_passes_min": min(p50), "p50_ms_passes_max": max(p50), "passes": len(runs),
             "max_ms": float(max(r.max() for r in runs)), "min_ms": float(min(r.min() for r in runs))}
 
@@ -137,12 +149,10 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
     return out
 
 
-# the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 with the automatic frame threads
-# (the default: a streamed frame's calls on one-thread twins, or on 2 spinning threads for graphs with large
-# weights, udp_edge.model.FRAME_SPLIT_BYTES), every frame call on one-thread twins, every frame call on 2
-# threads, one thread, and the float32 graphs
-SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread_frames": {"frame_threads": 1},
-                "ddim5_guided_1thread": {"threads": 1}, "ddim5_guided_2thread_frames": {"frame_threads": 2},
+# the DDIM-5 guided streaming settings measured side by side: ORT threads = 2 (a streamed frame on one-thread
+# twins, the default), one thread, 2 threads for the frame calls too, and the float32 graphs
+SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
+                "ddim5_guided_2thread_frames": {"frame_threads": 2},
                 "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"}}
 
 
@@ -173,23 +183,26 @@ def offline_batch(model_dir, seqs, guided, repeats=3, workers=1, precision="int8
             "max": float(max(r))}
 
 
-def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2, guidance="mesh", mesh=None):
-    """The authors' procedure (``export.reference``): torch eager, batch 1, DDPM over 170-frame chunks with the
-    whole-window denoiser, guidance by autograd through full-mesh skinning (``guidance='mesh'``) or the 6 sensor
-    points only (``'sensors'``). Whole-sequence preprocessing (layout, x_imu) is done before and not timed."""
+def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2, guidance="mesh", mesh=None, threads=2):
+    """The authors' procedure (``export.reference``): torch eager (``threads`` intra-op threads), batch 1, DDPM
+    over 170-frame chunks with the whole-window denoiser, guidance by autograd through full-mesh skinning
+    (``guidance='mesh'``) or the 6 sensor points only (``'sensors'``). Whole-sequence preprocessing (layout,
+    x_imu) is done before and not timed. Wall and CPU time (all threads) per chunk."""
     import torch
 
     from export.reference import reference_sample
     from udp_edge.features import imu_features
     from udp_edge.layout import spatial_layout
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     lay = spatial_layout(seq.dist, seq.mask)
     x_imu = imu_features(seq.acc, seq.ori, lay.dist)
     r = reference_sample(run_or_model, x_imu, lay.resolved, lay.mirrored, lay.dist, chunk=chunk, T=T, guided=guided,
                          guidance=guidance, mesh=mesh, chunks=chunks)
-    times = r["chunk_s"]
-    return {"guidance": guidance if guided else "none", "chunks": int(len(times)),
+    times, cpu = r["chunk_s"], r["chunk_cpu_s"]
+    torch.set_num_threads(2)
+    return {"guidance": guidance if guided else "none", "torch_threads": threads, "chunks": int(len(times)),
+            "per_frame_cpu_ms": float(np.median(cpu) / chunk * 1e3),
             "chunk_compute_s_median": float(np.median(times)), "chunk_compute_s_min": float(times.min()),
             "chunk_compute_s_max": float(times.max()), "per_frame_compute_ms": float(np.median(times) / chunk * 1e3),
             "latency_worst_s": float(chunk / 60.0 + max(times)), "latency_mean_s": float(chunk / 2 / 60.0 + np.median(times))}
@@ -263,9 +276,12 @@ def ratios(ref: dict, res: dict) -> dict:
            "compute_per_frame_x": ref["per_frame_compute_ms"] / s5["mean_ms"],
            "compute_per_frame_x_1thread": ref["per_frame_compute_ms"] / s1["mean_ms"],
            "compute_per_frame_x_1thread_p50": ref["per_frame_compute_ms"] / s1["p50_ms"],
-           "compute_per_frame_x_1thread_p99": ref["per_frame_compute_ms"] / s1["p99_ms"]}
-    if "ddim5_guided_1thread_frames" in res:  # threads = 2, every frame call on one thread
-        out["compute_per_frame_x_1thread_frames"] = ref["per_frame_compute_ms"] / res["ddim5_guided_1thread_frames"]["streaming"]["mean_ms"]
+           "compute_per_frame_x_1thread_p99": ref["per_frame_compute_ms"] / s1["p99_ms"],
+           # CPU time per frame, all threads of the process (torch's and onnxruntime's)
+           "cpu_per_frame_x": ref["per_frame_cpu_ms"] / s5["cpu_mean_ms"],
+           "cpu_per_frame_x_1thread": ref["per_frame_cpu_ms"] / s1["cpu_mean_ms"]}
+    if "ddim5_guided_2thread_frames" in res:  # every frame call split over both cores
+        out["compute_per_frame_x_2thread_frames"] = ref["per_frame_compute_ms"] / res["ddim5_guided_2thread_frames"]["streaming"]["mean_ms"]
     for row in ("ddim5_guided_batch16", "ddim5_guided_batch16_2workers", "ddim5_guided_batch16_2workers_fp32"):
         if row in res:
             out["compute_per_frame_x_offline_" + row.removeprefix("ddim5_guided_")] = ref["per_frame_compute_ms"] / per_frame(row)
@@ -328,9 +344,10 @@ def main(argv=None):
             full_rows(res, mdir, seq, a.frames)
         _put(res, "speed_probe_end", speed_probe(mdir, seq))
         if tmodel is not None:
-            # the authors' full-mesh guidance, and the same procedure guiding only the 6 sensor points
-            for suffix, guidance in (("", "mesh"), ("_sensors", "sensors")):
-                ref = reference_style(tmodel, seq, guidance=guidance, mesh=mesh)
+            # the authors' full-mesh guidance, the same procedure guiding only the 6 sensor points, and the
+            # full-mesh one on one torch thread (both sides on one thread: wall time is CPU time)
+            for suffix, guidance, threads in (("", "mesh", 2), ("_sensors", "sensors", 2), ("_1thread", "mesh", 1)):
+                ref = reference_style(tmodel, seq, guidance=guidance, mesh=mesh, threads=threads)
                 res["reference_style_ddpm50_torch_b1" + suffix] = ref
                 res["ratios_vs_reference" + suffix] = ratios(ref, res)
                 print("reference" + suffix, json.dumps(ref), json.dumps(res["ratios_vs_reference" + suffix]), flush=True)

@@ -169,7 +169,8 @@ def reference_sample(model, x_imu, layout, mirrored, dist, *, chunk: int = 170, 
     """Sample ``chunks`` chunks of a recording the authors' way with a trained torch ``UDPModel``.
 
     ``x_imu (F, 72)``, ``layout``/``mirrored (F, 6, 3)`` (whole-sequence preprocessing, spec §3.3),
-    ``dist (F, 6, 6)`` m. Returns the raw samples ``x (n·chunk, 147)`` and each chunk's compute in seconds.
+    ``dist (F, 6, 6)`` m. Returns the raw samples ``x (n·chunk, 147)`` and each chunk's compute in seconds:
+    wall time (``chunk_s``) and the process's CPU time over all its threads (``chunk_cpu_s``).
     """
     if guidance not in ("mesh", "sensors"):
         raise ValueError(f"guidance: expected 'mesh' or 'sensors', got {guidance!r}")
@@ -180,11 +181,11 @@ def reference_sample(model, x_imu, layout, mirrored, dist, *, chunk: int = 170, 
     n = len(x_imu) // chunk if chunks is None else chunks
     gen = torch.Generator().manual_seed(seed)
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
-    times, outs = [], []
+    times, cpu, outs = [], [], []
     hist = torch.zeros(1, H, 147)
     for c in range(n):
         sl = slice(c * chunk, (c + 1) * chunk)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         with torch.no_grad():
             feat = estimator_input(x_imu[sl], layout[sl], mirrored[sl], np.float64(1.0))
             h0 = torch.zeros(model.estimator.layers, 1, model.estimator.hidden)
@@ -204,5 +205,6 @@ def reference_sample(model, x_imu, layout, mirrored, dist, *, chunk: int = 170, 
         hist = x[:, -H:].clone()
         hist[..., [144, 146]] -= x[:, -1:, [144, 146]]
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         outs.append(x[0].numpy())
-    return {"x": np.concatenate(outs), "chunk_s": np.array(times)}
+    return {"x": np.concatenate(outs), "chunk_s": np.array(times), "chunk_cpu_s": np.array(cpu)}

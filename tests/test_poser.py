@@ -312,25 +312,14 @@ def _spins(sess) -> tuple:
     return o.intra_op_num_threads, entry("session.intra_op.allow_spinning"), entry("session.force_spinning_stop")
 
 
-def test_frame_calls_of_graphs_with_large_weights_split_over_spinning_threads(seq, monkeypatch):
-    """Automatic frame threads: a graph over FRAME_SPLIT_BYTES runs a streamed frame's calls on 2 threads that
-    spin within the call and stop after it; the others on one thread; explicit frame_threads applies to all.
-    The poses are those of one thread."""
-    import udp_edge.model as model_mod
-
-    sampler_bytes = (model_mod.DEFAULT_MODEL_DIR / "sampler_ddim5_int8.onnx").stat().st_size
-    estimator_bytes = (model_mod.DEFAULT_MODEL_DIR / "rotation_estimator.onnx").stat().st_size
-    assert estimator_bytes < sampler_bytes <= model_mod.FRAME_SPLIT_BYTES  # the packaged model: all on one thread
-    default = OrtModel.load(None, threads=2)
-    assert _spins(default.samplers[0][1].one)[0] == 1 and _spins(default.estimator.one)[0] == 1
-    monkeypatch.setattr(model_mod, "FRAME_SPLIT_BYTES", (estimator_bytes + sampler_bytes) // 2)
-    m = OrtModel.load(None, threads=2)
+def test_frame_calls_split_over_threads_that_spin_only_within_the_call(seq):
+    """frame_threads=2: a streamed frame's calls run on 2 threads that spin between the call's nodes and stop
+    when it returns; batched calls keep the non-spinning sessions; the poses are those of one thread."""
+    m = OrtModel.load(None, threads=2, frame_threads=2)
     (_, fused), = m.samplers
-    assert _spins(fused.one) == (2, "1", "1") and _spins(fused.many) == (2, "0", "")
-    assert _spins(m.estimator.one)[0] == 1
-    assert _spins(OrtModel.load(None, threads=1).samplers[0][1])[0] == 1  # never more threads than asked for
-    every = OrtModel.load(None, threads=2, frame_threads=2)
-    assert _spins(every.estimator.one) == (2, "1", "1") and _spins(every.samplers[0][1].one) == (2, "1", "1")
+    for sess in (fused, m.estimator, m.fk_jacobian):
+        assert _spins(sess.one) == (2, "1", "1") and _spins(sess.many) == (2, "0", "")
+    assert _spins(OrtModel.load(None, threads=2).estimator.one) == (1, "", "")  # the default: one thread
     split = _push_all(Poser(m, seed=3), seq)
     assert np.abs(split.joints - _push_all(Poser(OrtModel.load(None, threads=1), seed=3), seq).joints).max() <= 1e-4
 

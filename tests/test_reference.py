@@ -101,7 +101,8 @@ def test_reference_sample_runs_chunks_with_history_and_both_guidance_modes(tiny_
     a = reference_sample(model, x_imu, lay.resolved, lay.mirrored, lay.dist, guidance="mesh", **kw)
     b = reference_sample(model, x_imu, lay.resolved, lay.mirrored, lay.dist, guidance="sensors", **kw)
     c = reference_sample(model, x_imu, lay.resolved, lay.mirrored, lay.dist, guided=False, **kw)
-    assert a["x"].shape == (80, 147) and a["chunk_s"].shape == (2,) and np.all(np.isfinite(a["x"]))
+    assert a["x"].shape == (80, 147) and a["chunk_s"].shape == a["chunk_cpu_s"].shape == (2,) and np.all(np.isfinite(a["x"]))
+    assert np.all(a["chunk_cpu_s"] > 0)
     # same gradient up to float32 round-off, which the chain amplifies at a few frames: compare typical values
     assert np.median(np.abs(a["x"] - b["x"])) < 1e-3
     assert np.median(np.abs(a["x"] - c["x"])) > 0.05  # guidance does act
@@ -115,11 +116,11 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     assert main(["bench", "--model", str(tiny_run["model_dir"]), "--run", str(tiny_run["run"]), "--targets-only",
                  "--frames", "30", "--json", str(tmp_path / "b.json")]) == 0
     r = json.loads((tmp_path / "b.json").read_text())["edge"]
-    assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_1thread_frames", "ddim5_guided_2thread_frames",
-                      "ddim5_guided_1thread_fp32",
+    assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_2thread_frames", "ddim5_guided_1thread_fp32",
                       "ddim5_guided_batch16_2workers_fp32",
                       "reference_style_ddpm50_torch_b1", "ratios_vs_reference",
                       "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors",
+                      "reference_style_ddpm50_torch_b1_1thread", "ratios_vs_reference_1thread",
                       "speed_probe_start", "speed_probe_end"}
     probe = r["speed_probe_start"]
     assert 0 < probe["min"] <= probe["sampler_call_ms_median"] <= probe["max"]
@@ -127,7 +128,11 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     assert ref["guidance"] == "mesh" and r["reference_style_ddpm50_torch_b1_sensors"]["guidance"] == "sensors"
     assert ref["per_frame_compute_ms"] == pytest.approx(ref["chunk_compute_s_median"] / 170 * 1e3)
     assert r["ratios_vs_reference"]["compute_per_frame_x_1thread"] == pytest.approx(ref["per_frame_compute_ms"] / s1["mean_ms"])
-    s1f = r["ddim5_guided_1thread_frames"]["streaming"]
-    assert r["ratios_vs_reference"]["compute_per_frame_x_1thread_frames"] == pytest.approx(ref["per_frame_compute_ms"] / s1f["mean_ms"])
+    assert r["reference_style_ddpm50_torch_b1_1thread"]["torch_threads"] == 1 and ref["torch_threads"] == 2
+    # CPU time: all threads of the process, so a one-thread reference's is about its wall time
+    assert 0 < ref["per_frame_cpu_ms"] and 0 < s1["cpu_mean_ms"]
+    assert r["ratios_vs_reference"]["cpu_per_frame_x_1thread"] == pytest.approx(ref["per_frame_cpu_ms"] / s1["cpu_mean_ms"])
+    s2f = r["ddim5_guided_2thread_frames"]["streaming"]
+    assert r["ratios_vs_reference"]["compute_per_frame_x_2thread_frames"] == pytest.approx(ref["per_frame_compute_ms"] / s2f["mean_ms"])
     assert s1["passes"] == 5 and s1["min_ms"] <= s1["p50_ms"] <= s1["p99_ms"] <= s1["max_ms"]
     assert "reference_sensors {" in capsys.readouterr().out

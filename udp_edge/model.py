@@ -27,12 +27,13 @@ DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 class _Session:
     """A graph on ``threads`` intra-op threads with a twin for one-row calls (one stream, one frame).
 
-    A streamed frame's nodes are small: for most graphs waking a second thread for each parallel node costs
-    more than it saves (edge, 2 cores: 2.45 ms per frame with both sessions of a frame on the non-spinning
-    2-thread sessions, 1.80 with one-thread twins; BENCHMARKS.md), while batched and sequence calls do gain
-    from the threads. A graph whose weights are large (:data:`FRAME_SPLIT_BYTES`) gains from splitting even a
-    frame's products over two cores; its twin then runs on 2 threads that spin between the frame's nodes and
-    stop when the call returns (:func:`_options`). Same graph, same arithmetic per row, same results.
+    A streamed frame's nodes are small: waking a sleeping second thread for each parallel node costs more
+    than it saves (edge, 2 cores: 2.45 ms per frame with both sessions of a frame on the non-spinning 2-thread
+    sessions, 1.80 with one-thread twins; BENCHMARKS.md), while batched and sequence calls do gain from the
+    threads. With ``frame_threads`` > 1 the twin's threads spin between a frame's nodes and stop when the call
+    returns (:func:`_options`): frames back to back then gain for large graphs (the `paper` config), while at
+    a live pace the split frames are slower on the 2-core VM (BENCHMARKS.md), hence one thread by default.
+    Same graph, same arithmetic per row, same results.
     """
 
     def __init__(self, path: Path, opts, one_opts):
@@ -48,14 +49,6 @@ class _Session:
         return (self.one if rows == 1 else self.many).run(outputs, feed)
 
 
-# A graph file over this size (its weights, nearly all of it) gets its one-row calls split over the intra-op
-# threads when ``frame_threads`` is automatic: each LSTM step of a frame reads all of the cell's weights, and
-# beyond a core's L2 two cores' bandwidth outweighs waking the second thread. Measured on 2 cores: the
-# `paper` config's 8-bit sampler (8.4 MB) and estimator (7.5 MB) gain 0.5-0.9 ms per frame; the `edge`
-# sampler (2.8 MB) loses 0.1 ms (BENCHMARKS.md).
-FRAME_SPLIT_BYTES = 4 << 20
-
-
 def _options(threads: int, frame: bool = False):
     """Session options: ``threads`` intra-op threads, sequential, quiet. With threads > 1 the workers do not
     spin between runs; a ``frame`` session's spin within a run and stop when it returns."""
@@ -68,8 +61,8 @@ def _options(threads: int, frame: bool = False):
     opts.log_severity_level = 3
     if threads > 1 and frame:
         # A frame call is a chain of small nodes: a sleeping worker woken for each parallel node costs more
-        # than the split saves (paper sampler: 1.77 ms vs 1.72 on one thread; spinning: 1.22), and a worker
-        # still spinning after the call would take the core from the caller's numpy and the next session.
+        # than the split saves (paper sampler replayed: 1.77 ms vs 1.72 on one thread; spinning: 1.22), and a
+        # worker still spinning after the call would take the core from the caller's numpy and the next session.
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
         opts.add_session_config_entry("session.force_spinning_stop", "1")
     elif threads > 1:
@@ -149,11 +142,10 @@ class OrtModel:
     estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
 
     @classmethod
-    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int | None = None) -> "OrtModel":
+    def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
         """Sessions with ``threads`` intra-op threads; calls of one row (a streamed frame) run on a twin with
-        ``frame_threads`` (:class:`_Session`). ``None`` (automatic): ``threads`` for graphs over
-        :data:`FRAME_SPLIT_BYTES`, one thread for the others."""
-        if (frame_threads is not None and frame_threads < 1) or threads < 1:
+        ``frame_threads`` threads (:class:`_Session`)."""
+        if frame_threads < 1 or threads < 1:
             raise ModelError(f"threads: expected >= 1, got threads={threads}, frame_threads={frame_threads}")
         model_dir = Path(model_dir) if model_dir is not None else DEFAULT_MODEL_DIR
         manifest = read_manifest(model_dir)
@@ -162,8 +154,7 @@ class OrtModel:
 
         def sess(name):
             path = model_dir / name
-            ft = frame_threads or (threads if path.stat().st_size > FRAME_SPLIT_BYTES else 1)
-            return _open(path, opts) if ft == threads == 1 else _Session(path, opts, _options(ft, frame=True))
+            return _open(path, opts) if frame_threads == threads == 1 else _Session(path, opts, _options(frame_threads, frame=True))
 
         if precision not in PRECISIONS:
             raise ModelError(f"precision: expected one of {PRECISIONS}, got {precision!r}")

@@ -133,13 +133,13 @@ class Poser:
 
     @classmethod
     def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
-             threads: int = 1, precision: str = "int8", frame_threads: int | None = None, **kwargs) -> "Poser":
+             threads: int = 1, precision: str = "int8", frame_threads: int = 1, **kwargs) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         ``threads`` is onnxruntime's intra-op thread count for batched and sequence calls (2 helps long
-        offline ``estimate`` calls); a streamed frame's calls run on ``frame_threads`` (default: automatic,
-        ``threads`` for graphs with large weights, as the `paper` config's, one thread for the others, whose
-        nodes are too small to split; :data:`udp_edge.model.FRAME_SPLIT_BYTES`, BENCHMARKS.md).
+        offline ``estimate`` calls); a streamed frame's calls run on ``frame_threads`` (default 1: a frame's
+        nodes are too small to split, and live frames split over 2 cores are slower; frames back to back of
+        the `paper`-size config gain from 2, BENCHMARKS.md).
         ``guidance=None`` uses the manifest's default (DDIM: fraction of the Gauss–Newton step; DDPM: λ);
         0 disables guidance. ``uwb_noise`` is the UWB error the DDIM guidance expects (``'clean'``,
         ``'uip'``: the UIP-DB per-pair table, a float scaling it, or a ``(6, 6)`` std array in m; None: the
