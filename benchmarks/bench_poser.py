@@ -1,12 +1,13 @@
 """Poser speed on 2 cores (onnxruntime intra-op threads = 2), side by side with a reference-style run.
 
     taskset -c 0,1 python benchmarks/bench_poser.py --model udp_edge/models/default --run runs/edge \
-        [--paper] [--targets-only] [--smpl SMPL_NEUTRAL.npz] [--json out.json]
+        [--paper] [--targets-only | --paced-only] [--smpl SMPL_NEUTRAL.npz] [--json out.json]
 
 Measures, on the same synthesized clip and the same weights:
 * streaming ``push``: per-frame compute p50 / p99 / max (ms), for DDIM 5/10/25 and DDPM 50, guided and not;
 * the same DDIM-5 guided ``push`` fed at 60 Hz, as a live stream, with and without the next segment's start
-  computed in the idle time after a segment (``Poser.prefetch``);
+  computed in the idle time after a segment (``Poser.prefetch``), and with the frame calls on 2 threads
+  (``--paced-only``: only these rows);
 * a speed probe at the start and the end of each config (one sampler call replayed back to back), to tell
   the shared VM's slow phases apart;
 * offline ``estimate``: frames/s, and ``estimate_batch`` over 16 independent 12 s recordings;
@@ -135,12 +136,17 @@ def streaming_side_by_side(model_dir, seq, frames, configs: dict, passes=5) -> d
     return {k: _stream_stats(r) for k, r in _interleaved_passes(posers, seq, frames, passes).items()}
 
 
-def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
-    """DDIM-5 guided ``push`` at a live frame rate, the next segment's start computed in the idle time after a
-    segment's last frame (``prefetch``, the default) or at the segment's first frame, passes interleaved.
-    Besides the percentiles: the segment-start frames' own times and the frames over the frame period."""
-    posers = {"ddim5_guided_paced": _stream_poser(model_dir),
-              "ddim5_guided_paced_no_prefetch": _stream_poser(model_dir, prefetch=False)}
+# the DDIM-5 guided settings pushed at a live pace, side by side: the default (next segment's start prefetched
+# in the idle time), without the prefetch, and with every frame call split over 2 threads (frame_threads=2)
+PACED = {"ddim5_guided_paced": {}, "ddim5_guided_paced_no_prefetch": {"prefetch": False},
+         "ddim5_guided_paced_2thread_frames": {"frame_threads": 2}}
+
+
+def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2, configs=None) -> dict:
+    """DDIM-5 guided ``push`` at a live frame rate for the Poser settings ``configs`` (default :data:`PACED`),
+    passes interleaved. Besides the percentiles: the segment-start frames' own times and the frames over the
+    frame period."""
+    posers = {k: _stream_poser(model_dir, **kw) for k, kw in (configs or PACED).items()}
     out = {}
     for k, r in _interleaved_passes(posers, seq, frames, passes, fps).items():
         start = (np.arange(WARMUP, frames) % posers[k].N) == 0
@@ -315,8 +321,10 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--smpl", default=None, help="SMPL model .npz (smplx layout) for the reference's full-mesh guidance "
                     "(default: a stand-in mesh of SMPL's size, export.reference.stand_in_mesh)")
-    ap.add_argument("--targets-only", action="store_true",
-                    help="only the rows the runtime targets are stated on (DDIM-5 guided) and the reference")
+    only = ap.add_mutually_exclusive_group()
+    only.add_argument("--targets-only", action="store_true",
+                      help="only the rows the runtime targets are stated on (DDIM-5 guided) and the reference")
+    only.add_argument("--paced-only", action="store_true", help="only the live-pace rows (PACED), 3 passes each")
     a = ap.parse_args(argv)
     mesh = None
     if a.smpl:
@@ -337,13 +345,16 @@ def main(argv=None):
         res = {}
         print(f"== {name}", flush=True)
         _put(res, "speed_probe_start", speed_probe(mdir, seq))
-        if a.targets_only:
+        if a.paced_only:
+            for k, st in paced_side_by_side(mdir, seq, a.frames, passes=3).items():
+                _put(res, k, {"streaming": st})
+        elif a.targets_only:
             target_rows(res, mdir, seq, a.frames)
         else:
             sweep_rows(res, mdir, seq, a.frames)
             full_rows(res, mdir, seq, a.frames)
         _put(res, "speed_probe_end", speed_probe(mdir, seq))
-        if tmodel is not None:
+        if tmodel is not None and not a.paced_only:
             # the authors' full-mesh guidance, the same procedure guiding only the 6 sensor points, and the
             # full-mesh one on one torch thread (both sides on one thread: wall time is CPU time)
             for suffix, guidance, threads in (("", "mesh", 2), ("_sensors", "sensors", 2), ("_1thread", "mesh", 1)):

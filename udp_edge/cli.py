@@ -121,7 +121,7 @@ def _cmd_bench(args) -> int:
         raise CliError("udp-edge bench runs benchmarks/bench_poser.py from a source checkout")
     argv = ([str(script)] + (["--model", args.model] if args.model else []) + ["--frames", str(args.frames)]
             + (["--run", args.run] if args.run else []) + (["--targets-only"] if args.targets_only else [])
-            + (["--json", args.json] if args.json else []))
+            + (["--paced-only"] if args.paced_only else []) + (["--json", args.json] if args.json else []))
     saved, _sys.argv = _sys.argv, argv
     try:
         runpy.run_path(str(script), run_name="__main__")
@@ -276,7 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None)
     s.add_argument("--frames", type=int, default=300)
     s.add_argument("--run", default=None, help="the model's training run (torch weights): adds the reference-style baseline")
-    s.add_argument("--targets-only", action="store_true", help="only the DDIM-5 guided rows the targets are stated on")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--targets-only", action="store_true", help="only the DDIM-5 guided rows the targets are stated on")
+    g.add_argument("--paced-only", action="store_true", help="only the rows pushed at a live 60 Hz pace")
     s.add_argument("--json", default=None, help="write the results here")
     s.set_defaults(func=_cmd_bench)
     s = sub.add_parser("render", help="render a motion file (skeleton + sensors) to GIF or PNG")
