@@ -150,7 +150,8 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2, configs=None)
     out = {}
     for k, r in _interleaved_passes(posers, seq, frames, passes, fps).items():
         start = (np.arange(WARMUP, frames) % posers[k].N) == 0
-        out[k] = {**_stream_stats(r), "fps": fps, "segment_start_ms_median": float(np.median(np.concatenate([x[start] for x in r]))),
+        st_ms = np.concatenate([x[start] for x in r])
+        out[k] = {**_stream_stats(r), "fps": fps, "segment_start_ms_median": float(np.median(st_ms)) if len(st_ms) else None,
                   "frames_over_period": int(sum((x > 1e3 / fps).sum() for x in r)), "frames": int(sum(len(x) for x in r))}
     return out
 

@@ -141,13 +141,15 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
 def test_bench_paced_only_pushes_at_the_frame_rate_for_each_live_setting(tiny_run, tmp_path):
     from udp_edge.cli import main
 
-    assert main(["bench", "--model", str(tiny_run["model_dir"]), "--paced-only", "--frames", "14",
+    # the tiny model's segments are 40 frames: 44 frames hold one segment start after the 5 warm-up frames
+    assert main(["bench", "--model", str(tiny_run["model_dir"]), "--paced-only", "--frames", "44",
                  "--json", str(tmp_path / "p.json")]) == 0
     r = json.loads((tmp_path / "p.json").read_text())["edge"]
     rows = {"ddim5_guided_paced", "ddim5_guided_paced_no_prefetch", "ddim5_guided_paced_2thread_frames"}
     assert set(r) == rows | {"speed_probe_start", "speed_probe_end"}  # no reference without --run
     for k in rows:
         st = r[k]["streaming"]
-        assert st["fps"] == 60.0 and st["passes"] == 3 and st["frames"] == 3 * (14 - 5)
+        assert st["fps"] == 60.0 and st["passes"] == 3 and st["frames"] == 3 * (44 - 5)
+        assert st["min_ms"] <= st["segment_start_ms_median"] <= st["max_ms"]
         assert 0 <= st["frames_over_period"] <= st["frames"] and st["min_ms"] <= st["p50_ms"] <= st["max_ms"]
         assert st["cpu_mean_ms"] > 0
