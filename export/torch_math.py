@@ -62,30 +62,16 @@ def classical_mds(D: torch.Tensor) -> torch.Tensor:
 def normalize_layout(X: torch.Tensor):
     """Mirror of :func:`udp_edge.layout.normalize_layout` -> ``(layout, valid)``."""
     X = X - X[..., ROOT : ROOT + 1, :]
-    h = X[..., HEAD, :]
-    nh = h.norm(dim=-1)
-    valid = nh > 1e-3
-    u = h / nh.clamp_min(1e-12)[..., None]
-    y = torch.tensor([0.0, 1.0, 0.0], dtype=X.dtype, device=X.device).expand_as(u)
-    v = cross(u, y)
-    c = u[..., 1]
-    k = 1.0 / (1.0 + c).clamp_min(1e-12)
-    z = torch.zeros_like(c)
-    vx = torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                      torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-    eye = torch.eye(3, dtype=X.dtype, device=X.device)
-    R = eye + vx + (vx @ vx) * k[..., None, None]
-    flip = c < -1.0 + 1e-9
-    R = torch.where(flip[..., None, None], torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=X.dtype, device=X.device)), R)
-    X = X @ R.transpose(-1, -2)
-    w = X[..., LW, :]
-    r = torch.hypot(w[..., 0], w[..., 2])
-    valid = valid & (r > 1e-3)
-    cphi = torch.where(r > 1e-12, w[..., 0] / r.clamp_min(1e-12), torch.ones_like(r))
-    sphi = torch.where(r > 1e-12, w[..., 2] / r.clamp_min(1e-12), torch.zeros_like(r))
-    x = cphi[..., None] * X[..., 0] + sphi[..., None] * X[..., 2]
-    zz = -sphi[..., None] * X[..., 0] + cphi[..., None] * X[..., 2]
-    return torch.stack([x, X[..., 1], zz], -1), valid
+    h, w = X[..., HEAD, :], X[..., LW, :]
+    nh = h.norm(dim=-1, keepdim=True)
+    ey = h / nh.clamp_min(1e-12)
+    wp = w - (w * ey).sum(-1, keepdim=True) * ey
+    r = wp.norm(dim=-1, keepdim=True)
+    ex = wp / r.clamp_min(1e-12)
+    out = X @ torch.stack([ex, ey, cross(ex, ey)], -1)
+    finite = torch.isfinite(out)
+    valid = (nh[..., 0] > 1e-3) & (r[..., 0] > 1e-3) & finite.all(-1).all(-1)
+    return torch.where(finite, out, torch.zeros((), dtype=out.dtype)), valid
 
 
 def resolve_reflections(norm: torch.Tensor) -> torch.Tensor:

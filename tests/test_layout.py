@@ -32,6 +32,24 @@ def test_canonical_frame(seq):
     np.testing.assert_allclose(pairwise_distances(X), seq.dist, atol=1e-9)
 
 
+def test_canonical_frame_is_a_rotation_also_with_the_head_straight_up_or_down():
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(300, 6, 3))
+    X[:100, 4] = X[:100, 5] + [0.0, -0.7, 0.0]  # head exactly below the root
+    X[100:200, 4] = X[100:200, 5] + [0.0, 0.5, 0.0]  # exactly above
+    Y, ok = normalize_layout(X)
+    assert ok.all()
+    np.testing.assert_allclose(Y[:, 4, [0, 2]], 0.0, atol=1e-12)
+    assert np.all(Y[:, 4, 1] > 0) and np.all(Y[:, 0, 0] > 0)
+    np.testing.assert_allclose(Y[:, 0, 2], 0.0, atol=1e-12)
+    # a proper rotation of the root-centred input: same Gram matrix, same handedness
+    Xc = X - X[:, 5:6]
+    np.testing.assert_allclose(Y @ np.swapaxes(Y, 1, 2), Xc @ np.swapaxes(Xc, 1, 2), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(Y[:, [0, 1, 2]]), np.linalg.det(Xc[:, [0, 1, 2]]), atol=1e-12)
+    Z, bad = normalize_layout(np.zeros((1, 6, 3)))  # degenerate: flagged, finite
+    assert not bad[0] and np.isfinite(Z).all()
+
+
 def test_reflection_resolution_is_consistent_and_mirror_is_of_resolved(seq):
     r = spatial_layout(seq.dist)
     A = r.resolved - r.resolved.mean(-2, keepdims=True)

@@ -6,9 +6,10 @@ Steps (udp_reference_spec.md §5), with the reference's bugs fixed:
    distance of the default placement; such frames are flagged ``completed``.
 2. **Classical MDS** through a symmetric eigendecomposition (``eigh``; the reference's SVD returns
    |eigenvalues| and mis-orders negative ones). Negative eigenvalues (noise) are clamped to 0.
-3. **Canonical normalization**: root at the origin, head on +y (minimal rotation, exact also when the
-   head points down), left wrist in the XY plane with x > 0. Frames where the head sits on the root or
-   the wrist on the y axis are degenerate: ``valid`` is False and the previous valid layout is held.
+3. **Canonical normalization**: root at the origin, head on +y, left wrist in the XY plane with x > 0
+   (one rotation, to the frame the head and wrist directions span; exact also when the head points down).
+   Frames where the head sits on the root or the wrist on the head's axis are degenerate: ``valid`` is
+   False and the previous valid layout is held.
 4. **Reflection resolution**, causal and vectorised: each frame takes whichever of itself and its z-mirror
    is closer (sum of per-sensor distances) to the previous frame, so the parity is a cumulative sum. The
    second candidate is the mirror of the *resolved* layout (fixes §11.2).
@@ -28,6 +29,7 @@ from .synthesis import pairwise_distances
 LW = 0
 _MIRROR = np.array([1.0, 1.0, -1.0])
 _EPS = 1e-3  # m: below this the head/wrist direction is undefined
+_C1, _C2 = [1, 2, 0], [2, 0, 1]  # cyclic index shifts for a cross product
 
 
 def classical_mds(D: np.ndarray) -> np.ndarray:
@@ -45,32 +47,20 @@ def normalize_layout(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Root -> origin, head -> +y, left wrist -> +x in the XY plane. Canonical up to the reflection z -> -z.
     """
     X = X - X[..., ROOT : ROOT + 1, :]
-    h = X[..., HEAD, :]
-    nh = np.linalg.norm(h, axis=-1)
-    valid = nh > _EPS
-    u = h / np.maximum(nh, 1e-12)[..., None]
-    # Minimal rotation u -> +y (Rodrigues, R = I + [v]x + [v]x^2 / (1 + c) with v = u x y = (-u_z, 0, u_x)),
-    # written out entry by entry (small batches pay per numpy call, not per element); at u = -y turn 180°
-    # about x instead of dividing by zero.
-    vx, vz, c = -u[..., 2], u[..., 0], u[..., 1]
-    k = 1.0 / np.maximum(1.0 + c, 1e-12)
-    s2 = vx * vx + vz * vz
-    kxz = k * vx * vz
-    R = np.stack([1.0 + k * (vx * vx - s2), -vz, kxz, vz, 1.0 - k * s2, -vx, kxz, vx, 1.0 + k * (vz * vz - s2)],
-                 -1).reshape(u.shape[:-1] + (3, 3))
-    flip = c < -1.0 + 1e-9
-    R = np.where(flip[..., None, None], np.diag([1.0, -1.0, -1.0]), R)
-    X = np.einsum("...ij,...sj->...si", R, X)
-    w = X[..., LW, :]
-    r = np.hypot(w[..., 0], w[..., 2])
-    valid &= r > _EPS
-    cphi = np.where(r > 1e-12, w[..., 0] / np.maximum(r, 1e-12), 1.0)
-    sphi = np.where(r > 1e-12, w[..., 2] / np.maximum(r, 1e-12), 0.0)
-    x = cphi[..., None] * X[..., 0] + sphi[..., None] * X[..., 2]
-    z = -sphi[..., None] * X[..., 0] + cphi[..., None] * X[..., 2]
-    out = np.stack([x, X[..., 1], z], -1)
-    valid &= np.all(np.isfinite(out), axis=(-1, -2))
-    return np.where(np.isfinite(out), out, 0.0), valid
+    h, w = X[..., HEAD, :], X[..., LW, :]
+    # The one proper rotation taking the head to +y and the wrist into the XY plane at x > 0 is the change to
+    # the orthonormal frame (wrist ⟂ head, head, their cross product): built from the two directions, it needs
+    # no special case when the head points down, and few numpy calls (a streamed frame pays per call).
+    nh = np.sqrt(np.sum(h * h, -1, keepdims=True))
+    ey = h / np.maximum(nh, 1e-12)
+    wp = w - np.sum(w * ey, -1, keepdims=True) * ey
+    r = np.sqrt(np.sum(wp * wp, -1, keepdims=True))
+    ex = wp / np.maximum(r, 1e-12)
+    ez = ex[..., _C1] * ey[..., _C2] - ex[..., _C2] * ey[..., _C1]  # ex × ey
+    out = X @ np.stack([ex, ey, ez], -1)
+    finite = np.isfinite(out)
+    valid = (nh[..., 0] > _EPS) & (r[..., 0] > _EPS) & finite.all(axis=(-1, -2))
+    return np.where(finite, out, 0.0), valid
 
 
 def canonical_layouts(D: np.ndarray, threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
