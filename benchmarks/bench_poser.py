@@ -142,11 +142,10 @@ PACED = {"ddim5_guided_paced": {}, "ddim5_guided_paced_no_prefetch": {"prefetch"
          "ddim5_guided_paced_2thread_frames": {"frame_threads": 2}}
 
 
-def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2, configs=None) -> dict:
-    """DDIM-5 guided ``push`` at a live frame rate for the Poser settings ``configs`` (default :data:`PACED`),
-    passes interleaved. Besides the percentiles: the segment-start frames' own times and the frames over the
-    frame period."""
-    posers = {k: _stream_poser(model_dir, **kw) for k, kw in (configs or PACED).items()}
+def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
+    """DDIM-5 guided ``push`` at a live frame rate for the Poser settings :data:`PACED`, passes interleaved.
+    Besides the percentiles: the segment-start frames' own times and the frames over the frame period."""
+    posers = {k: _stream_poser(model_dir, **kw) for k, kw in PACED.items()}
     out = {}
     for k, r in _interleaved_passes(posers, seq, frames, passes, fps).items():
         start = (np.arange(WARMUP, frames) % posers[k].N) == 0
@@ -201,13 +200,16 @@ def reference_style(run_or_model, seq, chunk=170, T=50, guided=True, chunks=2, g
     from udp_edge.features import imu_features
     from udp_edge.layout import spatial_layout
 
-    torch.set_num_threads(threads)
     lay = spatial_layout(seq.dist, seq.mask)
     x_imu = imu_features(seq.acc, seq.ori, lay.dist)
-    r = reference_sample(run_or_model, x_imu, lay.resolved, lay.mirrored, lay.dist, chunk=chunk, T=T, guided=guided,
-                         guidance=guidance, mesh=mesh, chunks=chunks)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        r = reference_sample(run_or_model, x_imu, lay.resolved, lay.mirrored, lay.dist, chunk=chunk, T=T,
+                             guided=guided, guidance=guidance, mesh=mesh, chunks=chunks)
+    finally:
+        torch.set_num_threads(before)
     times, cpu = r["chunk_s"], r["chunk_cpu_s"]
-    torch.set_num_threads(2)
     return {"guidance": guidance if guided else "none", "torch_threads": threads, "chunks": int(len(times)),
             "per_frame_cpu_ms": float(np.median(cpu) / chunk * 1e3),
             "chunk_compute_s_median": float(np.median(times)), "chunk_compute_s_min": float(times.min()),
@@ -226,10 +228,15 @@ def _put(res: dict, key: str, row: dict) -> None:
     print(key, json.dumps(row), flush=True)
 
 
+def _put_streaming(res: dict, stats: dict) -> None:
+    """``{key: streaming stats}`` -> one ``{"streaming": ...}`` row each."""
+    for k, st in stats.items():
+        _put(res, k, {"streaming": st})
+
+
 def target_rows(res, mdir, seq, frames):
     """Only the rows the runtime targets are stated on (``--targets-only``)."""
-    for k, st in streaming_side_by_side(mdir, seq, frames, SIDE_BY_SIDE).items():
-        _put(res, k, {"streaming": st})
+    _put_streaming(res, streaming_side_by_side(mdir, seq, frames, SIDE_BY_SIDE))
     _put(res, "ddim5_guided_batch16_2workers_fp32",
          {"offline": offline_batch(mdir, _batch_recordings(), True, workers=2, precision="fp32")})
 
@@ -255,8 +262,7 @@ def full_rows(res, mdir, seq, frames):
     res["ddim5_guided"]["streaming"] = sbs.pop("ddim5_guided")
     print("ddim5_guided", json.dumps(res["ddim5_guided"]), flush=True)
     fp32 = sbs.pop("ddim5_guided_1thread_fp32")
-    for k, st in sbs.items():
-        _put(res, k, {"streaming": st})
+    _put_streaming(res, sbs)
     _put(res, "ddim5_guided_loop", {"streaming": streaming(mdir, seq, 5, "ddim", True, frames, fused=False),
                                     "offline": offline(mdir, seq, 5, "ddim", True, fused=False)})
     _put(res, "ddim5_unguided_1thread", {"streaming": streaming(mdir, seq, 5, "ddim", False, frames, threads=1)})
@@ -270,8 +276,7 @@ def full_rows(res, mdir, seq, frames):
     _put(res, "ddim5_guided_batch16_fp32", {"offline": offline_batch(mdir, batch, True, precision="fp32")})
     _put(res, "ddim5_guided_batch16_2workers_fp32",
          {"offline": offline_batch(mdir, batch, True, workers=2, precision="fp32")})
-    for k, st in paced_side_by_side(mdir, seq, frames).items():
-        _put(res, k, {"streaming": st})
+    _put_streaming(res, paced_side_by_side(mdir, seq, frames))
 
 
 def ratios(ref: dict, res: dict) -> dict:
@@ -347,8 +352,7 @@ def main(argv=None):
         print(f"== {name}", flush=True)
         _put(res, "speed_probe_start", speed_probe(mdir, seq))
         if a.paced_only:
-            for k, st in paced_side_by_side(mdir, seq, a.frames, passes=3).items():
-                _put(res, k, {"streaming": st})
+            _put_streaming(res, paced_side_by_side(mdir, seq, a.frames, passes=3))
         elif a.targets_only:
             target_rows(res, mdir, seq, a.frames)
         else:

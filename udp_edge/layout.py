@@ -24,12 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, ROOT
+from .rotations import cross
 from .synthesis import pairwise_distances
 
 LW = 0
 _MIRROR = np.array([1.0, 1.0, -1.0])
 _EPS = 1e-3  # m: below this the head/wrist direction is undefined
-_C1, _C2 = [1, 2, 0], [2, 0, 1]  # cyclic index shifts for a cross product
 
 
 def classical_mds(D: np.ndarray) -> np.ndarray:
@@ -56,8 +56,7 @@ def normalize_layout(X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wp = w - np.sum(w * ey, -1, keepdims=True) * ey
     r = np.sqrt(np.sum(wp * wp, -1, keepdims=True))
     ex = wp / np.maximum(r, 1e-12)
-    ez = ex[..., _C1] * ey[..., _C2] - ex[..., _C2] * ey[..., _C1]  # ex × ey
-    out = X @ np.stack([ex, ey, ez], -1)
+    out = X @ np.stack([ex, ey, cross(ex, ey)], -1)
     finite = np.isfinite(out)
     valid = (nh[..., 0] > _EPS) & (r[..., 0] > _EPS) & finite.all(axis=(-1, -2))
     return np.where(finite, out, 0.0), valid

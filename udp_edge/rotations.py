@@ -136,11 +136,15 @@ def rotation_6d_to_matrix(d6: np.ndarray) -> np.ndarray:
         alt = np.where(np.abs(c0[..., 1:2]) < 0.9, np.array([0.0, 1.0, 0.0]), np.array([1.0, 0.0, 0.0]))
         alt = alt - np.sum(c0 * alt, -1, keepdims=True) * c0
         c1 = np.where(nb > _EPS, b / np.maximum(nb, _EPS), _normalize(alt))
-    # c0 × c1, written out (np.cross costs more than the arithmetic for small batches)
-    x0, y0, z0 = c0[..., 0], c0[..., 1], c0[..., 2]
-    x1, y1, z1 = c1[..., 0], c1[..., 1], c1[..., 2]
-    c2 = np.stack([y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1], -1)
-    return np.stack([c0, c1, c2], -1)
+    return np.stack([c0, c1, cross(c0, c1)], -1)
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(..., 3) × (..., 3) -> (..., 3)``, written out: ``np.cross`` costs more than the arithmetic for the small
+    batches of a streamed frame (and cyclic fancy indexing copies more than these slices)."""
+    x0, y0, z0 = a[..., 0], a[..., 1], a[..., 2]
+    x1, y1, z1 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1], -1)
 
 
 def project_to_rotation(M: np.ndarray) -> np.ndarray:
