@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 from onnx import numpy_helper
 
 from bench_poser import export_untrained
@@ -74,9 +73,9 @@ def main() -> None:
     src = str(d / "sampler_ddim5_int8.onnx")
     dst = src.replace("int8", "int4")
     to_int4(src, dst)
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    sess = {k: ort.InferenceSession(p, so, providers=["CPUExecutionProvider"]) for k, p in (("int8", src), ("int4", dst))}
+    from udp_edge.model import _open, _options
+
+    sess = {k: _open(p, _options(1)) for k, p in (("int8", src), ("int4", dst))}  # the runtime's session settings
     h = sess["int8"].get_inputs()[2].shape
     hd = np.zeros((5, h[1], 1, h[3]), np.float32)
     rng = np.random.default_rng(0)
