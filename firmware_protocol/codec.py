@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 VERSION = 1
 HEADER = struct.Struct("<BBBBHI")  # version, type, tag, flags, seq, t_us
 MAX_PACKET = 512  # decoded bytes; longer frames are rejected (bounded memory on garbage)
+MAX_BATCH = 16  # samples per BATCH packet (PROTOCOL.md §3; the C reference's UDPE_MAX_BATCH)
 
 T_HELLO, T_IMU, T_UWB, T_BATCH, T_STATUS, T_TIME_SYNC = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
 FLAG_RAW_IMU = 0x01
@@ -181,6 +182,8 @@ def payload_of(p) -> tuple[int, bytes, int]:
     if isinstance(p, TimeSync):
         return T_TIME_SYNC, struct.pack("<qq", p.tc1, p.ts1), 0
     if isinstance(p, Batch):
+        if not 1 <= len(p.samples) <= MAX_BATCH:
+            raise ValueError(f"a batch holds 1..{MAX_BATCH} samples, got {len(p.samples)}")
         body = bytearray([len(p.samples)])
         for s in p.samples:
             t, pl, fl = payload_of(s)
@@ -202,6 +205,10 @@ def encode(p) -> bytes:
 
 class ProtocolError(ValueError):
     pass
+
+
+class CrcError(ProtocolError):
+    """The frame's CRC does not match its bytes (counted apart from other bad frames)."""
 
 
 def _parse_imu(tag, seq, t, flags, b: bytes) -> tuple[Imu, int]:
@@ -230,7 +237,7 @@ def parse(raw: bytes):
     if len(raw) < HEADER.size + 2:
         raise ProtocolError("frame too short")
     if crc16(raw[:-2]) != struct.unpack_from("<H", raw, len(raw) - 2)[0]:
-        raise ProtocolError("bad CRC")
+        raise CrcError("bad CRC")
     ver, typ, tag, flags, seq, t = HEADER.unpack_from(raw)
     if ver != VERSION:
         raise ProtocolError(f"unsupported version {ver}")
@@ -256,6 +263,8 @@ def parse(raw: bytes):
         if not b:
             raise ProtocolError("empty batch")
         n, off, samples = b[0], 1, []
+        if not 1 <= n <= MAX_BATCH:
+            raise ProtocolError(f"batch of {n} samples, expected 1..{MAX_BATCH}")
         for _ in range(n):
             if off + 4 > len(b):
                 raise ProtocolError("batch truncated")
@@ -334,15 +343,20 @@ class Decoder:
             if p is not None:
                 out.append(p)
 
+    def end_datagram(self) -> None:
+        """Over UDP frames never span datagrams: an unterminated tail is discarded and counted."""
+        if self._buf or self._overflow:
+            self.stats.bytes_discarded += len(self._buf)
+            self.stats.bad_frames += 1
+            self._buf.clear()
+            self._overflow = False
+
     def _frame(self, frame: bytes):
         try:
             raw = cobs_decode(frame)
             p = parse(raw)
-        except ProtocolError as e:
-            if str(e) == "bad CRC":
-                self.stats.bad_crc += 1
-            else:
-                self.stats.bad_frames += 1
+        except CrcError:
+            self.stats.bad_crc += 1
             self.stats.bytes_discarded += len(frame) + 1
             return None
         except (ValueError, struct.error):

@@ -11,6 +11,7 @@ from pathlib import Path
 from . import codec as c
 
 VECTORS = Path(__file__).parent / "vectors" / "v1.txt"
+REJECTED = Path(__file__).parent / "vectors" / "v1_rejected.txt"
 _NAMES = {c.T_HELLO: "HELLO", c.T_IMU: "IMU", c.T_UWB: "UWB", c.T_BATCH: "BATCH", c.T_STATUS: "STATUS",
           c.T_TIME_SYNC: "TSYNC"}
 
@@ -70,6 +71,26 @@ def sample_packets() -> list:
                               c.Imu(1, 14, 6000, (0.0, 1.0, 0, 0), (-0.1, -0.2, -0.3), raw_acc=(1, 2, 3), gyro=(4, 5, 6)),
                               c.UwbRange(1, 14, 7000, responder=3, distance_mm=1500)]),
         c.Imu(0, 256, 0, (0.0, 0.0, 0.0, 1.0), (0.0, 0.0, 0.0)),  # zeros exercise COBS
+        c.Batch(2, 15, 2000, [c.Imu(2, 15, 2000 + 2500 * i, (1.0, 0, 0, 0), (0.01 * i, 0, 0))
+                              for i in range(c.MAX_BATCH)]),  # the largest batch both codecs take
+    ]
+
+
+def _frame(typ: int, payload: bytes, tag: int = 1, seq: int = 0, t_us: int = 0, crc_ok: bool = True) -> bytes:
+    raw = c.HEADER.pack(c.VERSION, typ, tag, 0, seq, t_us) + payload
+    crc = c.crc16(raw) ^ (0 if crc_ok else 0x0101)
+    return c.cobs_encode(raw + struct.pack("<H", crc)) + b"\x00"
+
+
+def rejected_frames() -> list[tuple[bytes, str]]:
+    """Frames with a valid framing that every receiver must reject (and count): ``[(frame, why)]``."""
+    imu = struct.pack("<BBH", c.T_IMU, 0, 0) + struct.pack("<4h3h", 16384, 0, 0, 0, 0, 0, 0)
+    return [
+        (_frame(c.T_BATCH, bytes([c.MAX_BATCH + 1]) + imu * (c.MAX_BATCH + 1)), "batch of 17 samples (limit 16)"),
+        (_frame(c.T_BATCH, bytes([0])), "batch of 0 samples"),
+        (_frame(c.T_IMU, struct.pack("<4h3h", 16384, 0, 0, 0, 0, 0, 0), crc_ok=False), "bad CRC"),
+        (_frame(c.T_UWB, bytes(5)), "UWB payload 5 bytes (expected 6)"),
+        (_frame(0x7F, b""), "unknown type 0x7f"),
     ]
 
 
@@ -77,6 +98,9 @@ def write_vectors(path: Path = VECTORS) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     lines = [f"{c.encode(p).hex()} | {canonical(c.encode(p))}" for p in sample_packets()]
     path.write_text("# udp-edge tag protocol v1 test vectors: <frame hex> | <canonical fields>\n" + "\n".join(lines) + "\n")
+    rej = [f"{f.hex()} | {why}" for f, why in rejected_frames()]
+    REJECTED.write_text("# udp-edge tag protocol v1: frames every receiver must reject: <frame hex> | why\n"
+                        + "\n".join(rej) + "\n")
 
 
 if __name__ == "__main__":

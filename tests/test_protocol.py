@@ -48,8 +48,9 @@ def proto_check(tmp_path_factory):
     cc = shutil.which("cc") or shutil.which("gcc")
     assert cc, "a C compiler is needed for the protocol tests"
     exe = tmp_path_factory.mktemp("c") / "proto_check"
-    subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-D_POSIX_C_SOURCE=200809L",
-                    "-o", str(exe), str(C_DIR / "proto_check.c"), str(C_DIR / "udpe_proto.c")], check=True)
+    # No -D_POSIX_C_SOURCE: proto_check.c defines what it needs for strtok_r under -std=c99 itself.
+    subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic",
+                    "-o", str(exe), str(C_DIR / "proto_check.c"), str(C_DIR / "udpe_proto.c")], check=True, timeout=120)
     return exe
 
 
@@ -120,22 +121,26 @@ def test_fuzz_mutated_packets_are_rejected_or_valid(which, pos, val):
 
 
 def test_capture_is_crash_safe(tmp_path):
-    from udp_edge.recording import CaptureWriter, read_capture_file
+    from udp_edge.recording import CaptureWriter, capture_sessions, read_capture_file
 
     f = tmp_path / "cap.udpcap"
     frames = [c.encode(p) for p in sample_packets()]
-    with CaptureWriter(f) as w:
+    with CaptureWriter(f, origin_ns=5_000) as w:
         for i, b in enumerate(frames):
             w.write(b, t_ns=i * 1000)
     full = f.read_bytes()
     recs, complete = read_capture_file(f)
-    assert complete and [d for _, d in recs] == frames and [t for t, _ in recs] == [i * 1000 for i in range(len(frames))]
+    assert complete and recs[0] == (5_000, b"")  # the session marker: origin, no data
+    assert [d for _, d in recs[1:]] == frames and [t for t, _ in recs[1:]] == [5_000 + i * 1000 for i in range(len(frames))]
+    (sess,) = capture_sessions(recs)
+    assert sess.origin_ns == 5_000 and [t for t, _ in sess.records] == [i * 1000 * 1e-9 for i in range(len(frames))]
     assert c.read_capture(full) == b"".join(frames)
     for cut in range(len(c.CAPTURE_MAGIC), len(full)):
         part = tmp_path / "part"
         part.write_bytes(full[:cut])
         recs, complete = read_capture_file(part)
-        assert [d for _, d in recs] == frames[: len(recs)]
+        data = [d for _, d in recs[1:]]
+        assert data == frames[: len(data)]
         assert complete == (cut in _record_ends(frames))
     (tmp_path / "bad").write_bytes(b"nope")
     with pytest.raises(ValueError, match="not a udp-edge capture"):
@@ -143,8 +148,28 @@ def test_capture_is_crash_safe(tmp_path):
 
 
 def _record_ends(frames):
-    ends, off = {len(c.CAPTURE_MAGIC)}, len(c.CAPTURE_MAGIC)
+    off = len(c.CAPTURE_MAGIC) + 16  # the session marker: a record without data
+    ends = {len(c.CAPTURE_MAGIC), off}
     for b in frames:
         off += 12 + len(b) + 4
         ends.add(off)
     return ends
+
+
+def test_both_codecs_reject_the_same_frames(proto_check):
+    """One BATCH limit (16) in the spec, both codecs and the vectors; both reject every frame of v1_rejected."""
+    from firmware_protocol.vectors import REJECTED, rejected_frames
+
+    lines = [ln for ln in REJECTED.read_text().splitlines() if not ln.startswith("#")]
+    assert [ln.split(" | ")[0] for ln in lines] == [f.hex() for f, _ in rejected_frames()]
+    for ln in lines:
+        d = c.Decoder()
+        assert d.feed(bytes.fromhex(ln.split(" | ")[0])) == [] and d.stats.bad_crc + d.stats.bad_frames == 1, ln
+    out = subprocess.run([str(proto_check), "decode", str(REJECTED)], capture_output=True, text=True, check=True,
+                         timeout=60)
+    assert out.stdout.splitlines() == ["ERROR decoded 0 packets"] * len(lines)
+    sixteen = [p for p in sample_packets() if isinstance(p, c.Batch) and len(p.samples) == c.MAX_BATCH]
+    got = c.Decoder().feed(c.encode(sixteen[0]))[0].samples
+    assert sixteen and [x.t_us for x in got] == [x.t_us for x in sixteen[0].samples] and len(got) == 16
+    with pytest.raises(ValueError, match="1..16 samples, got 17"):
+        c.encode(c.Batch(1, 0, 0, [c.Imu(1, 0, 0, (1.0, 0, 0, 0), (0, 0, 0))] * 17))

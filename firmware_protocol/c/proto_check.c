@@ -1,6 +1,7 @@
 /* Test driver: `proto_check decode FILE` prints the canonical fields of each vector's frame;
  * `proto_check encode FILE` encodes each vector's canonical fields and prints the frame hex.
  * Vector lines: "<frame hex> | <canonical fields>". */
+#define _POSIX_C_SOURCE 200809L /* strtok_r under -std=c99 */
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
