@@ -37,6 +37,20 @@ class SimConfig:
     heading_deg: float = 0.0
     tag_bias_m: np.ndarray | None = None
 
+    def __post_init__(self):
+        for name, lo in (("rate_imu", 0.0), ("rate_uwb", 0.0)):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v > lo):
+                raise ValueError(f"--{name.replace('_', '-')}: expected a rate > 0 Hz, got {v}")
+        if not (0.0 <= self.loss < 1.0):
+            raise ValueError(f"--loss: expected a packet-loss probability in [0, 1), got {self.loss}")
+        for name in ("jitter_ms", "latency_ms", "clock_offset_s", "drift_ppm"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"--{name.replace('_', '-')}: expected a finite value >= 0, got {v}")
+        if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
+            raise ValueError(f"--seconds: expected a duration > 0 s, got {self.seconds}")
+
 
 def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     """``[(arrival_s, packet)]`` sorted by arrival (host time 0 = motion frame 0)."""
@@ -55,16 +69,10 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     off = rng.uniform(0, cfg.clock_offset_s, NUM_SENSORS) + 1.0
     drift = rng.uniform(-cfg.drift_ppm, cfg.drift_ppm, NUM_SENSORS) * 1e-6
     tag_us = lambda k, h: int(round((h + off[k]) * (1 + drift[k]) * 1e6)) & 0xFFFFFFFF  # noqa: E731
-    seq = [0] * NUM_SENSORS
-    events = []
+    sends = []  # (host send time, tag, packet factory); numbered below in the order each tag sends them
 
     def emit(k, host, make):
-        s = seq[k]
-        seq[k] = (s + 1) & 0xFFFF
-        if rng.random() < cfg.loss:
-            return
-        arr = host + cfg.latency_ms * 1e-3 + abs(rng.normal(0, cfg.jitter_ms * 1e-3))
-        events.append((arr, make(s, tag_us(k, host))))
+        sends.append((host, k, make))
 
     for sec in np.arange(0.0, dur + 1e-9, 1.0):
         for k in range(NUM_SENSORS):
@@ -89,6 +97,18 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
             if noise is not None:
                 d = max(0.0, d + rng.normal(0, noise.uwb_std[a, b] * noise.uwb_scale))
             emit(a, h, lambda s, t, a=a, b=b, d=d: pc.UwbRange(a, s, t, responder=b, distance_mm=int(round(d * 1000))))
+    # A tag numbers its packets as it sends them (PROTOCOL.md §2), so seq follows send time per tag; loss
+    # and transport jitter act afterwards, as on a real link (jitter may reorder arrivals).
+    sends.sort(key=lambda e: (e[0], e[1]))
+    seq = [0] * NUM_SENSORS
+    lost = rng.random(len(sends)) < cfg.loss
+    delay = cfg.latency_ms * 1e-3 + np.abs(rng.normal(0, cfg.jitter_ms * 1e-3, len(sends)))
+    events = []
+    for (host, k, make), drop, d in zip(sends, lost, delay):
+        s = seq[k]
+        seq[k] = (s + 1) & 0xFFFF
+        if not drop:
+            events.append((host + d, make(s, tag_us(k, host))))
     events.sort(key=lambda e: e[0])
     return events
 
