@@ -21,6 +21,7 @@ class Quality:
     segment_start: bool
     reprimed: bool
     uwb_residual_m: float
+    rejected_readings: int = 0  # readings no body can give (distance outside 0-3 m, |acc| > 16 g, non-rotation ori)
 
 
 class _AxisAngle:

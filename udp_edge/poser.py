@@ -40,6 +40,13 @@ from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, Placement
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
+# Readings no tag on one body can give: treated as missing and counted in Quality.rejected_readings.
+MAX_PAIR_DISTANCE_M = 3.0  # two tags on one person (fingertip to toe of a 2.2 m body is < 2.6 m)
+# 100 g: far past the ±16-32 g range of any body-worn IMU (the wire format itself stops at ±65.5 m/s² per
+# axis), yet above the finite-difference spikes (up to ~90 g) that synthesized training and evaluation data
+# hold, which the model has learnt to see and which must not be gated.
+MAX_ACC_M_S2 = 100 * 9.80665
+MAX_ORTHO_ERR = 0.05  # max |RᵀR − I| entry of an orientation that is a rotation (Q14 rounding: ~1e-4)
 
 
 @dataclass
@@ -180,6 +187,7 @@ class Poser:
         """
         t0 = time.perf_counter()
         st = self._st
+        frame = _check_frame(frame, st.last_t)
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
             self._reprime()
@@ -319,18 +327,26 @@ class Poser:
         st = self._st
         a_ok = np.all(np.isfinite(acc), -1)
         o_fin = np.isfinite(ori)
-        o_ok = np.all(o_fin, (-1, -2)) & (np.abs(np.linalg.det(np.where(o_fin, ori, 0.0)) - 1.0) < 0.1)
-        tag_ok = a_ok & o_ok
+        o0 = np.where(o_fin, ori, 0.0)
+        o_fin = np.all(o_fin, (-1, -2))
+        ortho = np.abs(np.swapaxes(o0, -1, -2) @ o0 - np.eye(3)).max((-1, -2))
+        o_ok = o_fin & (ortho < MAX_ORTHO_ERR) & (np.linalg.det(o0) > 0)
+        a_bad = a_ok & (np.linalg.norm(np.where(a_ok[..., None], acc, 0.0), axis=-1) > MAX_ACC_M_S2)
+        rejected = (a_bad | (o_fin & ~o_ok)).sum(-1)  # finite but impossible: counted, then held like missing
+        tag_ok = a_ok & ~a_bad & o_ok
         acc = forward_fill(np.where(tag_ok[..., None], acc, 0.0), tag_ok[..., None].repeat(3, -1), st.last_acc)
         ori = forward_fill(np.where(tag_ok[..., None, None], ori, 0.0),
                            np.broadcast_to(tag_ok[..., None, None], ori.shape), st.last_ori)
         st.last_acc, st.last_ori = acc[-1].copy(), ori[-1].copy()
         m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
-        m = m & tag_ok[:, :, None] & tag_ok[:, None, :] & ~np.eye(NUM_SENSORS, dtype=bool)
-        lay = spatial_layout(dist, m, st.layout)
+        off = ~np.eye(NUM_SENSORS, dtype=bool)
+        d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
+        rejected = rejected + d_bad.sum((-1, -2)) // 2
+        m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
+        lay = spatial_layout(np.where(d_bad, np.nan, dist), m, st.layout)
         st.layout = lay.state
         x_imu = imu_features(acc, ori, lay.dist)
-        return x_imu, lay, m, tag_ok
+        return x_imu, lay, m, tag_ok, rejected
 
     def _noise(self, frames: np.ndarray) -> np.ndarray:
         """Noise that depends only on (seed, frame index): ``(S, n, 147)`` for consecutive ``frames``, with
@@ -414,7 +430,8 @@ class Poser:
         dt_ms = (time.perf_counter() - c.t0) * 1e3 / S
         out.quality = {"layout_valid": lay.valid, "layout_completed": lay.completed,
                        "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": c.tag_ok.sum(1).astype(int),
-                       "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m}
+                       "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m,
+                       "rejected_readings": c.rejected.astype(int)}
         out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
         return out
 
@@ -529,7 +546,7 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
         seg_start[0] = True
     pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
     scale = np.float64(posers[0].scale)
-    feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, _, _ in pre]
+    feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, *_ in pre]
     st = [p._st for p in posers]
     P, Pb, h, c = posers[0].model.run_estimator(np.stack(feat), np.stack([q[1].resolved for q in pre]),
                                                 np.stack([q[1].mirrored for q in pre]), _join([x.re_h for x in st], 1),
@@ -539,11 +556,12 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
     for x, hj, cj in zip(st, _split(h, 1), _split(c, 1)):
         x.re_h, x.re_c = hj, cj
     out = []
-    for j, (p, (x_imu, lay, m, tag_ok)) in enumerate(zip(posers, pre)):
+    for j, (p, (x_imu, lay, m, tag_ok, rejected)) in enumerate(zip(posers, pre)):
         cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
         dp = np.where(pm, lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)  # completed distances: finite
-        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts, pm, dp))
+        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts, pm, dp,
+                          rejected))
     return out
 
 
@@ -559,6 +577,40 @@ def _uwb_sigma(noise) -> np.ndarray | None:
     nm = NoiseModel.coerce(noise)
     sig = nm.uwb_std * nm.uwb_scale
     return None if not np.any(sig > 0) else sig
+
+
+_FRAME_SHAPES = {"acc": (6, 3), "ori": (6, 3, 3), "dist": (6, 6), "mask": (6, 6)}
+
+
+def _check_frame(frame, last_t: float | None) -> SensorFrame:
+    """A :class:`SensorFrame` with arrays of the documented shapes (lists accepted), or a ValueError that
+    names the field. NaN readings are allowed (missing); the timestamp must be finite and increasing."""
+    if not isinstance(frame, SensorFrame):
+        raise ValueError(f"push: expected a SensorFrame, got {type(frame).__name__}")
+    arrs = {}
+    for k, shape in _FRAME_SHAPES.items():
+        v = getattr(frame, k)
+        if v is None and k == "mask":
+            arrs[k] = None
+            continue
+        try:
+            a = np.asarray(v, bool if k == "mask" else float)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"SensorFrame.{k}: expected numbers of shape {shape}, got {type(v).__name__} ({e})") from None
+        if a.shape != shape:
+            raise ValueError(f"SensorFrame.{k}: expected shape {shape}, got {a.shape}")
+        arrs[k] = a
+    t = frame.t
+    if t is not None:
+        try:
+            t = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"SensorFrame.t: expected seconds (a number), got {frame.t!r}") from None
+        if not np.isfinite(t):
+            raise ValueError(f"SensorFrame.t: expected a finite timestamp, got {t}")
+        if last_t is not None and t <= last_t:
+            raise ValueError(f"SensorFrame.t: {t:.6f} s is not after the previous frame's {last_t:.6f} s")
+    return SensorFrame(arrs["acc"], arrs["ori"], arrs["dist"], arrs["mask"], t)
 
 
 def _check_recording(acc, ori, dist, what: str):
@@ -585,3 +637,4 @@ class _Chunk:
     ts: np.ndarray
     pm: np.ndarray  # (S, 15) valid pairs
     dp: np.ndarray  # (S, 15) distances, 0 where invalid
+    rejected: np.ndarray  # (S,) readings rejected as physically impossible

@@ -63,7 +63,10 @@ class NoiseModel:
         """``clean``; ``uip`` (UIP-DB per-pair table only); a float scales the ``uip`` table;
         ``realistic`` (UIP table, IMU noise, NLOS, 20 Hz hold and dropouts, for training augmentation)."""
         if isinstance(name, (int, float)) or _is_float(name):
-            return cls(uwb_std=UIP_UWB_STD.copy(), uwb_scale=float(name))
+            scale = float(name)
+            if not (np.isfinite(scale) and scale >= 0):
+                raise ValueError(f"noise scale {name!r}: expected a finite number >= 0 (a factor on the 'uip' table)")
+            return cls(uwb_std=UIP_UWB_STD.copy(), uwb_scale=scale)
         if name == "clean":
             return cls()
         if name == "uip":
