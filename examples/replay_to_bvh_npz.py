@@ -6,13 +6,12 @@ Without a capture, a 3 s simulated one is made first.
 import argparse
 from pathlib import Path
 
-from udp_edge.assembler import FrameAssembler
 from udp_edge.bvh import write_bvh
 from udp_edge.demo import SAMPLE_MOTION, sequence_to_motion
 from udp_edge.ingest import Ingest, ReplaySource
 from udp_edge.motion import load_motion, save_motion
 from udp_edge.poser import Poser, PoseSequence, SensorFrame
-from udp_edge.recording import CaptureWriter
+from udp_edge.recording import write_simulated_capture
 from udp_edge.simulator import SimConfig, simulate_bytes
 
 ap = argparse.ArgumentParser()
@@ -22,12 +21,12 @@ ap.add_argument("--model", default=None)
 a = ap.parse_args()
 cap = Path(a.capture) if a.capture else Path(a.out + ".udpcap")
 if not a.capture:
-    with CaptureWriter(cap) as w:
-        for t, b in simulate_bytes(load_motion(SAMPLE_MOTION), SimConfig(seconds=3.0)):
-            w.write(b, int(t * 1e9))
-ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
+    write_simulated_capture(cap, simulate_bytes(load_motion(SAMPLE_MOTION), SimConfig(seconds=3.0)), mode="overwrite")
+# Live recordings (stream --record) and simulated captures replay alike: each session is rebased to its origin.
+ing = Ingest(ReplaySource(cap))
 poser = Poser.load(a.model)
-poses = [poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)) for f in ing.frames()]
+poses = [p for p in (poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)) for f in ing.frames()) if p is not None]
+poses += poser.flush()
 m = sequence_to_motion(PoseSequence.from_poses(poses), Path(a.out).name)
 save_motion(a.out + ".npz", m)
 write_bvh(a.out + ".bvh", m.local_rot, m.root_pos, m.fps)

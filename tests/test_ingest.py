@@ -145,8 +145,15 @@ def test_pty_closed_mid_stream_reports_loss_and_resumes(tmp_path, motion):
     os.close(s2)
     assert before and after
     assert sum(f.tag_valid.all() for f in after) > 30
-    gap = [f for f in after if not f.tag_valid.any()]
-    assert gap  # frames during the outage are emitted, marked invalid, not dropped
+    # The outage (~1 s) is longer than idle_s: the grid paused instead of inventing frozen frames, said so
+    # once, and restarted when the packets came back; the silence is counted, not hidden.
+    assert ing.assembler.stats.idle_gaps == 1 and ing.assembler.stats.idle_s > ing.assembler.idle_s
+    t_before, t_after = before[-1].t, after[0].t
+    assert t_after - t_before > ing.assembler.idle_s
+    assert not any(t_before < f.t < t_after for f in before + after)
+    events = list(ing.events)
+    assert sum("poses paused" in e for e in events) == 1 and sum("packets are back" in e for e in events) == 1
+    assert "silent: lw rw lk rk head root" in next(e for e in events if "poses paused" in e)
 
 
 def test_udp_loopback_ingest(motion):

@@ -9,7 +9,14 @@
 * **UWB**: each pair is sample-and-hold with its age; older than ``stale_uwb_s`` or flagged invalid by the
   tag -> masked.
 * Frames are emitted ``latency_s`` behind the newest arrival so that late packets still count; packets
-  older than an emitted frame are counted as ``late`` and ignored.
+  older than an emitted frame are counted as ``late`` and ignored. Frames follow arrivals only, never the
+  wall clock: a live stream and the replay of its capture see the same arrival times and so give the same
+  frames.
+* **Idle input**: when nothing arrives for more than ``idle_s``, the frames up to the last sample are
+  emitted (:meth:`pause_if_idle`, or the next :meth:`feed` in a replay) and the grid pauses; the first
+  packet after it restarts the grid there, so no frames are invented for the silence (it is counted in
+  ``stats.idle_gaps`` / ``stats.idle_s``) and a capture with a long gap or several sessions never builds
+  frames for the time between them.
 """
 from __future__ import annotations
 
@@ -101,14 +108,20 @@ class AssemblerStats:
     invalid_tag_frames: np.ndarray = field(default_factory=lambda: np.zeros(NUM_SENSORS, int))
     stale_pair_frames: int = 0
     battery_pct: dict = field(default_factory=dict)  # sensor index -> %
+    idle_gaps: int = 0  # pauses of the grid for silent input
+    idle_s: float = 0.0  # their total length (s)
 
 
 class FrameAssembler:
     """Feed packets with their arrival time; collect frames with :meth:`frames`."""
 
     def __init__(self, fps: float = 60.0, latency_s: float = 0.05, stale_imu_s: float = 0.1,
-                 stale_uwb_s: float = 0.25, roles: dict | None = None, t0: float | None = None):
-        self.fps, self.latency_s = fps, latency_s
+                 stale_uwb_s: float = 0.25, roles: dict | None = None, t0: float | None = None,
+                 idle_s: float = 0.75):
+        """``t0``: the earliest frame time (the grid starts at the first arrival, not before ``t0``)."""
+        if not idle_s > latency_s:
+            raise ValueError(f"idle_s: expected more than latency_s ({latency_s} s), got {idle_s}")
+        self.fps, self.latency_s, self.idle_s, self.t0 = fps, latency_s, idle_s, t0
         self.stale_imu_s, self.stale_uwb_s = stale_imu_s, stale_uwb_s
         self.roles = dict(roles) if roles else {i: i for i in range(NUM_SENSORS)}  # tag id -> sensor index
         self.clocks: dict[int, TagClock] = {}
@@ -116,19 +129,32 @@ class FrameAssembler:
         # Per pair, the last few samples (host_t, metres or NaN): frames lag the newest arrival, so a
         # frame must use the newest sample taken at or before its own time.
         self.uwb = {(i, j): deque(maxlen=8) for i in range(NUM_SENSORS) for j in range(i + 1, NUM_SENSORS)}
-        self.next_t = t0
+        self.next_t = None
         self.newest = -np.inf
         self.last_sample = -np.inf  # host time of the newest IMU/UWB sample
+        self.tag_arrival = np.full(NUM_SENSORS, -np.inf)  # newest arrival per sensor (any packet)
+        self.paused = False
+        self._first_sample = np.inf  # host time of the first sample since the grid (re)started
+        self._pending: list[AssembledFrame] = []  # frames due before a gap, returned by the next frames()
         self.stats = AssemblerStats()
 
     def _clock(self, tag: int) -> TagClock:
         return self.clocks.setdefault(tag, TagClock())
 
     def feed(self, packet, arrival: float) -> None:
+        if not self.paused and arrival - self.newest > self.idle_s and np.isfinite(self.newest):
+            self._pause()  # a replay: the silence shows only now, when the next packet arrives
+        if self.paused:
+            self.stats.idle_s += max(arrival - self.newest, 0.0)
+            self.paused, self.next_t = False, None  # restart the grid at this arrival
+            self._first_sample = np.inf
         clk = self._clock(packet.tag)
         tag_t = clk.unwrap(packet.t_us)
         clk.update(tag_t, arrival)
         self.newest = max(self.newest, arrival)
+        k = self.roles.get(packet.tag)
+        if k is not None:
+            self.tag_arrival[k] = max(self.tag_arrival[k], arrival)
         if isinstance(packet, pc.Hello):
             if 0 <= packet.role < NUM_SENSORS:
                 self.roles = {k: v for k, v in self.roles.items() if v != packet.role}
@@ -154,6 +180,7 @@ class FrameAssembler:
                     continue  # duplicate or out of order: keep the buffer sorted
                 buf.append((host, np.asarray(s.quat, float), np.asarray(s.acc, float)))
                 self.last_sample = max(self.last_sample, host)
+                self._first_sample = min(self._first_sample, host)
             elif isinstance(s, pc.UwbRange):
                 i, j = self.roles.get(s.tag), self.roles.get(s.responder)
                 if i is None or j is None or i == j:
@@ -163,15 +190,22 @@ class FrameAssembler:
                 if not buf or host > buf[-1][0]:
                     buf.append((host, np.nan if s.invalid else s.distance_mm * 1e-3))
                     self.last_sample = max(self.last_sample, host)
+                    self._first_sample = min(self._first_sample, host)
 
     def frames(self, now: float | None = None) -> list[AssembledFrame]:
-        """Frames whose grid time is at least ``latency_s`` older than ``now`` (default: newest arrival)."""
-        now = self.newest if now is None else now
+        """Frames whose grid time is at least ``latency_s`` older than ``now`` (default: newest arrival;
+        a later ``now`` is capped at ``idle_s`` past it), after any frames held back by a gap."""
+        out, self._pending = self._pending, []
+        if self.paused or not np.isfinite(self.newest):
+            return out
+        now = self.newest if now is None else min(now, self.newest + self.idle_s)
         if self.next_t is None:
-            if not np.isfinite(self.newest):
-                return []
-            self.next_t = np.ceil((self.newest - self.latency_s) * self.fps) / self.fps
-        out = []
+            if not np.isfinite(self._first_sample):
+                return out  # HELLO / STATUS only: no frame has data yet
+            # From the first sample's frame (not newest − latency, which would start frames before any data).
+            start = max(np.ceil((self.newest - self.latency_s) * self.fps),
+                        np.floor(self._first_sample * self.fps + 1e-6)) / self.fps
+            self.next_t = start if self.t0 is None else max(self.t0, start)
         while self.next_t <= now - self.latency_s:
             out.append(self._frame(self.next_t))
             self.next_t = round((self.next_t + 1.0 / self.fps) * self.fps) / self.fps
@@ -181,7 +215,28 @@ class FrameAssembler:
         """At the end of a stream: the remaining frames up to half a frame period past the newest sample
         (the clock fit may place the last sample a little before its frame; a whole period would invent one)."""
         end = self.last_sample + 0.5 / self.fps
-        return self.frames(end + self.latency_s) if np.isfinite(self.last_sample) else []
+        if not np.isfinite(self.last_sample) or self.paused:
+            out, self._pending = self._pending, []
+            return out
+        return self.frames(min(end + self.latency_s, self.newest + self.idle_s))
+
+    def pause_if_idle(self, now: float) -> list[AssembledFrame]:
+        """Live input, called when a read found nothing: past ``idle_s`` of silence, the last frames (up to
+        the newest sample) and a pause; else nothing."""
+        if not self.paused and np.isfinite(self.newest) and now - self.newest > self.idle_s:
+            self._pause()
+            out, self._pending = self._pending, []
+            return out
+        return []
+
+    def _pause(self) -> None:
+        self._pending = self.flush()
+        self.paused = True
+        self.stats.idle_gaps += 1
+
+    def silent_tags(self, now: float, after_s: float) -> np.ndarray:
+        """``(6,)`` bool: sensors seen before but with no packet for more than ``after_s``."""
+        return np.isfinite(self.tag_arrival) & (now - self.tag_arrival > after_s)
 
     def _frame(self, t: float) -> AssembledFrame:
         acc = np.full((NUM_SENSORS, 3), np.nan)

@@ -117,7 +117,10 @@ def parse_bvh(text: str, source: str = "<bvh>") -> BvhData:
     if frame_time <= 0:
         raise ValueError(f"{source}: Frame Time must be > 0, got {frame_time}")
     n_ch = sum(len(c) for c in channels)
-    values = np.array(motion_txt[m.end():].split(), dtype=np.float64)
+    try:
+        values = np.array(motion_txt[m.end():].split(), dtype=np.float64)
+    except ValueError as e:
+        raise ValueError(f"{source}: MOTION data is not numbers ({e})") from None
     if values.size != frames * n_ch:
         got = values.size / max(n_ch, 1)
         raise ValueError(f"{source}: header says {frames} frames x {n_ch} channels, file holds {got:g} frames")
@@ -139,6 +142,12 @@ def write_bvh(path, local_rot: np.ndarray, root_pos: np.ndarray, fps: float = 60
     Hands are written as End Sites-free joints so every SMPL joint keeps its rotation.
     """
     T = local_rot.shape[0]
+    lines = bvh_hierarchy(offsets) + ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
+    Path(path).write_text("\n".join(lines) + "\n" + bvh_rows(local_rot, root_pos))
+
+
+def bvh_hierarchy(offsets: np.ndarray = REST_OFFSETS) -> list[str]:
+    """The HIERARCHY section of the SMPL-24 skeleton as lines (channels in :func:`bvh_rows` order)."""
     lines = ["HIERARCHY"]
 
     def emit(j: int, depth: int) -> None:
@@ -160,12 +169,15 @@ def write_bvh(path, local_rot: np.ndarray, root_pos: np.ndarray, fps: float = 60
         lines.append(f"{ind}}}")
 
     emit(0, 0)
-    order = _dfs_order()
-    eul = np.rad2deg(matrix_to_euler(local_rot[:, order], _SMPL_ORDER))  # (T, 24, 3)
+    return lines
+
+
+def bvh_rows(local_rot: np.ndarray, root_pos: np.ndarray) -> str:
+    """MOTION rows for ``(T, 24, 3, 3)``, ``(T, 3)``, each ending in a newline."""
+    T = local_rot.shape[0]
+    eul = np.rad2deg(matrix_to_euler(local_rot[:, _dfs_order()], _SMPL_ORDER))  # (T, 24, 3)
     data = np.concatenate([root_pos.reshape(T, 3), eul.reshape(T, -1)], 1)
-    lines += ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
-    body = "\n".join(" ".join(f"{v:.6f}" for v in row) for row in data)
-    Path(path).write_text("\n".join(lines) + "\n" + body + "\n")
+    return "".join(" ".join(f"{v:.6f}" for v in row) + "\n" for row in data)
 
 
 def _dfs_order() -> list[int]:

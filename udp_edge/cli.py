@@ -148,18 +148,26 @@ def _cmd_simulate(args) -> int:
     import time
 
     from .motion import load_motion
-    from .recording import CaptureWriter
+    from .recording import check_new_output, write_simulated_capture
     from .simulator import SimConfig, simulate_bytes
 
-    motion = load_motion(args.motion)
+    to = args.to
+    if not (to == "pty" or to.startswith("udp://") or to.startswith("file:")):
+        raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
+    if args.overwrite and args.append:
+        raise CliError("--overwrite and --append: give one of them")
+    if to.startswith("file:"):
+        check_new_output(to[5:], "--to file:", overwrite=args.overwrite, append=args.append)
+    if not (args.start_delay >= 0 and np.isfinite(args.start_delay)):
+        raise CliError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
     cfg = SimConfig(rate_imu=args.rate_imu, rate_uwb=args.rate_uwb, loss=args.loss, jitter_ms=args.jitter_ms,
                     seconds=args.seconds, seed=args.seed)
+    motion = load_motion(args.motion)
     events = simulate_bytes(motion, cfg)
-    to = args.to
+    if not events:
+        raise CliError(f"{args.motion}: the simulation produced no packets (motion too short?)")
     if to.startswith("file:"):
-        with CaptureWriter(to[5:]) as w:
-            for t, b in events:
-                w.write(b, int(t * 1e9))
+        write_simulated_capture(to[5:], events, mode="append" if args.append else "overwrite" if args.overwrite else "new")
         print(f"wrote {len(events)} packets ({events[-1][0]:.1f} s) to {to[5:]}")
         return 0
     dropped = [0]
@@ -174,14 +182,14 @@ def _cmd_simulate(args) -> int:
                 os.write(master, b)
             except (BlockingIOError, OSError):
                 dropped[0] += len(b)
-    elif to.startswith("udp://"):
+    else:
+        from .ingest import resolve_host
         from .stream import parse_hostport
 
-        addr = parse_hostport(to[6:], "--to udp://")
+        host, port = parse_hostport(to[6:], "--to udp://")
+        addr = (resolve_host(host, port, "--to udp://"), port)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         write = lambda b: sock.sendto(b, addr)  # noqa: E731
-    else:
-        raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
     time.sleep(args.start_delay)
     t0 = time.monotonic()
     for t, b in events:
@@ -249,9 +257,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--replay-speed", type=float, default=None, help="1 = recorded timing; default as fast as possible")
     s.add_argument("--vmc", help="send VMC/OSC to HOST:PORT (e.g. 127.0.0.1:39539)")
     s.add_argument("--jsonl", help="JSON lines per frame to PATH, or - for stdout")
-    s.add_argument("--npz", help="SMPL npz (AMASS keys) at the end")
-    s.add_argument("--bvh", help="BVH at the end")
-    s.add_argument("--record", help="raw capture of the incoming bytes")
+    s.add_argument("--npz", help="SMPL npz (AMASS keys); complete on exit, checkpointed while streaming")
+    s.add_argument("--npz-checkpoint-s", type=float, default=10.0, metavar="SECONDS",
+                   help="rewrite the npz every SECONDS (or 5%% of the session once longer; default 10), so a killed "
+                   "process leaves the poses up to the last checkpoint")
+    s.add_argument("--bvh", help="BVH, streamed (its frame count patched every second)")
+    s.add_argument("--record", help="raw capture of the incoming bytes (refuses an existing file unless "
+                   "--overwrite or --append)")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--overwrite", action="store_true", help="--record: replace an existing capture")
+    g.add_argument("--append", action="store_true", help="--record: add this session to an existing capture")
+    s.add_argument("--exit-on-idle", type=float, default=None, metavar="SECONDS",
+                   help="end the stream when no packet arrived for SECONDS (default: wait; poses pause after 0.75 s)")
     s.add_argument("--model", default=None)
     s.add_argument("--steps", type=int, default=5)
     s.add_argument("--guidance", type=float, default=None)
@@ -298,6 +315,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jitter-ms", type=float, default=3.0)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--start-delay", type=float, default=0.0, help="wait before sending (s), to let a reader connect")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--overwrite", action="store_true", help="file: replace an existing capture")
+    g.add_argument("--append", action="store_true", help="file: add a session to an existing capture")
     s.set_defaults(func=_cmd_simulate)
     return p
 
@@ -313,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"udp-edge {args.command}: interrupted", file=sys.stderr)
         return 130
-    except (CliError, ValueError, FileNotFoundError, PermissionError, RuntimeError) as e:
+    except (CliError, ValueError, OSError, RuntimeError) as e:
         print(f"udp-edge {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -19,7 +19,7 @@ from .metrics import pose_metrics, uwb_residual_cm
 from .motion import Motion, load_motion, save_motion
 from .pose import PoseSequence
 from .poser import Poser, SensorFrame
-from .recording import CaptureWriter
+from .recording import write_simulated_capture
 from .simulator import SimConfig, simulate_bytes
 
 SAMPLE_MOTION = Path(__file__).parent / "data" / "sample_motion.npz"
@@ -48,12 +48,9 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     motion = load_motion(motion_path or SAMPLE_MOTION)
     t_start = time.perf_counter()
     cap = out / "capture.udpcap"
-    cap.unlink(missing_ok=True)
     events = simulate_bytes(motion, SimConfig(loss=loss, jitter_ms=3.0, seed=seed))
-    with CaptureWriter(cap) as w:
-        for t, b in events:
-            w.write(b, int(t * 1e9))
-    ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
+    write_simulated_capture(cap, events, mode="overwrite")
+    ing = Ingest(ReplaySource(cap))
     # The simulated tags range exactly, but at their UWB rate: the frame assembler holds each sample for up
     # to a UWB period, so at walking speed a held distance is 1-2 cm off; a quarter of the UIP-DB table
     # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.2 with 'uip').

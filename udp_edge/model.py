@@ -75,7 +75,11 @@ def _options(threads: int, frame: bool = False):
 def _open(path: Path, opts):
     import onnxruntime as ort
 
-    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    try:
+        return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ModelError(f"{path}: onnxruntime cannot load this graph ({type(e).__name__}: {msg[:200]})") from None
 
 
 class ModelError(ValueError):

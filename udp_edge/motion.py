@@ -14,6 +14,7 @@ Mocap sources are placed on a floor at y = 0 (see :data:`FOOT_JOINT_HEIGHT`).
 from __future__ import annotations
 
 import csv
+import zipfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -221,7 +222,11 @@ def _from_npz(path: Path, name: str) -> Motion:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
     except ValueError as e:
-        raise ValueError(f"{path}: npz holds pickled objects, which are never loaded ({e})") from e
+        if "pickle" in str(e):
+            raise ValueError(f"{path}: npz holds pickled objects, which are never loaded ({e})") from e
+        raise ValueError(f"{path}: not a readable npz ({e})") from e
+    except (EOFError, OSError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: not a readable npz ({type(e).__name__}: {e or 'empty file'})") from e
     keys = set(d)
     if "poses" not in keys or "trans" not in keys:
         raise ValueError(f"{path}: npz needs 'poses' and 'trans' (AMASS keys); found {sorted(keys)}")
@@ -260,16 +265,22 @@ def _from_npz(path: Path, name: str) -> Motion:
 def save_motion(path, motion: Motion, gender: str = "neutral") -> None:
     """Write the project's npz: AMASS keys (``poses (T, 72)``, ``trans``, ``betas``, ``mocap_framerate``,
     ``gender``) in the y-up frame, marked ``up_axis = 'y'``. ``trans`` follows smplx (pelvis − J0)."""
-    betas = motion.betas if motion.betas is not None else np.zeros(10)
+    save_pose_npz(path, motion.axis_angle(), motion.root_pos, motion.fps, motion.name, motion.betas, gender)
+
+
+def save_pose_npz(path, poses: np.ndarray, root_pos: np.ndarray, fps: float, name: str, betas=None,
+                  gender: str = "neutral") -> None:
+    """:func:`save_motion` from axis-angle ``poses (T, 72)`` and pelvis positions ``root_pos (T, 3)``
+    (``path``: a file name or an open binary file)."""
     np.savez(
         path,
-        poses=motion.axis_angle().astype(np.float64),
-        trans=(motion.root_pos - REST_JOINTS[0]).astype(np.float64),
-        betas=np.asarray(betas, dtype=np.float64),
-        mocap_framerate=np.float64(motion.fps),
+        poses=np.asarray(poses, dtype=np.float64),
+        trans=(np.asarray(root_pos) - REST_JOINTS[0]).astype(np.float64),
+        betas=np.asarray(np.zeros(10) if betas is None else betas, dtype=np.float64),
+        mocap_framerate=np.float64(fps),
         gender=np.str_(gender),
         up_axis=np.str_("y"),
-        name=np.str_(motion.name),
+        name=np.str_(name),
     )
 
 

@@ -1,18 +1,29 @@
 """Pose outputs: JSON lines, SMPL npz (AMASS keys), BVH, and the VMC protocol over OSC.
 
-Every writer has ``write(pose)`` and ``close()``; file writers stream (JSONL) or write whole on close
-(npz, BVH), so Ctrl-C in ``udp-edge stream`` still flushes everything.
+Every writer has ``write(pose)`` and ``close()``. What each file holds if the process dies:
+
+* JSONL: written and flushed line by line; complete up to the last pose after any signal or kill -9.
+* BVH: streamed; rows are written and the header's frame count patched every ``flush_s`` (1 s), so after
+  kill -9 it is a valid BVH of the poses up to the last second; complete after close.
+* npz: rewritten atomically (temporary file + rename) every ``checkpoint_s`` (10 s, or 5 % of the
+  session's length once that is longer, so a long session does not spend its time rewriting) in a
+  worker thread, and on close; after kill -9 it holds the poses up to the last checkpoint, never a torn file.
+
+``udp-edge stream`` closes every writer on Ctrl-C, SIGTERM and SIGHUP, so all of them are complete then.
 """
 from __future__ import annotations
 
 import json
+import os
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 
-from .bvh import write_bvh
-from .motion import Motion, save_motion
+from .bvh import bvh_hierarchy, bvh_rows
+from .motion import save_pose_npz
 from .rotations import matrix_to_quaternion
 
 # SMPL joint -> Unity humanoid bone (VMC /VMC/Ext/Bone/Pos names). Hands 22/23 have no humanoid bone.
@@ -33,7 +44,7 @@ def to_unity(pos: np.ndarray, quat_wxyz: np.ndarray):
 
 class JsonlWriter:
     def __init__(self, path):
-        self._f = sys.stdout if str(path) == "-" else open(path, "w")
+        self._f = sys.stdout if str(path) == "-" else open(path, "w", buffering=1)  # line-buffered
 
     def write(self, pose) -> None:
         q = pose.quality
@@ -42,6 +53,8 @@ class JsonlWriter:
                "joints": np.round(pose.joints, 5).tolist(), "compute_ms": round(pose.compute_ms, 3),
                "quality": {k: (v.item() if hasattr(v, "item") else v) for k, v in vars(q).items()}}
         self._f.write(json.dumps(rec) + "\n")
+        if self._f is sys.stdout:
+            self._f.flush()
 
     def close(self) -> None:
         self._f.flush()
@@ -49,31 +62,109 @@ class JsonlWriter:
             self._f.close()
 
 
-class _Collect:
-    def __init__(self, path):
-        self.path = Path(path)
-        self.rot, self.trans = [], []
+class _Frames:
+    """Growing ``poses (N, 72)`` axis-angle and ``trans (N, 3)`` (600 B a frame; amortised doubling: no
+    per-frame list of arrays, and a snapshot ``[:n]`` stays valid while later frames are added)."""
+
+    def __init__(self):
+        self.poses, self.trans, self.n = np.empty((1024, 72)), np.empty((1024, 3)), 0
+
+    def add(self, pose) -> None:
+        if self.n == len(self.poses):
+            self.poses = np.concatenate([self.poses, np.empty_like(self.poses)])
+            self.trans = np.concatenate([self.trans, np.empty_like(self.trans)])
+        self.poses[self.n], self.trans[self.n] = pose.axis_angle, pose.translation
+        self.n += 1
+
+
+class NpzWriter:
+    def __init__(self, path, checkpoint_s: float = 10.0, fps: float = 60.0):
+        self.path, self.checkpoint_s, self.fps = Path(path), checkpoint_s, fps
+        self._frames = _Frames()
+        self._t0 = self._last = time.monotonic()
+        self._worker: threading.Thread | None = None
+        self.checkpoints = 0
+        self.error: Exception | None = None
 
     def write(self, pose) -> None:
-        self.rot.append(pose.local_rot)
-        self.trans.append(pose.translation)
+        self._frames.add(pose)
+        now = time.monotonic()
+        if now - self._last >= max(self.checkpoint_s, 0.05 * (now - self._t0)) and not self._busy():
+            self._last = now
+            f = self._frames
+            self._worker = threading.Thread(target=self._save_guarded, args=(f.poses, f.trans, f.n), daemon=True,
+                                            name="udp-edge-npz-checkpoint")
+            self._worker.start()
 
-    def motion(self) -> Motion | None:
-        return Motion(np.stack(self.rot), np.stack(self.trans), 60.0, self.path.stem) if self.rot else None
+    def _busy(self) -> bool:
+        return self._worker is not None and self._worker.is_alive()
 
+    def _save_guarded(self, poses, trans, n) -> None:
+        try:
+            self._save(poses, trans, n)
+        except OSError as e:  # reported on close; the stream goes on
+            self.error = e
 
-class NpzWriter(_Collect):
+    def _save(self, poses, trans, n) -> None:
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        with open(tmp, "wb") as fh:
+            save_pose_npz(fh, poses[:n], trans[:n], self.fps, self.path.stem)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, self.path)  # atomic: readers see the old or the new file, never half of one
+        self.checkpoints += 1
+
     def close(self) -> None:
-        m = self.motion()
-        if m is not None:
-            save_motion(self.path, m)
+        if self._worker is not None:
+            self._worker.join()
+        if self._frames.n:
+            self._save(self._frames.poses, self._frames.trans, self._frames.n)
+        if self.error is not None and not self._frames.n:
+            raise self.error
 
 
-class BvhWriter(_Collect):
+class BvhWriter:
+    _COUNT_WIDTH = 12  # "Frames: " then the count, space-padded so it can be patched in place
+
+    def __init__(self, path, flush_s: float = 1.0, fps: float = 60.0):
+        self.path, self.flush_s = Path(path), flush_s
+        self._f = open(self.path, "w")
+        self._f.write("\n".join(bvh_hierarchy() + ["MOTION"]) + "\n")
+        self._count_at = self._f.tell() + len("Frames: ")
+        self._f.write(f"Frames: {0:<{self._COUNT_WIDTH}d}\nFrame Time: {1.0 / fps:.8f}\n")
+        self._f.flush()
+        self._rot, self._trans = [], []
+        self.frames = 0
+        self._last = time.monotonic()
+
+    def write(self, pose) -> None:
+        self._rot.append(pose.local_rot)
+        self._trans.append(pose.translation)
+        if time.monotonic() - self._last >= self.flush_s:
+            self._flush()
+
+    def _flush(self) -> None:
+        self._last = time.monotonic()
+        if not self._rot:
+            return
+        self._f.write(bvh_rows(np.stack(self._rot), np.stack(self._trans)))
+        self.frames += len(self._rot)
+        self._rot, self._trans = [], []
+        self._f.flush()  # rows first, then the count that declares them
+        end = self._f.tell()
+        self._f.seek(self._count_at)
+        self._f.write(f"{self.frames:<{self._COUNT_WIDTH}d}")
+        self._f.seek(end)
+        self._f.flush()
+
     def close(self) -> None:
-        m = self.motion()
-        if m is not None:
-            write_bvh(self.path, m.local_rot, m.root_pos, 60.0)
+        if self._f.closed:
+            return
+        self._flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        if self.frames == 0:
+            self.path.unlink(missing_ok=True)  # no poses: no BVH (a 0-frame BVH is not a motion)
 
 
 class VmcSender:
@@ -86,8 +177,11 @@ class VmcSender:
             from pythonosc.udp_client import SimpleUDPClient
         except ImportError as e:  # pragma: no cover
             raise RuntimeError("VMC output needs python-osc: pip install 'udp-edge[vmc]'") from e
+        from .ingest import check_port, resolve_host
+
+        check_port(port, "--vmc")
         self._B, self._M, self._now = OscBundleBuilder, OscMessageBuilder, IMMEDIATELY
-        self.client = SimpleUDPClient(host, port)
+        self.client = SimpleUDPClient(resolve_host(host, port, "--vmc"), port)
         self.mtu = mtu
         self.sent_bundles = 0
 

@@ -1,33 +1,89 @@
-"""Lossless, append-only capture files (raw protocol bytes with arrival times) and frame npz files.
+"""Lossless capture files (raw protocol bytes with arrival times) and frame npz files.
 
-Format (firmware_protocol.codec): magic ``UDPCAP1\\n``, then records ``t_ns u64 | len u32 | bytes |
-crc32 u32``. Each record is written and flushed whole, so a capture cut off at any byte replays up to the
-last complete record; memory stays bounded (nothing is buffered beyond one record).
+Format (firmware_protocol/PROTOCOL.md §7): magic ``UDPCAP1\\n``, then records ``t_ns u64 | len u32 |
+bytes | crc32 u32``. A record of length 0 starts a *session*: its ``t_ns`` is the session's origin
+(wall-clock ns when recording started; 0 for simulated captures), and each data record after it carries
+``origin + arrival`` where arrival is the receiver's own monotonic time since that origin, in ns. So a
+replay sees exactly the arrival times the live session saw (it rebases every session to its origin),
+whatever the wall clock did meanwhile.
+
+Each record is written and flushed whole, so a capture cut off at any byte (kill -9, power loss)
+replays up to the last complete record; memory stays bounded (nothing is buffered beyond one record).
+A file holds one session unless it was written with ``append=True``; a replay plays every session.
 """
 from __future__ import annotations
 
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from firmware_protocol.codec import CAPTURE_MAGIC, capture_record, iter_capture
 
+# Captures written before session markers existed: a jump back in time by more than this starts a new
+# session (an appended file), and times above this are wall-clock (a live recording), rebased to the first.
+_LEGACY_SESSION_BACKSTEP_NS = 1_000_000_000
+_LEGACY_WALL_CLOCK_NS = 10**15  # ~11.6 days: no simulated capture is that long
+
+
+class CaptureExistsError(FileExistsError):
+    pass
+
+
+def check_new_output(path, what: str, overwrite: bool = False, append: bool = False) -> Path:
+    """Refuse a directory, a missing parent or (without ``overwrite``/``append``) an existing file; one line."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path}: is a directory, expected a file path")
+    if not path.parent.is_dir():
+        raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
+    if path.exists() and not (overwrite or append):
+        raise CaptureExistsError(f"{what} {path}: file exists (pass --overwrite to replace it"
+                                 + (", --append to add a session)" if what in ("--record", "--to file:") else ")"))
+    if not os.access(path.parent, os.W_OK):
+        raise ValueError(f"{what} {path}: folder {path.parent} is not writable")
+    return path
+
 
 class CaptureWriter:
-    def __init__(self, path, fsync_every: int = 256):
+    """Append-only capture writer. ``t_ns`` given to :meth:`write` is the arrival time since the session's
+    origin (ns); without it, the writer's own monotonic clock since :meth:`__init__` is used.
+
+    ``mode``: ``"new"`` refuses an existing file, ``"overwrite"`` truncates it, ``"append"`` adds a session.
+    ``origin_ns``: the session marker's wall-clock time (default now; 0 for simulated captures).
+    """
+
+    def __init__(self, path, fsync_every: int = 256, mode: str = "new", origin_ns: int | None = None):
+        if mode not in ("new", "overwrite", "append"):
+            raise ValueError(f"CaptureWriter mode {mode!r}: expected new, overwrite or append")
         self.path = Path(path)
-        new = not self.path.exists() or self.path.stat().st_size == 0
-        self._f = open(self.path, "ab", buffering=0)
-        if new:
+        if self.path.is_dir():
+            raise ValueError(f"{self.path}: is a directory, expected a capture file path")
+        if mode == "append" and self.path.exists() and self.path.stat().st_size:
+            with open(self.path, "rb") as f:
+                if f.read(len(CAPTURE_MAGIC)) != CAPTURE_MAGIC:
+                    raise ValueError(f"{self.path}: cannot append, not a udp-edge capture")
+        try:
+            self._f = open(self.path, {"new": "xb", "overwrite": "wb", "append": "ab"}[mode], buffering=0)
+        except FileExistsError as e:
+            raise CaptureExistsError(f"{self.path}: capture exists (overwrite or append it explicitly)") from e
+        except OSError as e:
+            raise ValueError(f"{self.path}: cannot write the capture ({e.strerror})") from e
+        if self._f.tell() == 0:
             self._f.write(CAPTURE_MAGIC)
+        self._mono0 = time.monotonic_ns()
+        self.origin_ns = time.time_ns() if origin_ns is None else int(origin_ns)
+        self._f.write(capture_record(self.origin_ns, b""))  # session marker
         self.records = 0
         self.bytes = 0
         self.fsync_every = fsync_every
 
     def write(self, data: bytes, t_ns: int | None = None) -> None:
-        self._f.write(capture_record(time.time_ns() if t_ns is None else t_ns, data))
+        """One record; ``t_ns``: arrival since the session origin (ns)."""
+        rel = time.monotonic_ns() - self._mono0 if t_ns is None else int(t_ns)
+        self._f.write(capture_record(self.origin_ns + rel, data))
         self.records += 1
         self.bytes += len(data)
         if self.fsync_every and self.records % self.fsync_every == 0:
@@ -45,19 +101,65 @@ class CaptureWriter:
         self.close()
 
 
+def write_simulated_capture(path, events, mode: str = "new") -> None:
+    """Simulator output ``[(arrival_s, bytes)]`` -> a capture whose session origin is the simulator's t = 0."""
+    with CaptureWriter(path, mode=mode, origin_ns=0) as w:
+        for t, b in events:
+            w.write(b, int(round(t * 1e9)))
+
+
 def read_capture_file(path) -> tuple[list[tuple[int, bytes]], bool]:
-    """``([(t_ns, bytes)], complete)``; ``complete`` is False when the file ends in a torn record."""
-    data = Path(path).read_bytes()
+    """``([(t_ns, bytes)], complete)`` with the raw records (session markers included, as zero-length
+    records); ``complete`` is False when the file ends in a torn record."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except IsADirectoryError as e:
+        raise ValueError(f"{path}: is a directory, expected a capture file") from e
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read ({e.strerror})") from e
+    out = []
     try:
         it = iter_capture(data)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from e
-    out = []
-    while True:
-        try:
+        while True:
             out.append(next(it))
-        except StopIteration as stop:
-            return out, bool(stop.value)
+    except StopIteration as stop:
+        return out, bool(stop.value)
+    except ValueError as e:  # raised by the generator on its first step: the file is not a capture
+        raise ValueError(f"{path}: {e}") from e
+
+
+@dataclass
+class CaptureSession:
+    origin_ns: int  # wall-clock ns at the session's start (0: simulated or unknown)
+    records: list  # [(arrival_s since origin, bytes)]
+
+    @property
+    def duration_s(self) -> float:
+        return self.records[-1][0] if self.records else 0.0
+
+
+def capture_sessions(records: list[tuple[int, bytes]]) -> list[CaptureSession]:
+    """Split raw records into sessions with arrival times in s since each session's origin.
+
+    Marked sessions (a zero-length record first) rebase to the marker. Older files without markers start a
+    new session where time steps back by more than 1 s; their origin is 0 for simulated times and the
+    first record for wall-clock times. Sessions without data records are dropped.
+    """
+    sessions: list[CaptureSession] = []
+    cur, origin, last, marked = None, 0, None, False
+    for t_ns, data in records:
+        if not data:
+            cur, origin, last, marked = CaptureSession(t_ns, []), t_ns, None, True
+            sessions.append(cur)
+            continue
+        if cur is None or (not marked and last is not None and t_ns < last - _LEGACY_SESSION_BACKSTEP_NS):
+            origin = t_ns if t_ns > _LEGACY_WALL_CLOCK_NS else 0
+            cur = CaptureSession(origin, [])
+            sessions.append(cur)
+        cur.records.append(((t_ns - origin) * 1e-9, data))
+        last = t_ns
+    return [s for s in sessions if s.records]
 
 
 def save_frames(path, frames) -> None:

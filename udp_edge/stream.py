@@ -1,51 +1,146 @@
-"""``udp-edge stream``: tags (serial, UDP or a capture) -> Poser -> any combination of outputs."""
+"""``udp-edge stream``: tags (serial, UDP or a capture) -> Poser -> any combination of outputs.
+
+Ends cleanly, with every output complete (outputs.py), on the end of a replay, ``--frames`` /
+``--seconds``, ``--exit-on-idle``, Ctrl-C (exit 130), SIGTERM (143) and SIGHUP (129). Each output is a
+separate sink: one that fails (disk full, closed pipe) is reported once and the others go on.
+"""
 from __future__ import annotations
 
+import math
+import signal
 import sys
+import threading
 import time
+from collections import deque
 
 import numpy as np
 
 from .assembler import FrameAssembler
-from .ingest import Ingest, ReplaySource, SerialSource, UdpSource
+from .ingest import Ingest, IngestError, ReplaySource, SerialSource, UdpSource, check_port
 from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender
 from .poser import Poser, SensorFrame
+from .recording import check_new_output
 
 
 def parse_hostport(s: str, what: str) -> tuple[str, int]:
     host, sep, port = s.rpartition(":")
     if not sep or not port.isdigit():
         raise ValueError(f"{what} {s!r}: expected HOST:PORT")
-    return host or "127.0.0.1", int(port)
+    return host or "127.0.0.1", check_port(int(port), what)
 
 
 class Status:
-    """A one-line live status on stderr (frame rate, latency, per-tag loss and battery, stale pairs)."""
+    """A one-line live status on stderr (frame rate, latency, per-tag loss and battery, stale pairs, drops)."""
 
     def __init__(self, ing: Ingest, enabled: bool, every_s: float = 0.5):
         self.ing, self.enabled, self.every = ing, enabled and sys.stderr.isatty(), every_s
         self.t0 = self.last = time.monotonic()
         self.frames = 0
-        self.ms: list[float] = []
+        self.ms: deque[float] = deque(maxlen=300)  # bounded: a long session must not grow
+        self.rejected = 0
 
     def update(self, pose) -> None:
         self.frames += 1
         self.ms.append(pose.compute_ms)
+        self.rejected += int(pose.quality.rejected_readings)
         now = time.monotonic()
         if self.enabled and now - self.last > self.every:
             self.last = now
             sys.stderr.write("\r" + self.line() + "   ")
             sys.stderr.flush()
 
+    def say(self, msg: str) -> None:
+        """One event line, on its own line even while the status line is live."""
+        sys.stderr.write(("\n" if self.enabled else "") + f"udp-edge stream: {msg}\n")
+        sys.stderr.flush()
+
     def line(self) -> str:
-        st = self.ing.decoder.stats
+        ing = self.ing
+        st, ast = ing.decoder.stats, ing.assembler.stats
         rate = self.frames / max(time.monotonic() - self.t0, 1e-9)
-        ms = np.array(self.ms[-300:]) if self.ms else np.zeros(1)
+        ms = np.array(self.ms) if self.ms else np.zeros(1)
         loss = " ".join(f"{t}:{100 * c.lost / max(c.received + c.lost, 1):.0f}%" for t, c in sorted(st.tags.items()))
-        bat = " ".join(f"{k}:{v}%" for k, v in sorted(self.ing.assembler.stats.battery_pct.items()))
-        return (f"{self.frames} frames {rate:5.1f} fps | compute p50 {np.percentile(ms, 50):.1f} ms p99 "
-                f"{np.percentile(ms, 99):.1f} ms | loss {loss or '-'} | battery {bat or '-'} | stale pair-frames "
-                f"{self.ing.assembler.stats.stale_pair_frames}")
+        bat = " ".join(f"{k}:{v}%" for k, v in sorted(ast.battery_pct.items()))
+        src = ing.source
+        kernel = (f"kernel drops {ing.stats.kernel_drops} (rcvbuf {src.rcvbuf // 1024} kB)"
+                  if isinstance(src, UdpSource) else None)
+        parts = [f"{self.frames} frames {rate:5.1f} fps", f"compute p50 {np.percentile(ms, 50):.1f} ms p99 "
+                 f"{np.percentile(ms, 99):.1f} ms", f"loss {loss or '-'}", f"battery {bat or '-'}",
+                 f"stale pair-frames {ast.stale_pair_frames}", f"bad crc {st.bad_crc} frames {st.bad_frames}"]
+        if kernel:
+            parts.append(kernel)
+        if ing.stats.foreign_total:
+            parts.append(f"other senders' datagrams {ing.stats.foreign_total}")
+        if ast.idle_gaps:
+            parts.append(f"idle {ast.idle_gaps}x {ast.idle_s:.1f} s")
+        if self.rejected:
+            parts.append(f"impossible readings {self.rejected}")
+        return " | ".join(parts)
+
+
+class _Sink:
+    """One output; a failure is reported once and ends only this output."""
+
+    def __init__(self, name: str, writer, status: Status):
+        self.name, self.writer, self.status, self.failed = name, writer, status, False
+
+    def write(self, pose) -> None:
+        if self.failed:
+            return
+        try:
+            self.writer.write(pose)
+        except (OSError, ValueError) as e:
+            self.failed = True
+            self.status.say(f"{self.name}: output failed ({e}); the other outputs go on")
+
+    def close(self) -> bool:
+        try:
+            self.writer.close()
+            return not self.failed
+        except (OSError, ValueError) as e:
+            self.status.say(f"{self.name}: cannot finish the output ({e})")
+            return False
+
+
+class _Stop(Exception):
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGTERM / SIGHUP end the stream like Ctrl-C does (outputs closed, not lost); while outputs are being
+    closed, further signals are noted and ignored so they cannot cut the files short."""
+
+    def __init__(self):
+        self.main = threading.current_thread() is threading.main_thread()
+        self.closing = False
+        self.received: list[int] = []
+        self._old = {}
+
+    def __enter__(self):
+        if self.main:
+            for s in (signal.SIGTERM, signal.SIGHUP, signal.SIGINT):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.received.append(signum)
+        if not self.closing:
+            self.closing = True
+            raise KeyboardInterrupt if signum == signal.SIGINT else _Stop(signum)
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def _positive(args, name: str, integer: bool = False) -> None:
+    v = getattr(args, name, None)
+    if v is None:
+        return
+    if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0) or (integer and int(v) != v):
+        raise ValueError(f"--{name.replace('_', '-')}: expected a {'whole number' if integer else 'number'} > 0, got {v}")
 
 
 def open_source(args):
@@ -62,8 +157,10 @@ def open_source(args):
 def run_calibrate(args) -> int:
     from .calibration import calibrate
 
+    _positive(args, "seconds")
+    check_new_output(args.out, "--out", overwrite=True)
     source = open_source(args)
-    ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None))
+    ing = Ingest(source)
     frames, need = [], int(args.seconds * 60)
     try:
         for f in ing.frames():
@@ -83,8 +180,23 @@ def run_calibrate(args) -> int:
     return 0
 
 
+def _check_outputs(args) -> None:
+    """Every output path before anything starts: a bad one is found now, not after the session."""
+    for flag in ("jsonl", "npz", "bvh"):
+        path = getattr(args, flag)
+        if path and not (flag == "jsonl" and path == "-"):
+            check_new_output(path, f"--{flag}", overwrite=True)
+    if args.record:
+        check_new_output(args.record, "--record", overwrite=args.overwrite, append=args.append)
+    if args.overwrite and args.append:
+        raise ValueError("--overwrite and --append: give one of them")
+
+
 def run_stream(args) -> int:
-    source = open_source(args)
+    for name in ("seconds", "exit_on_idle", "npz_checkpoint_s"):
+        _positive(args, name)
+    _positive(args, "frames", integer=True)
+    _check_outputs(args)
     cal = None
     if args.calibration:
         from .calibration import Calibration
@@ -92,48 +204,92 @@ def run_stream(args) -> int:
         cal = Calibration.load(args.calibration)
     poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
                        scale=cal.scale if cal else 1.0, uwb_noise=getattr(args, "uwb_noise", None))
-    outputs = []
-    if args.jsonl:
-        outputs.append(JsonlWriter(args.jsonl))
-    if args.npz:
-        outputs.append(NpzWriter(args.npz))
-    if args.bvh:
-        outputs.append(BvhWriter(args.bvh))
-    if args.vmc:
-        outputs.append(VmcSender(*parse_hostport(args.vmc, "--vmc")))
-    ing = Ingest(source, FrameAssembler(t0=0.0 if args.replay else None), record=args.record)
+    vmc = VmcSender(*parse_hostport(args.vmc, "--vmc")) if args.vmc else None
+    source = open_source(args)
+    replay = isinstance(source, ReplaySource)
+    try:
+        ing = Ingest(source, FrameAssembler(t0=0.0), record=args.record,
+                     record_mode="append" if args.append else "overwrite" if args.overwrite else "new")
+    except BaseException:
+        source.close()
+        raise
     status = Status(ing, not args.quiet)
+    ckpt = getattr(args, "npz_checkpoint_s", 10.0)
+    writers = [("--jsonl", JsonlWriter, args.jsonl), ("--npz", lambda p: NpzWriter(p, checkpoint_s=ckpt), args.npz),
+               ("--bvh", BvhWriter, args.bvh)]
+    sinks = [_Sink(flag, make(path), status) for flag, make, path in writers if path]
+    if vmc is not None:
+        sinks.append(_Sink("--vmc", vmc, status))
+    if not sinks and not args.record:
+        status.say("no output given (--jsonl, --npz, --bvh, --vmc or --record): poses are computed and dropped")
+    if isinstance(source, UdpSource) and not args.quiet:
+        host, port = source.address
+        status.say(f"waiting for tag packets on UDP {host}:{port}")
+    if replay and len(source.sessions) > 1:
+        status.say(f"{source.path} holds {len(source.sessions)} sessions: replaying each in turn (re-primed between)")
     max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
     n = 0
-    interrupted = False
+    code = 0
 
     def emit(pose):
-        for o in outputs:
+        for o in sinks:
             o.write(pose)
         status.update(pose)
 
-    try:
-        for f in ing.frames():
+    def push(frames) -> bool:
+        nonlocal n
+        for f in frames:
             acc, ori, dist = cal.apply(f.acc, f.ori, f.dist) if cal else (f.acc, f.ori, f.dist)
             pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
             n += 1
             if pose is not None:
                 emit(pose)
             if max_frames is not None and n >= max_frames:
-                break
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        for pose in poser.flush():
-            emit(pose)
-        for o in outputs:
-            o.close()
-        ing.close()
-        if status.enabled:
-            sys.stderr.write("\n")
+                return False
+        return True
+
+    sig = _Signals()
+    with sig:
+        try:
+            while True:
+                going = push(ing.poll())
+                while ing.events:
+                    status.say(ing.events.popleft())
+                if not going:
+                    break
+                if replay and source.done:
+                    push(ing.assembler.flush())
+                    break
+                if args.exit_on_idle and not replay and ing.idle_for() > args.exit_on_idle:
+                    status.say(f"no packets for {args.exit_on_idle:g} s: ending the stream (--exit-on-idle)")
+                    break
+        except KeyboardInterrupt:
+            code = 130
+        except _Stop as e:
+            code = 128 + e.signum
+        finally:
+            sig.closing = True
+            try:
+                for pose in poser.flush():
+                    emit(pose)
+            finally:
+                ok = [o.close() for o in sinks]
+                ing.close()
+                if status.enabled:
+                    sys.stderr.write("\n")
+    if code:
+        name = {130: "interrupted (SIGINT)", 143: "stopped (SIGTERM)", 129: "stopped (SIGHUP)"}.get(code, f"signal {code - 128}")
+        status.say(f"{name}: {n} frames, every output closed")
+    if isinstance(source, UdpSource):
+        ing.stats.kernel_drops = max(ing.stats.kernel_drops, source.refresh_drops())
     print(status.line(), file=sys.stderr)
-    if isinstance(source, ReplaySource) and not source.complete:
+    if replay and not source.complete:
         print(f"udp-edge stream: error: {source.path}: capture is truncated after {len(source.records)} records "
               f"(replayed up to the cut)", file=sys.stderr)
         return 2
-    return 130 if interrupted else 0
+    if not all(ok):
+        return code or 1
+    return code
+
+
+__all__ = ["run_stream", "run_calibrate", "open_source", "parse_hostport", "Status", "IngestError"]

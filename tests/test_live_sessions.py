@@ -1,0 +1,473 @@
+"""Live sessions as users run them: a live UDP recording replayed, signals sent to a real process, an unplugged
+pty, UDP floods on loopback, two suits on one port, impossible readings, bad arguments (issue #16)."""
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+from firmware_protocol import codec as pc
+from udp_edge.ingest import Ingest, UdpSource
+from udp_edge.motion import load_motion
+from udp_edge.recording import CaptureWriter, read_capture_file, write_simulated_capture
+from udp_edge.simulator import SimConfig, simulate_bytes, simulate_packets
+
+SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
+CLI = [sys.executable, "-m", "udp_edge"]
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _wait_bound(port: int, proc, timeout: float = 60.0) -> None:
+    """Until ``proc`` has bound the UDP port (a probe bind fails)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind(("127.0.0.1", port))
+        except OSError:
+            return
+        finally:
+            probe.close()
+        time.sleep(0.05)
+    raise AssertionError(f"the stream never bound UDP port {port}: {proc.poll()}")
+
+
+def _jsonl(path):
+    return [json.loads(x) for x in path.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return load_motion(SAMPLE)
+
+
+# ----------------------------------------------------------------------------- 1. live record -> replay
+
+def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
+    port = _free_udp_port()
+    rec, live_j, replay_j = tmp_path / "live.udpcap", tmp_path / "live.jsonl", tmp_path / "replay.jsonl"
+    model = str(tiny_run["model_dir"])
+    live = subprocess.Popen([*CLI, "stream", "--udp", f"127.0.0.1:{port}", "--model", model, "--record", str(rec),
+                             "--jsonl", str(live_j), "--exit-on-idle", "1.5", "--quiet"], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    _wait_bound(port, live)
+    time.sleep(0.5)  # the recording's session starts before the first packet, as in real use
+    r = _cli("simulate", SAMPLE, "--to", f"udp://127.0.0.1:{port}", "--seconds", "2", "--loss", "0.02")
+    assert r.returncode == 0, r.stderr
+    _, err = live.communicate(timeout=60)
+    assert live.returncode == 0, err
+    assert "--exit-on-idle" in err and "poses paused" in err
+    raw, complete = read_capture_file(rec)
+    assert complete and raw[0][1] == b"" and raw[0][0] > 1.6e18  # a session marker at wall-clock time (ns)
+    assert raw[1][0] - raw[0][0] > 0.4e9  # arrivals count from the session's start, not from the first packet
+    t0 = time.monotonic()
+    r = _cli("stream", "--replay", rec, "--model", model, "--jsonl", replay_j, "--quiet", timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert time.monotonic() - t0 < 30  # the replay's runtime bound: seconds, not a 1e11-frame grid
+    a, b = _jsonl(live_j), _jsonl(replay_j)
+    assert 100 <= len(a) <= 125 and len(a) == len(b)
+    assert [x["t"] for x in a] == [x["t"] for x in b]  # the same frame grid, on the recording's own clock
+    assert a[0]["t"] > 0.4
+    ja, jb = np.array([x["joints"] for x in a]), np.array([x["joints"] for x in b])
+    assert np.abs(ja - jb).max() < 1e-3  # and the same poses (arrival times are replayed exactly)
+
+
+def test_legacy_wall_clock_capture_replays_quickly(tiny_run, motion, tmp_path):
+    """Captures recorded before session markers stored wall-clock arrivals (~1.8e9 s): rebased, not gridded from 0."""
+    events = simulate_bytes(motion, SimConfig(seconds=1.0, seed=3))
+    cap = tmp_path / "legacy.udpcap"
+    base = 1_800_000_000 * 10**9
+    with open(cap, "wb") as f:
+        f.write(pc.CAPTURE_MAGIC + b"".join(pc.capture_record(base + int(t * 1e9), b) for t, b in events))
+    j = tmp_path / "legacy.jsonl"
+    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet", timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert 55 <= len(_jsonl(j)) <= 62
+
+
+def test_examples_replay_a_live_style_capture(tmp_path, motion):
+    """examples/replay_to_bvh_npz.py on a capture whose session origin is a wall-clock time."""
+    cap = tmp_path / "take.udpcap"
+    with CaptureWriter(cap, origin_ns=1_800_000_000 * 10**9) as w:
+        for t, b in simulate_bytes(motion, SimConfig(seconds=1.0, seed=4)):
+            w.write(b, int(t * 1e9))
+    r = subprocess.run([sys.executable, "examples/replay_to_bvh_npz.py", str(cap), "--out", str(tmp_path / "take")],
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert 55 <= len(load_motion(tmp_path / "take.npz", fps=None)) <= 62
+
+
+# ----------------------------------------------------------------------------- 2. signals
+
+@pytest.fixture(scope="module")
+def long_capture(tmp_path_factory):
+    f = tmp_path_factory.mktemp("cap") / "long.udpcap"
+    write_simulated_capture(f, simulate_bytes(load_motion(SAMPLE), SimConfig(seconds=8.0, seed=5)))
+    return f
+
+
+def _paced_stream(tiny_run, capture, out, *extra):
+    return subprocess.Popen([*CLI, "stream", "--replay", str(capture), "--replay-speed", "1", "--model",
+                             str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]), "--npz", str(out["npz"]),
+                             "--bvh", str(out["bvh"]), "--quiet", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_lines(path, n, proc, timeout=60):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if path.exists() and path.read_text().count("\n") >= n:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"{path}: fewer than {n} lines")
+
+
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129), (signal.SIGINT, 130)])
+def test_signals_leave_every_output_complete(tiny_run, long_capture, tmp_path, sig, code):
+    out = {k: tmp_path / f"s.{k}" for k in ("jsonl", "npz", "bvh")}
+    p = _paced_stream(tiny_run, long_capture, out)
+    _wait_lines(out["jsonl"], 90, p)
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == code, err
+    assert "Traceback" not in err and "every output closed" in err
+    n = len(_jsonl(out["jsonl"]))
+    assert 90 <= n < 400
+    d = np.load(out["npz"])
+    assert d["poses"].shape == (n, 72)
+    assert len(load_motion(out["bvh"], fps=None)) == n
+
+
+def test_kill_9_leaves_readable_outputs_up_to_their_last_checkpoint(tiny_run, long_capture, tmp_path):
+    out = {k: tmp_path / f"k.{k}" for k in ("jsonl", "npz", "bvh")}
+    p = _paced_stream(tiny_run, long_capture, out, "--npz-checkpoint-s", "1")
+    _wait_lines(out["jsonl"], 180, p)
+    p.kill()
+    p.communicate(timeout=30)
+    n = len(_jsonl(out["jsonl"]))  # JSONL: every line written is complete
+    bvh = len(load_motion(out["bvh"], fps=None))  # BVH: its header count declares only rows already written
+    npz = np.load(out["npz"])["poses"].shape[0]  # npz: the last atomic checkpoint
+    assert n - 70 <= bvh <= n and n - 130 <= npz <= n and npz >= 60
+    assert not list(tmp_path.glob(".k.npz.tmp")) or npz > 0
+
+
+# ----------------------------------------------------------------------------- 3. dead input
+
+def test_unplugged_pty_stops_poses_warns_once_and_exits_on_idle(tiny_run, tmp_path):
+    sim = subprocess.Popen([*CLI, "simulate", str(SAMPLE), "--to", "pty", "--seconds", "1.5", "--start-delay", "2.0"],
+                           cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    path = sim.stdout.readline().strip()[5:]
+    j = tmp_path / "dead.jsonl"
+    t0 = time.monotonic()
+    r = _cli("stream", "--port", path, "--model", tiny_run["model_dir"], "--jsonl", j, "--exit-on-idle", "4",
+             "--quiet", timeout=90)
+    sim.wait(timeout=30)  # the simulator exits: the pty is gone mid-stream
+    assert r.returncode == 0, r.stderr
+    lines = _jsonl(j)
+    assert 70 <= len(lines) <= 100  # ~1.5 s of poses, none for the 4 s of silence after
+    paused = [x for x in r.stderr.splitlines() if "poses paused" in x]
+    assert len(paused) == 1 and "lw rw lk rk head root" in paused[0]
+    assert time.monotonic() - t0 < 60
+
+
+# ----------------------------------------------------------------------------- 4. floods
+
+def _send_paced(sock, addr, events, speed=1.0):
+    t0 = time.monotonic()
+    for t, b in events:
+        w = t / speed - (time.monotonic() - t0)
+        if w > 0:
+            time.sleep(w)
+        sock.sendto(b, addr)
+
+
+def test_twice_the_normal_rate_loses_nothing(motion):
+    src = UdpSource("127.0.0.1", 0)
+    ing = Ingest(src)
+    events = simulate_bytes(motion, SimConfig(seconds=3.0, seed=11, rate_imu=200.0, rate_uwb=40.0))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    th = threading.Thread(target=_send_paced, args=(tx, src.address, events))
+    th.start()
+    frames, end = 0, time.monotonic() + 3.0 + 1.5
+    while time.monotonic() < end:
+        got = ing.poll()
+        frames += len(got)
+        time.sleep(0.004 * len(got))  # a Poser frame's compute on this machine, per frame emitted
+    th.join()
+    ing.close()
+    assert src.counts_drops and ing.stats.kernel_drops == 0
+    assert src.datagrams == len(events) and ing.decoder.stats.packets == len(events)
+    assert ing.decoder.stats.lost() == 0 and 170 <= frames <= 185
+
+
+def test_kernel_drops_are_counted_exactly():
+    src = UdpSource("127.0.0.1", 0, rcvbuf=64 * 1024)
+    pkt = pc.encode(pc.Imu(0, 0, 0, (1.0, 0, 0, 0), (0, 0, 0)))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent = 5000
+    for _ in range(sent):  # far more than 64 kB holds: the kernel drops most, nobody reads yet
+        tx.sendto(pkt, src.address)
+    ing = Ingest(src)
+    received, deadline = 0, time.monotonic() + 10
+    while time.monotonic() < deadline:
+        chunks = src.read()
+        if not chunks:
+            break
+        received += len(chunks)
+    drops = src.refresh_drops()
+    src.close()
+    assert drops > 0 and received + drops == sent
+
+
+def test_status_line_reports_kernel_drops_and_receive_buffer(tiny_run):
+    from udp_edge.stream import Status
+
+    src = UdpSource("127.0.0.1", 0)
+    ing = Ingest(src)
+    ing.stats.kernel_drops = 7
+    line = Status(ing, enabled=False).line()
+    src.close()
+    assert "kernel drops 7" in line and f"rcvbuf {src.rcvbuf // 1024} kB" in line and src.rcvbuf >= 1 << 20
+
+
+# ----------------------------------------------------------------------------- 5. two suits on one port
+
+def test_second_sender_is_dropped_and_named(motion):
+    src = UdpSource("127.0.0.1", 0)
+    ing = Ingest(src)
+    a = simulate_bytes(motion, SimConfig(seconds=1.0, seed=1))
+    b = simulate_bytes(motion, SimConfig(seconds=1.0, seed=2, heading_deg=90.0))
+    ta, tb = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ta.sendto(a[0][1], src.address)  # suit A is first
+    time.sleep(0.05)
+    ing.poll()
+    for (_, x), (_, y) in zip(a[1:], b):
+        ta.sendto(x, src.address)
+        tb.sendto(y, src.address)
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and src.datagrams < len(a) + len(b) - 1:
+        ing.poll()
+    ing.close()
+    name = f"127.0.0.1:{tb.getsockname()[1]}"
+    assert ing.stats.sender == f"127.0.0.1:{ta.getsockname()[1]}"
+    assert ing.stats.foreign_datagrams == {name: len(a) - 1}
+    assert ing.decoder.stats.packets == len(a) and ing.decoder.stats.lost() == 0
+    assert sum(name in e and "ignoring" in e for e in ing.events) == 1
+
+
+def test_two_devices_with_one_tag_id_are_announced():
+    from udp_edge.ingest import ReplaySource
+
+    ing = Ingest(ReplaySource.__new__(ReplaySource))
+    ing._check_uid(pc.Hello(3, 0, 0, role=3, uid=0xA))
+    ing._check_uid(pc.Hello(3, 1, 0, role=3, uid=0xA))
+    assert ing.stats.uid_conflicts == 0
+    ing._check_uid(pc.Hello(3, 2, 0, role=3, uid=0xB))
+    assert ing.stats.uid_conflicts == 1 and "tag id 3" in ing.events[-1] and "0x0000000b" in ing.events[-1]
+
+
+# ----------------------------------------------------------------------------- 7. bounded memory
+
+def test_status_keeps_a_bounded_window(tiny_run):
+    from udp_edge.pose import Quality
+    from udp_edge.stream import Status
+
+    class P:
+        compute_ms = 1.0
+        quality = Quality(True, False, 15, 6, False, False, 0.0)
+
+    st = Status(Ingest(UdpSource("127.0.0.1", 0)), enabled=False)
+    for _ in range(5000):
+        st.update(P())
+    assert len(st.ms) == 300 and st.frames == 5000
+
+
+# ----------------------------------------------------------------------------- 8. impossible readings
+
+def test_impossible_readings_are_gated_like_missing_ones(tiny_run):
+    from udp_edge.poser import Poser, SensorFrame
+    from udp_edge.synthesis import synthesize
+
+    s = synthesize(load_motion(SAMPLE).slice(0, 40))
+    bad_d = s.dist.copy()
+    bad_d[20:, 0, 4] = bad_d[20:, 4, 0] = -5.0
+    bad_d[20:, 1, 3] = bad_d[20:, 3, 1] = 1e9
+    bad_a, bad_o = s.acc.copy(), s.ori.copy()
+    bad_a[25:, 2] = 1e6
+    bad_o[30:, 5] *= 3.0  # not a rotation (det 27)
+    miss_d, miss_a, miss_o = bad_d.copy(), bad_a.copy(), bad_o.copy()
+    miss_d[20:, 0, 4] = miss_d[20:, 4, 0] = miss_d[20:, 1, 3] = miss_d[20:, 3, 1] = np.nan
+    miss_a[25:, 2] = np.nan
+    miss_o[30:, 5] = np.nan
+    p1, p2 = Poser.load(tiny_run["model_dir"]), Poser.load(tiny_run["model_dir"])
+    for t in range(40):
+        a = p1.push(SensorFrame(bad_a[t], bad_o[t], bad_d[t], None, t / 60))
+        b = p2.push(SensorFrame(miss_a[t], miss_o[t], miss_d[t], None, t / 60))
+        np.testing.assert_allclose(a.joints, b.joints, atol=1e-9)
+        want = (2 if t >= 20 else 0) + (1 if t >= 25 else 0) + (1 if t >= 30 else 0)
+        assert a.quality.rejected_readings == want and b.quality.rejected_readings == 0
+        assert a.quality.tags_valid == b.quality.tags_valid
+
+
+def test_push_rejects_malformed_frames_with_the_field_named(tiny_run):
+    from udp_edge.poser import Poser, SensorFrame
+
+    p = Poser.load(tiny_run["model_dir"])
+    ok = (np.zeros((6, 3)), np.broadcast_to(np.eye(3), (6, 3, 3)).copy(), np.ones((6, 6)) - np.eye(6))
+    assert p.push(SensorFrame(ok[0].tolist(), ok[1].tolist(), ok[2].tolist(), None, 0.0)) is not None  # lists work
+    with pytest.raises(ValueError, match=r"^SensorFrame.acc: expected shape \(6, 3\), got \(5, 3\)$"):
+        p.push(SensorFrame(np.zeros((5, 3)), ok[1], ok[2], None, 1 / 60))
+    with pytest.raises(ValueError, match=r"^SensorFrame.ori: expected shape \(6, 3, 3\), got \(6, 9\)$"):
+        p.push(SensorFrame(ok[0], np.zeros((6, 9)), ok[2], None, 1 / 60))
+    with pytest.raises(ValueError, match=r"^SensorFrame.dist: expected numbers"):
+        p.push(SensorFrame(ok[0], ok[1], [["a"] * 6] * 6, None, 1 / 60))
+    with pytest.raises(ValueError, match=r"^SensorFrame.mask: expected shape \(6, 6\), got \(15,\)$"):
+        p.push(SensorFrame(ok[0], ok[1], ok[2], np.ones(15, bool), 1 / 60))
+    with pytest.raises(ValueError, match=r"^SensorFrame.t: expected a finite timestamp, got nan$"):
+        p.push(SensorFrame(*ok, None, float("nan")))
+    with pytest.raises(ValueError, match=r"^SensorFrame.t: -1.000000 s is not after the previous frame's 0.000000 s$"):
+        p.push(SensorFrame(*ok, None, -1.0))
+    assert p.push(SensorFrame(*ok, None, 1 / 60)).frame == 1  # the stream is intact after refused frames
+
+
+# ----------------------------------------------------------------------------- 9. existing files, appended sessions
+
+def test_record_refuses_an_existing_file_and_appended_sessions_all_replay(tiny_run, motion, tmp_path):
+    cap = tmp_path / "s.udpcap"
+    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
+    assert r.returncode == 0, r.stderr
+    before = cap.read_bytes()
+    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
+    assert r.returncode == 2 and "file exists" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert cap.read_bytes() == before
+    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--record", cap, "--quiet")
+    assert r.returncode == 2 and "--record" in r.stderr and "file exists" in r.stderr
+    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1.5", "--seed", "3", "--append")
+    assert r.returncode == 0, r.stderr
+    j = tmp_path / "both.jsonl"
+    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "holds 2 sessions" in r.stderr
+    lines = _jsonl(j)
+    reprimed = [i for i, x in enumerate(lines) if x["quality"]["reprimed"]]
+    assert len(reprimed) == 1 and lines[reprimed[0]]["t"] > 2.5  # the second session starts after the gap
+    first, second = reprimed[0], len(lines) - reprimed[0]
+    assert 58 <= first <= 64 and 88 <= second <= 95  # 1 s and 1.5 s: each session whole
+    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1", "--overwrite")
+    assert r.returncode == 0 and len(read_capture_file(cap)[0]) < len(read_capture_file(cap)[0]) + 1
+    from udp_edge.recording import capture_sessions
+    assert len(capture_sessions(read_capture_file(cap)[0])) == 1
+
+
+def test_legacy_appended_capture_is_split_into_sessions(motion):
+    from udp_edge.recording import capture_sessions
+
+    a = [(int(t * 1e9), b) for t, b in simulate_bytes(motion, SimConfig(seconds=1.0, seed=1))]
+    b = [(int(t * 1e9), b) for t, b in simulate_bytes(motion, SimConfig(seconds=0.5, seed=2))]
+    sess = capture_sessions(a + b)  # no markers: an old file appended to, its time starts again at 0
+    assert [len(s.records) for s in sess] == [len(a), len(b)]
+
+
+# ----------------------------------------------------------------------------- 11. loss column in wire order
+
+@pytest.mark.parametrize("loss", [0.0, 0.02])
+def test_sequence_numbers_follow_the_wire_and_loss_is_right(motion, loss):
+    pk = simulate_packets(motion, SimConfig(seconds=4.0, seed=7, loss=loss, jitter_ms=0.0))
+    for k in range(6):  # without jitter, arrival order is send order: seq strictly increases per tag
+        seqs = [p.seq for _, p in pk if p.tag == k]
+        assert all((b - a) & 0xFFFF >= 1 for a, b in zip(seqs, seqs[1:]))
+    dec = pc.Decoder()
+    for _, p in simulate_packets(motion, SimConfig(seconds=4.0, seed=7, loss=loss)):
+        dec.feed(pc.encode(p))
+    for k, c in dec.stats.tags.items():
+        rate = c.lost / (c.received + c.lost)
+        assert c.lost >= 0 and (rate == 0.0 if loss == 0 else 0.005 < rate < 0.045), (k, rate)
+
+
+# ----------------------------------------------------------------------------- 6. bad inputs: one line, exit 2
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory, tiny_run):
+    import hashlib
+    import shutil
+
+    d = tmp_path_factory.mktemp("bad")
+    write_simulated_capture(d / "ok.udpcap", simulate_bytes(load_motion(SAMPLE), SimConfig(seconds=0.5, seed=1)))
+    (d / "empty.npz").write_bytes(b"")
+    (d / "header_only.udpcap").write_bytes(pc.CAPTURE_MAGIC)
+    (d / "garbage.bvh").write_text("HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Xrotation Yrotation Zrotation\n}\n"
+                                   "MOTION\nFrames: 1\nFrame Time: 0.01\nfoo bar baz\n")
+    (d / "notcap.udpcap").write_text("hello\n")
+    (d / "adir").mkdir()
+    m = d / "model"
+    shutil.copytree(tiny_run["model_dir"], m)
+    man = json.loads((m / "manifest.json").read_text())
+    g = next(iter(man["graphs"]))
+    (m / g).write_bytes((m / g).read_bytes()[:1000])  # truncated, and its hash made to match
+    man["graphs"][g]["sha256"] = hashlib.sha256((m / g).read_bytes()).hexdigest()
+    (m / "manifest.json").write_text(json.dumps(man))
+    return d
+
+
+BAD = [  # (argv with {d} for the fixture folder and {m} for the tiny model, what the one line must name)
+    (["stream", "--replay", "{d}/ok.udpcap", "--jsonl", "{d}/adir", "--model", "{m}"], "--jsonl {d}/adir: is a directory"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--record", "{d}/adir", "--model", "{m}"], "--record {d}/adir: is a directory"),
+    (["simulate", str(SAMPLE), "--to", "file:{d}/adir"], "--to file: {d}/adir: is a directory"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--npz", "{d}/nofolder/x.npz", "--model", "{m}"], "folder {d}/nofolder does not exist"),
+    (["simulate", "{d}/empty.npz", "--to", "file:{d}/x.udpcap"], "{d}/empty.npz: not a readable npz"),
+    (["render", "{d}/empty.npz", "--out", "{d}/x.gif"], "{d}/empty.npz: not a readable npz"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--model", "{d}/model"], "onnxruntime cannot load this graph"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--vmc", "127.0.0.1:99999", "--model", "{m}"], "--vmc: port 99999: expected 0..65535"),
+    (["stream", "--udp", "127.0.0.1:99999", "--model", "{m}"], "--udp: port 99999: expected 0..65535"),
+    (["simulate", str(SAMPLE), "--to", "file:{d}/l.udpcap", "--loss", "2"], "--loss: expected a packet-loss probability"),
+    (["simulate", str(SAMPLE), "--to", "file:{d}/r.udpcap", "--rate-imu", "0"], "--rate-imu: expected a rate > 0 Hz, got 0.0"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--seconds", "-1", "--model", "{m}"], "--seconds: expected a number > 0, got -1.0"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--frames", "-5", "--model", "{m}"], "--frames: expected a whole number > 0, got -5"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--uwb-noise", "-1", "--model", "{m}"], "noise scale '-1': expected a finite number >= 0"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--uwb-noise", "nan", "--model", "{m}"], "noise scale 'nan': expected a finite number >= 0"),
+    (["stream", "--replay", "{d}/ok.udpcap", "--replay-speed", "-1", "--model", "{m}"], "--replay-speed: expected a positive factor"),
+    (["stream", "--replay", "{d}/header_only.udpcap", "--model", "{m}"], "{d}/header_only.udpcap: capture holds no records"),
+    (["stream", "--replay", "{d}/notcap.udpcap", "--model", "{m}"], "{d}/notcap.udpcap: not a udp-edge capture"),
+    (["render", "{d}/garbage.bvh", "--out", "{d}/g.gif"], "{d}/garbage.bvh: "),
+]
+
+
+@pytest.mark.parametrize("argv,want", BAD, ids=[f"{a[0]}-{w.split(':')[0][-24:]}" for a, w in BAD])
+def test_bad_input_is_one_line_and_exit_2(bad_files, tiny_run, argv, want):
+    fmt = lambda x: x.format(d=bad_files, m=tiny_run["model_dir"])  # noqa: E731
+    r = _cli(*map(fmt, argv), timeout=60)
+    err = r.stderr.strip()
+    assert r.returncode == 2 and "Traceback" not in err, err
+    assert len(err.splitlines()) == 1 and fmt(want) in err, err
+
+
+def test_unresolvable_vmc_host_is_one_line(monkeypatch, capsys, bad_files, tiny_run):
+    """In process, with the resolver patched: the test sends no DNS query anywhere."""
+    from udp_edge import cli
+
+    def fail(*a, **k):
+        raise socket.gaierror(-2, "Name or service not known")
+
+    monkeypatch.setattr(socket, "getaddrinfo", fail)
+    code = cli.main(["stream", "--replay", str(bad_files / "ok.udpcap"), "--model", str(tiny_run["model_dir"]),
+                     "--vmc", "no-such-host.invalid:39539", "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err == ("udp-edge stream: error: --vmc: cannot resolve host 'no-such-host.invalid' "
+                                 "(Name or service not known)")
