@@ -104,6 +104,37 @@ def test_gap_reprimes_without_jump(model, seq):
     assert np.linalg.norm((out.translation[90] - out.translation[89])[[0, 2]]) < 0.5
 
 
+def test_smoothing_keeps_every_pose_across_a_gap(model, seq):
+    """Issue #20: a gap re-primes the stream; the smoother's held poses are drained first, not discarded, and
+    every pose keeps its stream frame number (also those flush() returns)."""
+    T = 120
+    t = np.arange(T) / 60.0
+    t[60:] += 1.0  # a 1 s stall in the middle
+    p = Poser(model, steps=5, seed=4, smoothing="gaussian")
+    est = p.estimate(seq.acc[:T], seq.ori[:T], seq.dist[:T], seq.mask[:T], t=t)
+    assert len(est) == T and est.frame.tolist() == list(range(T))
+    np.testing.assert_allclose(est.timestamp, t)
+    p.reset()
+    out = [p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i], t=t[i])) for i in range(T)]
+    assert all(x is None for x in out[:8]) and all(x is not None for x in out[8:])  # delay stays 8 after the gap
+    rest = p.flush()
+    got = [x for x in out if x is not None] + rest
+    assert [x.frame for x in got] == list(range(T)) and [x.frame for x in rest] == list(range(T - 8, T))
+    np.testing.assert_allclose([x.timestamp for x in got], t)
+    pushed = PoseSequence.from_poses(got)
+    assert np.abs(pushed.local_rot - est.local_rot).max() <= 1e-4
+    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [60]
+    # each side of the gap is smoothed on its own: frame 59 is the last of the first part ('nearest' padding)
+    alone = Poser(model, steps=5, seed=4, smoothing="gaussian").estimate(seq.acc[:60], seq.ori[:60], seq.dist[:60],
+                                                                       seq.mask[:60])
+    assert np.abs(alone.local_rot - est.local_rot[:60]).max() <= 1e-4
+
+
+def test_empty_recording_is_a_clear_error(model):
+    with pytest.raises(ValueError, match=r"^estimate: the recording holds no frames \(T = 0\)$"):
+        Poser(model).estimate(np.zeros((0, 6, 3)), np.zeros((0, 6, 3, 3)), np.zeros((0, 6, 6)))
+
+
 def test_bad_model_dirs(tiny_run, tmp_path):
     with pytest.raises(ModelError, match="model directory does not exist"):
         Poser.load(tmp_path / "nope")

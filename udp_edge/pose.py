@@ -61,33 +61,39 @@ class PoseSequence(_AxisAngle):
     quality: dict = field(default_factory=dict)  # name -> (T,) array
     fps: float = 60.0
     _axis_angle: np.ndarray | None = field(default=None, repr=False)
+    frame: np.ndarray | None = None  # (T,) stream frame numbers (None: 0..T-1)
 
     def __len__(self) -> int:
         return self.local_rot.shape[0]
 
+    def _frames(self) -> np.ndarray:
+        return np.arange(len(self)) if self.frame is None else self.frame
+
     def __getitem__(self, i: int) -> Pose:
         q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
         return Pose(self.local_rot[i], self.translation[i], self.joints[i], self.sensors[i], float(self.timestamp[i]),
-                    float(self.compute_ms[i]), i, q, None if self._axis_angle is None else self._axis_angle[i])
+                    float(self.compute_ms[i]), int(self._frames()[i]), q,
+                    None if self._axis_angle is None else self._axis_angle[i])
 
     @classmethod
     def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
         st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
         q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
-        return cls(st("local_rot"), st("translation"), st("joints"), st("sensors"), st("timestamp"), st("compute_ms"), q, fps)
+        return cls(st("local_rot"), st("translation"), st("joints"), st("sensors"), st("timestamp"), st("compute_ms"), q, fps,
+                   frame=np.array([p.frame for p in poses], int))
 
     def take(self, idx) -> "PoseSequence":
         """Rows ``idx`` (an index array or slice) as a new sequence."""
         return PoseSequence(self.local_rot[idx], self.translation[idx], self.joints[idx], self.sensors[idx],
                             self.timestamp[idx], self.compute_ms[idx], {k: v[idx] for k, v in self.quality.items()},
-                            self.fps, None if self._axis_angle is None else self._axis_angle[idx])
+                            self.fps, None if self._axis_angle is None else self._axis_angle[idx], self._frames()[idx])
 
     @classmethod
     def concat(cls, parts: list["PoseSequence"], fps: float = 60.0) -> "PoseSequence":
         cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
         q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
         return cls(cat("local_rot"), cat("translation"), cat("joints"), cat("sensors"), cat("timestamp"), cat("compute_ms"),
-                   q, fps)
+                   q, fps, frame=np.concatenate([p._frames() for p in parts]))
 
 
 def pose_sequence(local_rot: np.ndarray, trans: np.ndarray, offsets: np.ndarray, placement: Placement,

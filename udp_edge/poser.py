@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -163,6 +164,7 @@ class Poser:
         self._st = _Stream(self.model, len(self.timesteps))
         self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps,
                                                                         placement=self.placement)
+        self._held: deque[Pose] = deque()  # poses drained from the smoother at a gap, handed out by push
 
     @property
     def delay_frames(self) -> int:
@@ -173,9 +175,11 @@ class Poser:
         return seq if self._smoother is None else self._smoother(seq)
 
     def flush(self) -> list[Pose]:
-        """End of stream: the poses still held back by look-ahead smoothing."""
+        """End of stream: the poses still held back by look-ahead smoothing (with their own frame numbers)."""
         rest = self._smoother.flush() if self._smoother is not None else None
-        return [] if rest is None else [rest[i] for i in range(len(rest))]
+        out = list(self._held) + ([] if rest is None else [rest[i] for i in range(len(rest))])
+        self._held.clear()
+        return out
 
     # ------------------------------------------------------------------------------------ public API
 
@@ -190,7 +194,9 @@ class Poser:
         frame = _check_frame(frame, st.last_t)
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
-            self._reprime()
+            drained = self._reprime()
+            if drained is not None:  # the new window fills for delay_frames pushes: hand these out meanwhile
+                self._held.extend(drained[i] for i in range(len(drained)))
             st = self._st
         st.last_t = ts
         seq = self._smooth(self._run(frame.acc[None], frame.ori[None], frame.dist[None],
@@ -199,12 +205,13 @@ class Poser:
             if self._worker is None:
                 self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
             st.pending = self._worker.submit(_start_segments, self, [st])
-        if seq is None:
-            return None
-        p = seq[0]
-        p.compute_ms = (time.perf_counter() - t0) * 1e3
-        p.frame = st.frame - 1 - self.delay_frames
-        return p
+        if seq is not None:
+            p = seq[0]
+            p.compute_ms = (time.perf_counter() - t0) * 1e3
+            if not self._held:
+                return p
+            self._held.append(p)
+        return self._held.popleft() if self._held else None
 
     def run(self, frames):
         """Generator over :meth:`push` results."""
@@ -219,14 +226,17 @@ class Poser:
         """
         acc, ori, dist = _check_recording(acc, ori, dist, "estimate")
         T = acc.shape[0]
+        if T == 0:
+            raise ValueError("estimate: the recording holds no frames (T = 0)")
         ts = np.arange(T) / self.fps + (0.0 if self._st.last_t is None else self._st.last_t + 1 / self.fps) if t is None else np.asarray(t, float)
-        parts = []
+        parts = [PoseSequence.from_poses(list(self._held), self.fps)] if self._held else []
+        self._held.clear()
         i = 0
         while i < T:
             # Chunks never cross a segment boundary or a timestamp gap.
             n = min(T - i, self.N - self._st.n)
             if self._st.last_t is not None and ts[i] - self._st.last_t > self.gap_s:
-                self._reprime()
+                parts.append(self._reprime())
                 n = min(T - i, self.N)
             gaps = np.nonzero(np.diff(ts[i : i + n]) > self.gap_s)[0]
             if len(gaps):
@@ -312,15 +322,21 @@ class Poser:
 
     # ------------------------------------------------------------------------------------ internals
 
-    def _reprime(self) -> None:
+    def _reprime(self) -> PoseSequence | None:
+        """A new stream after a gap, at the same place and frame count; returns the poses the smoother
+        still held (drained first, so a gap loses none)."""
         st = self._st
         world = st.world.copy()
         frame = st.frame
+        drained = self._smoother.flush() if self._smoother is not None else None
+        held = self._held
         self.reset()
+        self._held = held
         self._st.origin = world * [1.0, 0.0, 1.0]
         self._st.world = world
         self._st.frame = frame
         self._st.reprimed = True
+        return drained
 
     def _inputs(self, acc, ori, dist, mask):
         """Hold invalid tag samples, build layout and x_imu for ``S`` frames."""
@@ -433,6 +449,7 @@ class Poser:
                        "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m,
                        "rejected_readings": c.rejected.astype(int)}
         out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
+        out.frame = np.arange(st.frame - S, st.frame)
         return out
 
 

@@ -41,8 +41,10 @@ class Smoother:
     def _finish(self, vec: np.ndarray, raw: PoseSequence) -> PoseSequence:
         """Smoothed vectors ``(S, 147)`` with the timestamps and flags of the raw frames ``raw``."""
         local = rotation_6d_to_matrix(vec[:, :144].reshape(-1, 24, 6))
-        return pose_sequence(local, vec[:, 144:147], self.offsets, self.placement, raw.timestamp, raw.compute_ms,
-                             raw.quality, raw.fps)
+        out = pose_sequence(local, vec[:, 144:147], self.offsets, self.placement, raw.timestamp, raw.compute_ms,
+                            raw.quality, raw.fps)
+        out.frame = raw.frame
+        return out
 
     def __call__(self, seq: PoseSequence) -> PoseSequence | None:
         """Raw chunk -> smoothed chunk (shorter by the delay while the window fills)."""
