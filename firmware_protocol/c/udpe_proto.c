@@ -77,7 +77,7 @@ size_t udpe_encode(const udpe_packet_t *p, uint8_t *out, size_t cap) {
         put16(raw + n + 4, p->status.error_flags); put16(raw + n + 6, p->status.rx_dropped); n += 8; break;
     case UDPE_TIME_SYNC: put64(raw + n, (uint64_t)p->sync.tc1); put64(raw + n + 8, (uint64_t)p->sync.ts1); n += 16; break;
     case UDPE_BATCH:
-        if (p->batch.count > UDPE_MAX_BATCH) return 0;
+        if (p->batch.count == 0 || p->batch.count > UDPE_MAX_BATCH) return 0; /* 1..16 samples (PROTOCOL.md §3) */
         raw[n++] = p->batch.count;
         for (int i = 0; i < p->batch.count; i++) {
             const udpe_sample_t *s = &p->batch.s[i];
@@ -140,7 +140,7 @@ int udpe_parse(const uint8_t *raw, size_t n, udpe_packet_t *p) {
         if (len != 16) return UDPE_ERR_LENGTH;
         p->sync.tc1 = (int64_t)get64(b); p->sync.ts1 = (int64_t)get64(b + 8); return UDPE_OK;
     case UDPE_BATCH:
-        if (len < 1 || b[0] > UDPE_MAX_BATCH) return UDPE_ERR_LENGTH;
+        if (len < 1 || b[0] == 0 || b[0] > UDPE_MAX_BATCH) return UDPE_ERR_LENGTH; /* 1..16 samples */
         p->batch.count = b[0]; o = 1;
         for (int i = 0; i < p->batch.count; i++) {
             udpe_sample_t *s = &p->batch.s[i];
