@@ -14,7 +14,7 @@ import pytest
 
 from conftest import ROOT
 from firmware_protocol import codec as pc
-from udp_edge.ingest import Ingest, UdpSource
+from udp_edge.ingest import Ingest, UdpSource, wait_for_udp_listener
 from udp_edge.motion import load_motion
 from udp_edge.recording import CaptureWriter, read_capture_file, write_simulated_capture
 from udp_edge.simulator import SimConfig, simulate_bytes, simulate_packets
@@ -36,18 +36,8 @@ def _free_udp_port() -> int:
 
 
 def _wait_bound(port: int, proc, timeout: float = 60.0) -> None:
-    """Until ``proc`` has bound the UDP port (a probe bind fails)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            return
-        finally:
-            probe.close()
-        time.sleep(0.05)
-    raise AssertionError(f"the stream never bound UDP port {port}: {proc.poll()}")
+    assert wait_for_udp_listener(port, timeout=timeout, alive=lambda: proc.poll() is None), \
+        f"the stream never bound UDP port {port}: {proc.poll()}"
 
 
 def _jsonl(path):

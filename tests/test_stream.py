@@ -82,16 +82,9 @@ def test_stream_udp_loopback(tiny_run, tmp_path):
     p = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--udp", f"127.0.0.1:{port}", "--model",
                           str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60", "--quiet"], cwd=ROOT,
                          stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until the stream process has bound the port
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            probe.bind(("127.0.0.1", port))
-        except OSError:
-            break
-        finally:
-            probe.close()
-        time.sleep(0.1)
+    from udp_edge.ingest import wait_for_udp_listener
+
+    assert wait_for_udp_listener(port, alive=lambda: p.poll() is None)
     time.sleep(0.3)
     r = _cli("simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", "2")
     assert r.returncode == 0

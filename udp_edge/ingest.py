@@ -116,6 +116,22 @@ def resolve_host(host: str, port: int, what: str) -> str:
         raise IngestError(f"{what}: cannot resolve host {host!r} ({getattr(e, 'strerror', None) or e})") from e
 
 
+def wait_for_udp_listener(port: int, host: str = "127.0.0.1", timeout: float = 60.0, alive=lambda: True) -> bool:
+    """Until something has bound UDP ``host:port`` (a probe bind fails), e.g. a ``udp-edge stream --udp``
+    started as a subprocess; False on timeout or when ``alive()`` turns False."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and alive():
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return True
+        finally:
+            probe.close()
+        time.sleep(0.05)
+    return False
+
+
 class UdpSource(_Source):
     """UDP listener. Each read drains what the kernel holds (up to ``drain`` datagrams), so bursts do not
     pile up behind the Poser; the receive buffer is enlarged to ``rcvbuf`` bytes and datagrams the kernel

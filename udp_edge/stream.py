@@ -72,7 +72,8 @@ class Status:
         if ing.stats.foreign_total:
             parts.append(f"other senders' datagrams {ing.stats.foreign_total}")
         if ast.idle_gaps:
-            parts.append(f"idle {ast.idle_gaps}x {ast.idle_s:.1f} s")
+            ongoing = ing.idle_for() if ing.assembler.paused else 0.0
+            parts.append(f"idle {ast.idle_gaps}x {ast.idle_s + ongoing:.1f} s")
         if self.rejected:
             parts.append(f"impossible readings {self.rejected}")
         return " | ".join(parts)
