@@ -396,12 +396,13 @@ def capture_record(t_ns: int, data: bytes) -> bytes:
     return head + data + struct.pack("<I", zlib.crc32(head + data))
 
 
-def iter_capture(file_bytes: bytes):
-    """Yield ``(t_ns, data)`` records; stops cleanly at a torn or truncated tail.
+def iter_capture(file_bytes):
+    """Yield ``(t_ns, data)`` records from ``bytes`` or any buffer (an ``mmap``: records are copied out one
+    at a time); stops cleanly at a torn or truncated tail.
 
     Returns (via StopIteration value) whether the capture ended cleanly.
     """
-    if not file_bytes.startswith(CAPTURE_MAGIC):
+    if bytes(file_bytes[: len(CAPTURE_MAGIC)]) != CAPTURE_MAGIC:
         raise ValueError(f"not a udp-edge capture (expected magic {CAPTURE_MAGIC!r})")
     off = len(CAPTURE_MAGIC)
     n = len(file_bytes)

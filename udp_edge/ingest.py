@@ -25,12 +25,14 @@ from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from firmware_protocol import codec as pc
 from firmware_protocol.codec import Decoder
 
 from .assembler import FrameAssembler
 from .placement import SENSOR_NAMES
-from .recording import CaptureWriter, capture_sessions, read_capture_file
+from .recording import CaptureReader, CaptureWriter
 
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: drops counted per socket, sent as ancillary data
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux: past rmem_max, needs CAP_NET_ADMIN
@@ -239,48 +241,46 @@ class ReplaySource(_Source):
         if not path.exists():
             raise IngestError(f"{path}: no such capture file")
         try:
-            raw, self.complete = read_capture_file(path)
+            self.reader = CaptureReader(path)  # read lazily: a long recording is not held in memory
         except ValueError as e:
             raise IngestError(str(e)) from e
-        self.sessions = capture_sessions(raw)
+        self.sessions, self.complete = self.reader.sessions, self.reader.complete
         if not self.sessions:
+            self.reader.close()
             raise IngestError(f"{path}: capture holds no records (only its header)" if self.complete else
                               f"{path}: capture is truncated before its first record")
-        self.records: list[tuple[float, bytes]] = []
-        self.session_starts: list[int] = []
-        offset = 0.0
-        for s in self.sessions:
-            self.session_starts.append(len(self.records))
-            self.records += [(t + offset, d) for t, d in s.records]
-            offset = self.records[-1][0] + session_gap_s
+        self.n_records = sum(x.records for x in self.sessions)
+        self._offset = np.cumsum([0.0] + [x.duration_s + session_gap_s for x in self.sessions[:-1]])
         self.path, self.speed = path, speed
-        self._i = 0
+        self._it = iter(self.reader)
+        self._next = next(self._it, None)
         self._pace = None
         self.disconnects = 0
 
     @property
     def done(self) -> bool:
-        return self._i >= len(self.records)
+        return self._next is None
 
     def read_records(self) -> list[tuple[float, bytes]]:
         """The next records that share one arrival time (a live read that returned several datagrams)."""
-        if self.done:
+        if self._next is None:
             return []
-        i0 = self._i
-        t = self.records[i0][0]
-        self._i += 1
-        while self._i < len(self.records) and self.records[self._i][0] == t:
-            self._i += 1
+        k, _, t, data = self._next
+        out = [(t + self._offset[k], data)]
+        self._next = next(self._it, None)
+        while self._next is not None and self._next[0] == k and self._next[2] == t:
+            out.append((t + self._offset[k], self._next[3]))
+            self._next = next(self._it, None)
         if self.speed:
-            if self._pace is None or i0 in self.session_starts:  # pace each session from its own start
-                self._pace = (time.monotonic(), t)
+            if self._pace is None or self._pace[2] != k:  # pace each session from its own start
+                self._pace = (time.monotonic(), t, k)
             wait = (t - self._pace[1]) / self.speed - (time.monotonic() - self._pace[0])
             if wait > 0:
                 time.sleep(wait)
-        return self.records[i0 : self._i]
+        return out
 
     def close(self):
-        pass
+        self.reader.close()
 
 
 @dataclass

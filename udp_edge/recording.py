@@ -139,27 +139,92 @@ class CaptureSession:
         return self.records[-1][0] if self.records else 0.0
 
 
-def capture_sessions(records: list[tuple[int, bytes]]) -> list[CaptureSession]:
-    """Split raw records into sessions with arrival times in s since each session's origin.
+def _sessions(records):
+    """``(t_ns, data)`` records -> ``(session index, origin_ns, arrival s since origin, data)``.
 
     Marked sessions (a zero-length record first) rebase to the marker. Older files without markers start a
     new session where time steps back by more than 1 s; their origin is 0 for simulated times and the
-    first record for wall-clock times. Sessions without data records are dropped.
+    first record for wall-clock times. Sessions without data records get no index.
     """
-    sessions: list[CaptureSession] = []
-    cur, origin, last, marked = None, 0, None, False
+    k, origin, last, marked, open_ = -1, 0, None, False, False
     for t_ns, data in records:
         if not data:
-            cur, origin, last, marked = CaptureSession(t_ns, []), t_ns, None, True
-            sessions.append(cur)
+            origin, last, marked, open_ = t_ns, None, True, False
             continue
-        if cur is None or (not marked and last is not None and t_ns < last - _LEGACY_SESSION_BACKSTEP_NS):
-            origin = t_ns if t_ns > _LEGACY_WALL_CLOCK_NS else 0
-            cur = CaptureSession(origin, [])
-            sessions.append(cur)
-        cur.records.append(((t_ns - origin) * 1e-9, data))
+        if not marked and (last is None or t_ns < last - _LEGACY_SESSION_BACKSTEP_NS):
+            origin, open_ = (t_ns if t_ns > _LEGACY_WALL_CLOCK_NS else 0), False
+        if not open_:
+            k, open_ = k + 1, True
+        yield k, origin, (t_ns - origin) * 1e-9, data
         last = t_ns
-    return [s for s in sessions if s.records]
+
+
+def capture_sessions(records: list[tuple[int, bytes]]) -> list[CaptureSession]:
+    """Raw records -> sessions with arrival times in s since each session's origin (:func:`_sessions`)."""
+    out: list[CaptureSession] = []
+    for k, origin, t, data in _sessions(records):
+        if k == len(out):
+            out.append(CaptureSession(origin, []))
+        out[k].records.append((t, data))
+    return out
+
+
+@dataclass
+class SessionInfo:
+    origin_ns: int
+    records: int
+    duration_s: float  # arrival of its last record, s since its origin
+
+
+class CaptureReader:
+    """A capture file read lazily through ``mmap``: memory stays flat however long the recording. One pass
+    over the records (headers and CRCs) finds the sessions up front; iterating yields
+    ``(session index, arrival s since its origin, bytes)``."""
+
+    def __init__(self, path):
+        import mmap
+
+        self.path = Path(path)
+        try:
+            self._file = open(self.path, "rb")
+        except IsADirectoryError as e:
+            raise ValueError(f"{self.path}: is a directory, expected a capture file") from e
+        except OSError as e:
+            raise ValueError(f"{self.path}: cannot read ({e.strerror})") from e
+        size = os.fstat(self._file.fileno()).st_size
+        if size < len(CAPTURE_MAGIC):
+            self._file.close()
+            raise ValueError(f"{self.path}: not a udp-edge capture (expected magic {CAPTURE_MAGIC!r})")
+        self._mm = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+        self.sessions: list[SessionInfo] = []
+        it = self._raw()
+        try:
+            for k, origin, t, _ in _sessions(it):
+                if k == len(self.sessions):
+                    self.sessions.append(SessionInfo(origin, 0, 0.0))
+                self.sessions[k].records += 1
+                self.sessions[k].duration_s = t
+        except ValueError as e:
+            self.close()
+            raise ValueError(f"{self.path}: {e}") from e
+        self.complete = self._complete
+
+    def _raw(self):
+        gen = iter_capture(self._mm)
+        self._complete = False
+        try:
+            while True:
+                yield next(gen)
+        except StopIteration as stop:
+            self._complete = bool(stop.value)
+
+    def __iter__(self):
+        return _sessions(self._raw())
+
+    def close(self) -> None:
+        if not self._mm.closed:
+            self._mm.close()
+        self._file.close()
 
 
 def save_frames(path, frames) -> None:

@@ -285,7 +285,7 @@ def run_stream(args) -> int:
         ing.stats.kernel_drops = max(ing.stats.kernel_drops, source.refresh_drops())
     print(status.line(), file=sys.stderr)
     if replay and not source.complete:
-        print(f"udp-edge stream: error: {source.path}: capture is truncated after {len(source.records)} records "
+        print(f"udp-edge stream: error: {source.path}: capture is truncated after {source.n_records} records "
               f"(replayed up to the cut)", file=sys.stderr)
         return 2
     if not all(ok):
