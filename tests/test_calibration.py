@@ -49,8 +49,13 @@ def test_json_round_trip(rng, tmp_path):
     cal = calibrate(acc, ori, dist, mask)
     cal.save(tmp_path / "c.json")
     back = Calibration.load(tmp_path / "c.json")
-    np.testing.assert_allclose(back.mounting, cal.mounting)
-    assert back.scale == cal.scale
+    np.testing.assert_allclose(back.mounting, cal.mounting, atol=1e-12)
+    np.testing.assert_allclose(back.heading, cal.heading, atol=1e-12)
+    np.testing.assert_allclose(back.tag_bias_m, cal.tag_bias_m, atol=1e-12)
+    assert np.abs(cal.tag_bias_m).max() > 0 and np.degrees(angle_between_rotations(cal.heading, np.eye(3))) > 1
+    assert (back.scale, back.pose) == (cal.scale, cal.pose) and back.residual_cm == pytest.approx(cal.residual_cm)
+    for x, y in zip(back.apply(acc, ori, dist), cal.apply(acc, ori, dist)):
+        np.testing.assert_allclose(x, y, atol=1e-12)
 
 
 def test_rejects_moving_and_incomplete(rng):
@@ -91,19 +96,34 @@ def test_cli_calibrate_and_stream_with_calibration(tiny_run, tmp_path, rng):
             w.write(b, int(t * 1e9))
     out = tmp_path / "calib.json"
     r = subprocess.run([sys.executable, "-m", "udp_edge", "calibrate", "--replay", str(cap), "--pose", "tpose",
-                        "--seconds", "3", "--out", str(out)], capture_output=True, text=True, cwd=ROOT)
+                        "--seconds", "3", "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
     cal = Calibration.load(out)
     assert np.degrees(angle_between_rotations(cal.mounting, mount)).max() < 2.0
     assert np.abs(cal.tag_bias_m - bias).max() < 0.01 and cal.scale == pytest.approx(1.0, abs=0.01)
-    j = tmp_path / "s.jsonl"
-    r = subprocess.run([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--calibration", str(out),
-                        "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "30", "--quiet"],
-                       capture_output=True, text=True, cwd=ROOT)
-    assert r.returncode == 0, r.stderr
-    assert len(j.read_text().splitlines()) == 30
+    # The calibrated stream of the mis-mounted rig gives the poses of a perfectly mounted one (same motion,
+    # seed, model); without the calibration it does not: so the stream really applies it.
+    ideal = tmp_path / "ideal.udpcap"
+    with CaptureWriter(ideal, origin_ns=0) as w:
+        for t, b in simulate_bytes(still, SimConfig(seed=3)):
+            w.write(b, int(t * 1e9))
+
+    def joints(capture, *extra):
+        j = tmp_path / f"{capture.stem}{len(extra)}.jsonl"
+        r = subprocess.run([sys.executable, "-m", "udp_edge", "stream", "--replay", str(capture), *extra, "--model",
+                            str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "120", "--quiet"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert r.returncode == 0, r.stderr
+        lines = [json.loads(x) for x in j.read_text().splitlines()]
+        assert len(lines) == 120
+        return np.array([x["joints"] for x in lines])
+
+    want = joints(ideal)
+    calibrated = np.linalg.norm(joints(cap, "--calibration", str(out)) - want, axis=-1).mean()
+    raw = np.linalg.norm(joints(cap) - want, axis=-1).mean()
+    assert calibrated < 0.03 and raw > 3 * calibrated, (calibrated, raw)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "x"}))
     r = subprocess.run([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--calibration", str(bad)],
-                       capture_output=True, text=True, cwd=ROOT)
+                       capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 2 and "field 'format'" in r.stderr

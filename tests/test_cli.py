@@ -25,7 +25,8 @@ def test_demo_writes_all_outputs(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["frames"] >= 590 and s["latency_ms"]["p50"] > 0
     acc = s["accuracy_vs_truth"]
-    assert np.isfinite(acc["JPE_cm"]) and acc["JPE_cm"] < 30 and np.isfinite(acc["uwb_residual_cm"])
+    # the demo measures JPE ≈ 5.9 cm, UWB residual ≈ 1.6 cm on the packaged model (README, MODEL_CARD.md)
+    assert 3.0 < acc["JPE_cm"] < 8.0 and 0.3 < acc["uwb_residual_cm"] < 4.0, acc
     d = np.load(out / "poses.npz")
     assert d["poses"].shape == (s["frames"], 72) and float(d["mocap_framerate"]) == 60.0
 

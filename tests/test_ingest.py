@@ -70,9 +70,21 @@ def test_five_percent_loss_still_emits_every_frame_with_masks_and_ages(tmp_path,
 
 
 def test_clock_offset_and_drift_are_estimated(tmp_path, motion):
-    frames, ing = _replay(_capture(tmp_path, motion, loss=0.0, seed=3, drift_ppm=200.0, jitter_ms=5.0))
+    from udp_edge.simulator import tag_clocks
+
+    cfg = dict(loss=0.0, seed=3, drift_ppm=200.0, jitter_ms=5.0)
+    frames, ing = _replay(_capture(tmp_path, motion, **cfg))
+    off, drift = tag_clocks(SimConfig(**cfg))
+    assert (np.abs(drift) > 9e-5).sum() >= 3  # drifts large enough that an estimator ignoring them fails
     clocks = ing.assembler.clocks
-    assert len(clocks) == 6 and all(abs(c.drift) < 1e-3 for c in clocks.values())
+    assert sorted(clocks) == list(range(6))
+    for k, c in clocks.items():
+        # host = tag / (1 + drift) − offset, so the fitted delay slope is −drift / (1 + drift); over a 4 s clip
+        # with 5 ms jitter the fit is within ~20 ppm (measured: 5-22)
+        assert abs(c.drift - (-drift[k] / (1 + drift[k]))) < 3e-5, (k, c.drift, drift[k])
+        for h in (1.0, 2.0, 3.5):  # tag time maps to host time plus the transport's minimum delay (2 ms)
+            tag_t = (h + off[k]) * (1 + drift[k])
+            assert 0.0015 <= c.to_host(tag_t) - h <= 0.003, (k, h, c.to_host(tag_t) - h)
 
 
 def _pump(write, events, stop_at=None):

@@ -22,6 +22,14 @@ from udp_edge.skeleton import REST_OFFSETS, forward_kinematics
 from udp_edge.synthesis import synthesize
 
 
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _sess(path):
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
@@ -166,7 +174,7 @@ def test_training_resume_continues_from_last_checkpoint(tiny_run, tmp_path):
 
 def test_ddp_two_processes_gloo(tiny_run, tmp_path):
     run = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_tcp_port()),
            "-m", "export.train", "--config", "tiny", "--data", str(tiny_run["data"]), "--out", str(run),
            "--steps", "4", "--batch", "4", "--val-every", "2", "--threads", "1"]
     out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)

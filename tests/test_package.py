@@ -1,5 +1,6 @@
 """Packaging invariants: the runtime never imports torch, the CLI lists its subcommands."""
 import ast
+import re
 import subprocess
 import sys
 
@@ -16,7 +17,7 @@ def test_runtime_never_imports_torch():
                 offenders.append(str(f))
     assert not offenders
     code = "import sys, udp_edge, udp_edge.motion, udp_edge.synthesis, udp_edge.cli; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120)
     assert out.stdout.strip() == "False"
 
 
@@ -27,14 +28,21 @@ def test_no_pickles_in_runtime():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT)
+    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
+                          timeout=120)
+
+
+SUBCOMMANDS = ("info", "demo", "evaluate", "stream", "calibrate", "bench", "render", "simulate")
 
 
 def test_cli_help_lists_subcommands():
     out = _cli("--help")
     assert out.returncode == 0
-    for sub in ("info", "render"):
-        assert sub in out.stdout
+    listed = set(re.findall(r"^    (\w+)\s", out.stdout, re.M))
+    assert listed == set(SUBCOMMANDS), listed
+    for sub in SUBCOMMANDS:
+        h = _cli(sub, "--help")
+        assert h.returncode == 0 and h.stdout.startswith(f"usage: udp-edge {sub}"), (sub, h.stderr)
 
 
 def test_cli_info_json():

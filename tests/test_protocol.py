@@ -55,13 +55,15 @@ def proto_check(tmp_path_factory):
 
 
 def test_c_decodes_python_vectors(proto_check):
-    out = subprocess.run([str(proto_check), "decode", str(VECTORS)], capture_output=True, text=True, check=True)
+    out = subprocess.run([str(proto_check), "decode", str(VECTORS)], capture_output=True, text=True, check=True,
+                         timeout=60)
     want = [ln.split(" | ")[1] for ln in VECTORS.read_text().splitlines() if not ln.startswith("#")]
     assert out.stdout.splitlines() == want
 
 
 def test_c_encodes_to_python_bytes(proto_check):
-    out = subprocess.run([str(proto_check), "encode", str(VECTORS)], capture_output=True, text=True, check=True)
+    out = subprocess.run([str(proto_check), "encode", str(VECTORS)], capture_output=True, text=True, check=True,
+                         timeout=60)
     frames = [bytes.fromhex(h) for h in out.stdout.split()]
     want = [ln.split(" | ")[0] for ln in VECTORS.read_text().splitlines() if not ln.startswith("#")]
     assert [f.hex() for f in frames] == want
@@ -94,8 +96,12 @@ def test_decoder_chunking_garbage_and_counters():
 @given(st.binary(max_size=2000))
 def test_fuzz_random_bytes_never_crash(data):
     d = c.Decoder()
-    for p in d.feed(data):
-        assert p.tag >= 0
+    got = d.feed(data)
+    for p in got:  # whatever decodes is a well-formed packet: it re-encodes to a frame that decodes to itself
+        assert c.Decoder().feed(c.encode(p)) == [p]
+    # every delimited frame is accounted for: a packet, a CRC error or a bad frame (empty frames are padding)
+    frames = [f for f in data.split(b"\x00")[:-1] if f]
+    assert d.stats.packets == len(got) and d.stats.packets + d.stats.bad_crc + d.stats.bad_frames <= len(frames)
     assert len(d._buf) <= d.max_frame
 
 
@@ -113,11 +119,20 @@ def test_fuzz_intact_packets_in_garbage_are_recovered(garbage, seq, rnd):
 @settings(max_examples=200, deadline=None)
 @given(st.integers(0, 11), st.integers(0, 60), st.integers(0, 255))
 def test_fuzz_mutated_packets_are_rejected_or_valid(which, pos, val):
-    frame = bytearray(c.encode(sample_packets()[which]))
-    frame[pos % (len(frame) - 1)] = val or 1
+    orig = sample_packets()[which]
+    frame = bytearray(c.encode(orig))
+    i = pos % (len(frame) - 1)
+    changed = frame[i] != (val or 1)
+    frame[i] = val or 1
     d = c.Decoder()
     got = d.feed(bytes(frame) + c.encode(sample_packets()[2]))
-    assert got[-1] == c.Decoder().feed(c.encode(sample_packets()[2]))[0]
+    assert got[-1] == c.Decoder().feed(c.encode(sample_packets()[2]))[0]  # the next packet always survives
+    # A changed byte is never taken for a packet: the frame is rejected and counted (CRC or framing), or,
+    # unchanged, decodes to the original. (Without the CRC check, payload changes decode as other packets.)
+    if changed:
+        assert len(got) == 1 and d.stats.bad_crc + d.stats.bad_frames == 1, (got, d.stats)
+    else:
+        assert got[0] == c.Decoder().feed(c.encode(orig))[0]
 
 
 def test_capture_is_crash_safe(tmp_path):

@@ -52,6 +52,18 @@ class SimConfig:
             raise ValueError(f"--seconds: expected a duration > 0 s, got {self.seconds}")
 
 
+def _tag_clocks(cfg: SimConfig, rng) -> tuple[np.ndarray, np.ndarray]:
+    off = rng.uniform(0, cfg.clock_offset_s, NUM_SENSORS) + 1.0
+    drift = rng.uniform(-cfg.drift_ppm, cfg.drift_ppm, NUM_SENSORS) * 1e-6
+    return off, drift
+
+
+def tag_clocks(cfg: SimConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The simulated tags' clocks ``(offset_s (6,), drift (6,))``: tag µs = (host + offset)·(1 + drift)·1e6
+    (the first draws of the simulation's generator, so tests can check clock estimates against them)."""
+    return _tag_clocks(cfg, np.random.default_rng(cfg.seed))
+
+
 def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     """``[(arrival_s, packet)]`` sorted by arrival (host time 0 = motion frame 0)."""
     rng = np.random.default_rng(cfg.seed)
@@ -66,8 +78,7 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     quat = matrix_to_quaternion(ori)
     T = len(m)
     dur = (T - 1) / cfg.rate_imu
-    off = rng.uniform(0, cfg.clock_offset_s, NUM_SENSORS) + 1.0
-    drift = rng.uniform(-cfg.drift_ppm, cfg.drift_ppm, NUM_SENSORS) * 1e-6
+    off, drift = _tag_clocks(cfg, rng)
     tag_us = lambda k, h: int(round((h + off[k]) * (1 + drift[k]) * 1e6)) & 0xFFFFFFFF  # noqa: E731
     sends = []  # (host send time, tag, packet factory); numbered below in the order each tag sends them
 
