@@ -1,4 +1,6 @@
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +9,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("UDP_EDGE_SHARED", ROOT.parent / "shared"))
 MOCAP = SHARED / "data" / "mocap"
+
+
+def cli(*args, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
+    """``udp-edge ARGS...`` in a subprocess from the checkout (text output captured, always with a timeout)."""
+    return subprocess.run([sys.executable, "-m", "udp_edge", *map(str, args)], capture_output=True, text=True,
+                          cwd=ROOT, timeout=timeout, **kw)
 
 
 @pytest.fixture

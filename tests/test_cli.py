@@ -6,19 +6,14 @@ import time
 
 import numpy as np
 
-from conftest import MOCAP, ROOT
+from conftest import MOCAP, ROOT, cli
 from udp_edge.ingest import Ingest, ReplaySource, SerialSource
 from udp_edge.assembler import FrameAssembler
 
 
-def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=timeout)
-
-
 def test_demo_writes_all_outputs(tmp_path):
     out = tmp_path / "demo"
-    r = _cli("demo", "--out", str(out))
+    r = cli("demo", "--out", str(out), timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     for f in ("poses.npz", "poses.bvh", "preview.gif", "capture.udpcap", "summary.json"):
         assert (out / f).stat().st_size > 100, f
@@ -34,7 +29,7 @@ def test_demo_writes_all_outputs(tmp_path):
 def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     j = tmp_path / "eval.json"
     clip = MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"
-    r = _cli("evaluate", str(clip), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "uip", "--json", str(j))
+    r = cli("evaluate", str(clip), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "uip", "--json", str(j))
     assert r.returncode == 0, r.stderr[-2000:]
     assert "OVERALL" in r.stdout and "JPE_cm" in r.stdout
     res = json.loads(j.read_text())
@@ -46,7 +41,7 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     # the packaged model in both precisions: equal to the quantization (a few mm)
     out = {}
     for prec in ("int8", "fp32"):
-        r = _cli("evaluate", str(clip), "--precision", prec, "--json", str(j))
+        r = cli("evaluate", str(clip), "--precision", prec, "--json", str(j))
         assert r.returncode == 0, r.stderr[-2000:]
         out[prec] = json.loads(j.read_text())
         assert out[prec]["settings"]["precision"] == prec
@@ -58,7 +53,7 @@ def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):
     res = {}
     for b in ("1", "2"):
         j = tmp_path / f"b{b}.json"
-        r = _cli("evaluate", *clips, "--model", str(tiny_run["model_dir"]), "--batch", b, "--guidance-noise", "0.5",
+        r = cli("evaluate", *clips, "--model", str(tiny_run["model_dir"]), "--batch", b, "--guidance-noise", "0.5",
                  "--json", str(j))
         assert r.returncode == 0, r.stderr[-2000:]
         res[b] = json.loads(j.read_text())
@@ -66,14 +61,14 @@ def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):
     for name in ("08_01.bvh.xz", "sample_motion.npz"):
         for k in ("JPE_cm", "SIP_deg", "jitter_km_s3", "uwb_residual_cm"):
             assert abs(res["1"]["clips"][name][k] - res["2"]["clips"][name][k]) <= 1e-3 * max(1.0, abs(res["1"]["clips"][name][k]))
-    r = _cli("evaluate", clips[1], "--batch", "0")
+    r = cli("evaluate", clips[1], "--batch", "0")
     assert r.returncode == 2 and r.stderr.strip().endswith("--batch: expected a positive number of clips, got 0")
 
 
 def test_simulate_to_file_and_pty(tiny_run, tmp_path):
     cap = tmp_path / "sim.udpcap"
     motion = ROOT / "udp_edge" / "data" / "sample_motion.npz"
-    r = _cli("simulate", str(motion), "--to", f"file:{cap}", "--seconds", "2", "--loss", "0.05")
+    r = cli("simulate", str(motion), "--to", f"file:{cap}", "--seconds", "2", "--loss", "0.05")
     assert r.returncode == 0, r.stderr
     ing = Ingest(ReplaySource(cap), FrameAssembler(t0=0.0))
     frames = list(ing.frames())
@@ -93,12 +88,12 @@ def test_simulate_to_file_and_pty(tiny_run, tmp_path):
 
 
 def test_cli_errors(tmp_path):
-    r = _cli("info", "--model", str(tmp_path / "nope"))
+    r = cli("info", "--model", str(tmp_path / "nope"))
     assert r.returncode == 2 and r.stderr.strip().endswith("model directory does not exist")
     assert len(r.stderr.strip().splitlines()) == 1
-    r = _cli("simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "tcp://x")
+    r = cli("simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "tcp://x")
     assert r.returncode == 2 and "expected pty, udp://HOST:PORT or file:PATH" in r.stderr
-    r = _cli("info", "--json")
+    r = cli("info", "--json")
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["model"]["precisions"] == ["fp32", "int8"] and "sampler_ddim5_int8.onnx" in info["model"]["sha256_ok"]

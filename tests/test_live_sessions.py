@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, cli
 from firmware_protocol import codec as pc
 from udp_edge.ingest import Ingest, UdpSource, wait_for_udp_listener
 from udp_edge.motion import load_motion
@@ -21,10 +21,6 @@ from udp_edge.simulator import SimConfig, simulate_bytes, simulate_packets
 
 SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
 CLI = [sys.executable, "-m", "udp_edge"]
-
-
-def _cli(*args, timeout=120):
-    return subprocess.run([*CLI, *map(str, args)], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
 
 
 def _free_udp_port() -> int:
@@ -60,7 +56,7 @@ def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
                             stderr=subprocess.PIPE, text=True)
     _wait_bound(port, live)
     time.sleep(0.5)  # the recording's session starts before the first packet, as in real use
-    r = _cli("simulate", SAMPLE, "--to", f"udp://127.0.0.1:{port}", "--seconds", "2", "--loss", "0.02")
+    r = cli("simulate", SAMPLE, "--to", f"udp://127.0.0.1:{port}", "--seconds", "2", "--loss", "0.02")
     assert r.returncode == 0, r.stderr
     _, err = live.communicate(timeout=60)
     assert live.returncode == 0, err
@@ -69,7 +65,7 @@ def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
     assert complete and raw[0][1] == b"" and raw[0][0] > 1.6e18  # a session marker at wall-clock time (ns)
     assert raw[1][0] - raw[0][0] > 0.4e9  # arrivals count from the session's start, not from the first packet
     t0 = time.monotonic()
-    r = _cli("stream", "--replay", rec, "--model", model, "--jsonl", replay_j, "--quiet", timeout=60)
+    r = cli("stream", "--replay", rec, "--model", model, "--jsonl", replay_j, "--quiet", timeout=60)
     assert r.returncode == 0, r.stderr
     assert time.monotonic() - t0 < 30  # the replay's runtime bound: seconds, not a 1e11-frame grid
     a, b = _jsonl(live_j), _jsonl(replay_j)
@@ -88,7 +84,7 @@ def test_legacy_wall_clock_capture_replays_quickly(tiny_run, motion, tmp_path):
     with open(cap, "wb") as f:
         f.write(pc.CAPTURE_MAGIC + b"".join(pc.capture_record(base + int(t * 1e9), b) for t, b in events))
     j = tmp_path / "legacy.jsonl"
-    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet", timeout=60)
+    r = cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet", timeout=60)
     assert r.returncode == 0, r.stderr
     assert 55 <= len(_jsonl(j)) <= 62
 
@@ -166,7 +162,7 @@ def test_unplugged_pty_stops_poses_warns_once_and_exits_on_idle(tiny_run, tmp_pa
     path = sim.stdout.readline().strip()[5:]
     j = tmp_path / "dead.jsonl"
     t0 = time.monotonic()
-    r = _cli("stream", "--port", path, "--model", tiny_run["model_dir"], "--jsonl", j, "--exit-on-idle", "4",
+    r = cli("stream", "--port", path, "--model", tiny_run["model_dir"], "--jsonl", j, "--exit-on-idle", "4",
              "--quiet", timeout=90)
     sim.wait(timeout=30)  # the simulator exits: the pty is gone mid-stream
     assert r.returncode == 0, r.stderr
@@ -341,18 +337,18 @@ def test_push_rejects_malformed_frames_with_the_field_named(tiny_run):
 
 def test_record_refuses_an_existing_file_and_appended_sessions_all_replay(tiny_run, motion, tmp_path):
     cap = tmp_path / "s.udpcap"
-    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
+    r = cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
     assert r.returncode == 0, r.stderr
     before = cap.read_bytes()
-    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
+    r = cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1")
     assert r.returncode == 2 and "file exists" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     assert cap.read_bytes() == before
-    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--record", cap, "--quiet")
+    r = cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--record", cap, "--quiet")
     assert r.returncode == 2 and "--record" in r.stderr and "file exists" in r.stderr
-    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1.5", "--seed", "3", "--append")
+    r = cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1.5", "--seed", "3", "--append")
     assert r.returncode == 0, r.stderr
     j = tmp_path / "both.jsonl"
-    r = _cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet")
+    r = cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--jsonl", j, "--quiet")
     assert r.returncode == 0, r.stderr
     assert "holds 2 sessions" in r.stderr
     lines = _jsonl(j)
@@ -360,7 +356,7 @@ def test_record_refuses_an_existing_file_and_appended_sessions_all_replay(tiny_r
     assert len(reprimed) == 1 and lines[reprimed[0]]["t"] > 2.5  # the second session starts after the gap
     first, second = reprimed[0], len(lines) - reprimed[0]
     assert 58 <= first <= 64 and 88 <= second <= 95  # 1 s and 1.5 s: each session whole
-    r = _cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1", "--overwrite")
+    r = cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "1", "--overwrite")
     assert r.returncode == 0 and len(read_capture_file(cap)[0]) < len(read_capture_file(cap)[0]) + 1
     from udp_edge.recording import capture_sessions
     assert len(capture_sessions(read_capture_file(cap)[0])) == 1
@@ -442,7 +438,7 @@ BAD = [  # (argv with {d} for the fixture folder and {m} for the tiny model, wha
 @pytest.mark.parametrize("argv,want", BAD, ids=[f"{a[0]}-{w.split(':')[0][-24:]}" for a, w in BAD])
 def test_bad_input_is_one_line_and_exit_2(bad_files, tiny_run, argv, want):
     fmt = lambda x: x.format(d=bad_files, m=tiny_run["model_dir"])  # noqa: E731
-    r = _cli(*map(fmt, argv), timeout=60)
+    r = cli(*map(fmt, argv), timeout=60)
     err = r.stderr.strip()
     assert r.returncode == 2 and "Traceback" not in err, err
     assert len(err.splitlines()) == 1 and fmt(want) in err, err

@@ -38,7 +38,8 @@ def test_end_to_end_training_and_export(tiny_run):
     log = [json.loads(line) for line in (tiny_run["run"] / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [15, 30]
     assert all(np.isfinite(r["val_loss"]) for r in log)
-    assert log[-1]["train_loss"] < log[0]["train_loss"] * 1.5
+    # 30 steps of the tiny config: train 3.90 -> 2.87, val 3.58 -> 2.88 (seeded); a broken step does not fall
+    assert log[-1]["train_loss"] < 0.9 * log[0]["train_loss"] and log[-1]["val_loss"] < log[0]["val_loss"]
     man = json.loads((tiny_run["model_dir"] / "manifest.json").read_text())
     assert man["dims"]["cond"] == COND_DIM and man["dims"]["motion"] == MOTION_DIM
     assert set(verify(tiny_run["model_dir"])) == set(man["graphs"])
@@ -213,8 +214,10 @@ def test_guidance_gradient_vs_exact_autograd(tiny_run, rng):
     np.testing.assert_allclose(g_rt[:, 6:144], g_exact_x0[:, 6:144], rtol=1e-3, atol=1e-4)
     a, b = g_rt[:, 6:144].ravel(), g_exact_xt[:, 6:144].ravel()
     cos = float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+    # Reported, not asserted: how well the x̂₀-space step follows the exact gradient through the denoiser is a
+    # property of the trained weights (0.07 for this 30-step tiny model), not of the code; the code's claim
+    # (the Jᵀ formula is the exact x̂₀-space gradient) is the assert_allclose above.
     print(f"cosine(x0-space guidance, exact gradient through the denoiser) = {cos:.3f}")
-    assert -1.0 <= cos <= 1.0 and np.isfinite(cos)
 
 
 def test_fk_jacobian_onnx_matches_torch(tiny_run, rng):

@@ -4,7 +4,7 @@ import re
 import subprocess
 import sys
 
-from conftest import MOCAP, ROOT
+from conftest import MOCAP, ROOT, cli
 
 
 def test_runtime_never_imports_torch():
@@ -27,28 +27,23 @@ def test_no_pickles_in_runtime():
         assert "allow_pickle=True" not in text and "torch.load(" not in text, f
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=120)
-
-
 SUBCOMMANDS = ("info", "demo", "evaluate", "stream", "calibrate", "bench", "render", "simulate")
 
 
 def test_cli_help_lists_subcommands():
-    out = _cli("--help")
+    out = cli("--help")
     assert out.returncode == 0
     listed = set(re.findall(r"^    (\w+)\s", out.stdout, re.M))
     assert listed == set(SUBCOMMANDS), listed
     for sub in SUBCOMMANDS:
-        h = _cli(sub, "--help")
+        h = cli(sub, "--help")
         assert h.returncode == 0 and h.stdout.startswith(f"usage: udp-edge {sub}"), (sub, h.stderr)
 
 
 def test_cli_info_json():
     import json
 
-    out = _cli("info", "--json")
+    out = cli("info", "--json")
     assert out.returncode == 0
     info = json.loads(out.stdout)
     assert info["udp_edge"] and info["numpy"] and "onnxruntime" in info
@@ -56,9 +51,9 @@ def test_cli_info_json():
 
 def test_cli_render_and_errors(tmp_path):
     gif = tmp_path / "walk.gif"
-    out = _cli("render", str(MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"), "--seconds", "1", "--max-frames", "5", "--out", str(gif))
+    out = cli("render", str(MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"), "--seconds", "1", "--max-frames", "5", "--out", str(gif))
     assert out.returncode == 0, out.stderr
     assert gif.stat().st_size > 1000
-    out = _cli("render", str(tmp_path / "nope.bvh"), "--out", str(gif))
+    out = cli("render", str(tmp_path / "nope.bvh"), "--out", str(gif))
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == [f"udp-edge render: error: {tmp_path / 'nope.bvh'}: no such motion file"]

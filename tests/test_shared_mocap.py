@@ -5,21 +5,30 @@ import math
 import numpy as np
 import pytest
 
-from conftest import MOCAP, ROOT
+from conftest import MOCAP
 from udp_edge.motion import FOOT_JOINT_HEIGHT, load_motion, read_source, source_world
 from udp_edge.retarget import RIG_MAPS
 
 LIMBS = ((16, 18), (18, 20), (17, 19), (19, 21), (1, 4), (4, 7), (2, 5), (5, 8))
 
 
-def _rows():
+def _rows() -> list[dict]:
+    """The index rows, or [] when ../shared is missing: then the fixture below fails these tests (collection
+    of the rest of the suite must not)."""
     idx = MOCAP / "index.csv"
-    assert idx.is_file(), f"{idx} missing: the shared mocap data must sit at ../shared (see README)"
+    if not idx.is_file():
+        return []
     with open(idx, newline="") as f:
         return list(csv.DictReader(f))
 
 
 ROWS = _rows()
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _shared_present():
+    idx = MOCAP / "index.csv"
+    assert idx.is_file(), f"{idx} missing: the shared mocap data must sit at ../shared (see README)"
 
 
 def _expected_frames(row) -> int:
@@ -99,13 +108,12 @@ def test_salsa_frame_time_fixed_from_index(loaded):
 
 
 @pytest.mark.slow
-def test_render_one_clip_of_each_rig():
+def test_render_one_clip_of_each_rig(tmp_path):
     from PIL import Image
 
     from udp_edge.render import render_motion
 
-    out_dir = ROOT / "build" / "renders"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = tmp_path  # never into the source tree
     for rig, path in {"daz_hip43": "atelier_cmu_daz/08/08_01.bvh.xz", "cc3": "iclone_cmu/subjects/005/005_01.bvh.xz",
                       "cc3_rlroot": "iclone_cmu/subjects/002/002_01.bvh.xz",
                       "deepmimic": "jump_cmu_deepmimic/cmu01-09/02/02_01.txt.xz",

@@ -9,21 +9,16 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, cli
 from udp_edge.motion import load_motion
 
 SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
 
 
-def _cli(*args, timeout=120, **kw):
-    return subprocess.run([sys.executable, "-m", "udp_edge", *args], capture_output=True, text=True, cwd=ROOT,
-                          timeout=timeout, **kw)
-
-
 @pytest.fixture(scope="module")
 def capture(tmp_path_factory):
     f = tmp_path_factory.mktemp("cap") / "sim.udpcap"
-    r = _cli("simulate", str(SAMPLE), "--to", f"file:{f}", "--seconds", "2")
+    r = cli("simulate", str(SAMPLE), "--to", f"file:{f}", "--seconds", "2")
     assert r.returncode == 0, r.stderr
     return f
 
@@ -42,7 +37,7 @@ def test_stream_replay_all_outputs_and_vmc(tiny_run, capture, tmp_path):
     th = threading.Thread(target=server.serve_forever, daemon=True)
     th.start()
     out = {k: tmp_path / f"o.{k}" for k in ("jsonl", "npz", "bvh", "udpcap")}
-    r = _cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]),
+    r = cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]),
              "--npz", str(out["npz"]), "--bvh", str(out["bvh"]), "--record", str(out["udpcap"]), "--vmc",
              f"127.0.0.1:{port}")
     time.sleep(0.3)
@@ -86,7 +81,7 @@ def test_stream_udp_loopback(tiny_run, tmp_path):
 
     assert wait_for_udp_listener(port, alive=lambda: p.poll() is None)
     time.sleep(0.3)
-    r = _cli("simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", "2")
+    r = cli("simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", "2")
     assert r.returncode == 0
     p.wait(timeout=60)
     assert p.returncode == 0, p.stderr.read()
@@ -98,7 +93,7 @@ def test_stream_serial_port_on_pty(tiny_run, tmp_path):
                             "--start-delay", "4.0"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     path = sim.stdout.readline().strip()[5:]
     j = tmp_path / "p.jsonl"
-    r = _cli("stream", "--port", path, "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60",
+    r = cli("stream", "--port", path, "--model", str(tiny_run["model_dir"]), "--jsonl", str(j), "--frames", "60",
              "--quiet")
     sim.wait(timeout=30)
     assert r.returncode == 0, r.stderr
@@ -106,24 +101,24 @@ def test_stream_serial_port_on_pty(tiny_run, tmp_path):
 
 
 def test_stream_errors(tiny_run, capture, tmp_path):
-    r = _cli("stream", "--port", "/dev/ttyNOPE9")
+    r = cli("stream", "--port", "/dev/ttyNOPE9")
     assert r.returncode == 2 and r.stderr.strip() == "udp-edge stream: error: serial port /dev/ttyNOPE9: no such device (is the hub plugged in?)"
     busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     busy.bind(("127.0.0.1", 0))
-    r = _cli("stream", "--udp", f"127.0.0.1:{busy.getsockname()[1]}")
+    r = cli("stream", "--udp", f"127.0.0.1:{busy.getsockname()[1]}")
     busy.close()
     assert r.returncode == 2 and "port busy" in r.stderr and len(r.stderr.strip().splitlines()) == 1
-    r = _cli("stream", "--replay", str(capture), "--model", str(tmp_path / "nomodel"))
+    r = cli("stream", "--replay", str(capture), "--model", str(tmp_path / "nomodel"))
     assert r.returncode == 2 and r.stderr.strip().endswith("model directory does not exist")
     cut = tmp_path / "cut.udpcap"
     cut.write_bytes(capture.read_bytes()[:-7])
     j = tmp_path / "cut.jsonl"
-    r = _cli("stream", "--replay", str(cut), "--model", str(tiny_run["model_dir"]), "--jsonl", str(j))
+    r = cli("stream", "--replay", str(cut), "--model", str(tiny_run["model_dir"]), "--jsonl", str(j))
     assert r.returncode == 2 and "capture is truncated after" in r.stderr and "replayed up to the cut" in r.stderr
     assert len(j.read_text().splitlines()) > 100  # everything before the cut was still processed
-    r = _cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
+    r = cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
     assert r.returncode == 2 and "exactly one input" in r.stderr
-    r = _cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "loud")
+    r = cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "loud")
     assert r.returncode == 2 and "noise preset 'loud'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
@@ -156,7 +151,8 @@ def test_ctrl_c_flushes_every_output(tiny_run, capture, tmp_path):
                           "--model", str(tiny_run["model_dir"]), "--jsonl", str(out["jsonl"]), "--npz", str(out["npz"]),
                           "--bvh", str(out["bvh"]), "--quiet"], cwd=ROOT, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not out["jsonl"].exists() or out["jsonl"].stat().st_size < 2000):
+    # at least 10 poses in (the JSONL is line-buffered; a 1-frame BVH is no motion)
+    while time.monotonic() < deadline and (not out["jsonl"].exists() or out["jsonl"].read_text().count("\n") < 10):
         time.sleep(0.05)
     p.send_signal(signal.SIGINT)
     p.wait(timeout=30)
