@@ -5,15 +5,21 @@ BIN := $(VENV)/bin
 
 .PHONY: demo test setup clean
 
-$(BIN)/.installed: pyproject.toml
+# The demo needs the runtime only (numpy, onnxruntime, pyserial, tqdm) and matplotlib for its GIF; the tests
+# also need the training side (torch, onnx) and the test tools.
+$(BIN)/.installed-runtime: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[viz]'
+	touch $@
+
+$(BIN)/.installed: pyproject.toml $(BIN)/.installed-runtime
 	$(BIN)/pip install -q -e '.[dev,train]'
 	touch $@
 
 setup: $(BIN)/.installed
 
-demo: setup
+demo: $(BIN)/.installed-runtime
 	$(BIN)/udp-edge demo --out demo_out
 
 test: setup

@@ -80,7 +80,7 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
             items.append((p, str(p.relative_to(amass)), "amass"))
     items = items[:limit] if limit else items
     clips = []
-    for path, key, source in tqdm(items, desc="clips", disable=not progress):
+    for path, key, source in tqdm(items, desc="clips", disable=None if progress else True):
         m = load_motion(path)
         if len(m) < min_frames:
             continue

@@ -95,7 +95,7 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
     log = open(out / "log.jsonl", "a") if rank == 0 else None
     gen = torch.Generator(device=device).manual_seed(seed + rank + start)
     t0 = time.time()
-    bar = tqdm(range(start, steps), desc=f"train {cfg.name}", disable=not progress or rank != 0, initial=start, total=steps)
+    bar = tqdm(range(start, steps), desc=f"train {cfg.name}", disable=True if not progress or rank != 0 else None, initial=start, total=steps)
     rec = {}
     for step in bar:
         model.train()

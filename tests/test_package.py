@@ -1,8 +1,12 @@
-"""Packaging invariants: the runtime never imports torch, the CLI lists its subcommands."""
+"""Packaging invariants: the runtime never imports torch, the CLI lists its subcommands, the wheel holds what a plain
+install needs (and no training code), outputs are strict JSON."""
 import ast
+import json
 import re
 import subprocess
 import sys
+
+import numpy as np
 
 from conftest import MOCAP, ROOT, cli
 
@@ -57,3 +61,70 @@ def test_cli_render_and_errors(tmp_path):
     out = cli("render", str(tmp_path / "nope.bvh"), "--out", str(gif))
     assert out.returncode == 2
     assert out.stderr.strip().splitlines() == [f"udp-edge render: error: {tmp_path / 'nope.bvh'}: no such motion file"]
+
+
+def _strict_json(text: str):
+    def no_nan(c):
+        raise ValueError(f"{c} is not JSON")
+
+    return json.loads(text, parse_constant=no_nan)
+
+
+def test_wheel_ships_runtime_and_protocol_files_not_training(tmp_path):
+    """The wheel a user installs: runtime, packaged model, the protocol's spec, C sources and vectors; no
+    training code (export/ stays in the checkout); tqdm a core dependency, torch only in the train extra."""
+    import shutil
+    import zipfile
+
+    src = tmp_path / "src"  # pip builds in-tree: build from a copy, never inside the checkout
+    for name in ("udp_edge", "firmware_protocol", "export"):
+        shutil.copytree(ROOT / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
+        shutil.copy(ROOT / name, src / name)
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+                        str(tmp_path / "dist"), str(src)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (whl,) = (tmp_path / "dist").glob("udp_edge-*.whl")
+    with zipfile.ZipFile(whl) as z:
+        names = set(z.namelist())
+        meta = z.read(next(n for n in names if n.endswith(".dist-info/METADATA"))).decode()
+    for f in ("firmware_protocol/PROTOCOL.md", "firmware_protocol/c/udpe_proto.c", "firmware_protocol/c/udpe_proto.h",
+              "firmware_protocol/c/proto_check.c", "firmware_protocol/vectors/v1.txt",
+              "firmware_protocol/vectors/v1_rejected.txt", "udp_edge/models/default/manifest.json",
+              "udp_edge/data/sample_motion.npz", "udp_edge/cli.py"):
+        assert f in names, f
+    assert not [n for n in names if n.startswith("export/")]
+    req = [ln.split(":", 1)[1].strip() for ln in meta.splitlines() if ln.startswith("Requires-Dist:")]
+    assert any(x.startswith("tqdm") and "extra" not in x for x in req), req
+    assert all("extra ==" in x for x in req if x.startswith(("torch", "onnx>", "onnx ", "matplotlib"))), req
+    import firmware_protocol
+
+    assert (firmware_protocol.c_sources() / "udpe_proto.h").is_file() and firmware_protocol.spec().is_file()
+    assert (firmware_protocol.vectors_dir() / "v1.txt").is_file()
+
+
+def test_demo_runs_without_matplotlib_and_writes_strict_json(tmp_path):
+    """A plain install has no matplotlib: the demo skips its GIF with one line and writes everything else;
+    summary.json parses with a strict reader (no NaN)."""
+    code = ("import sys; sys.modules['matplotlib'] = None; from udp_edge.cli import main; "
+            f"sys.exit(main(['demo', '--out', {str(tmp_path / 'd')!r}]))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "preview.gif skipped: rendering needs matplotlib" in r.stdout
+    assert not (tmp_path / "d" / "preview.gif").exists() and (tmp_path / "d" / "poses.bvh").is_file()
+    s = _strict_json((tmp_path / "d" / "summary.json").read_text())
+    assert "preview.gif" not in s["outputs"] and s["frames"] >= 590
+    assert "\r" not in r.stderr  # no progress bar redrawn into a log (stderr is not a terminal here)
+
+
+def test_jsonl_writes_null_for_nan(tmp_path):
+    from udp_edge.outputs import JsonlWriter
+    from udp_edge.pose import Pose, Quality
+
+    q = Quality(False, False, 0, 0, False, False, float("nan"))  # no valid pair: no residual
+    pose = Pose(np.broadcast_to(np.eye(3), (24, 3, 3)), np.zeros(3), np.zeros((24, 3)), np.zeros((6, 3)), 0.0, 1.0, 0, q)
+    w = JsonlWriter(tmp_path / "p.jsonl")
+    w.write(pose)
+    w.close()
+    rec = _strict_json((tmp_path / "p.jsonl").read_text())
+    assert rec["quality"]["uwb_residual_m"] is None and rec["quality"]["tags_valid"] == 0

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -11,6 +10,7 @@ import numpy as np
 from pathlib import Path
 
 from . import __version__
+from .jsonio import dumps_json
 
 
 class CliError(Exception):
@@ -39,7 +39,7 @@ def _cmd_info(args) -> int:
                      "trained_steps": tr.get("step"), "sha256_ok": {g: h[:12] for g, h in sums.items()},
                      "precisions": sorted({e.get("lstm_weights", "fp32") for e in man.get("samplers", [])} | {"fp32"})}
     if args.json:
-        print(json.dumps(info, indent=2))
+        print(dumps_json(info, indent=2))
     else:
         for k, v in info.items():
             if isinstance(v, dict):
@@ -84,7 +84,7 @@ def _cmd_evaluate(args) -> int:
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision)
     clips = {}
-    bar = tqdm(total=len(args.motion), desc="clips", disable=len(args.motion) < 2)
+    bar = tqdm(total=len(args.motion), desc="clips", disable=True if len(args.motion) < 2 else None)  # terminals only
     for g in range(0, len(args.motion), args.batch):
         # Clips of a group run through the Poser together (Poser.estimate_batch): the same poses as one
         # at a time, several times faster.
@@ -104,7 +104,7 @@ def _cmd_evaluate(args) -> int:
     for name, r in list(clips.items()) + [("OVERALL", overall)]:
         print(f"{name[:28]:28s} " + " ".join(f"{r[c]:14.3f}" if c != "frames" else f"{r[c]:14d}" for c in cols))
     if args.json:
-        Path(args.json).write_text(json.dumps({"overall": overall, "clips": clips, "settings": {
+        Path(args.json).write_text(dumps_json({"overall": overall, "clips": clips, "settings": {
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision,

@@ -6,7 +6,6 @@ packaged default model. Writes ``poses.npz`` (SMPL, AMASS keys), ``poses.bvh``, 
 """
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -15,6 +14,7 @@ import numpy as np
 from .assembler import FrameAssembler
 from .bvh import write_bvh
 from .ingest import Ingest, ReplaySource
+from .jsonio import dumps_json
 from .metrics import pose_metrics, uwb_residual_cm
 from .motion import Motion, load_motion, save_motion
 from .pose import PoseSequence
@@ -39,6 +39,14 @@ def sequence_to_motion(seq: PoseSequence, name: str = "udp_edge") -> Motion:
     return Motion(seq.local_rot, seq.translation, seq.fps, name)
 
 
+def _have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: float = 0.02, seed: int = 0,
              render: bool = True, progress: bool = True, uwb_noise="0.25") -> dict:
     from tqdm import tqdm
@@ -56,7 +64,7 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.2 with 'uip').
     poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise=uwb_noise)
     poses, frames_in = [], []
-    bar = tqdm(total=len(motion), desc="demo frames", disable=not progress)
+    bar = tqdm(total=len(motion), desc="demo frames", disable=None if progress else True)  # None: terminals only
     for f in ing.frames():
         poses.append(poser.push(SensorFrame(f.acc, f.ori, f.dist, f.mask, f.t)))
         frames_in.append(f)
@@ -72,6 +80,9 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     pred = sequence_to_motion(seq, "demo")
     save_motion(out / "poses.npz", pred)
     write_bvh(out / "poses.bvh", pred.local_rot, pred.root_pos, pred.fps)
+    if render and not _have_matplotlib():
+        render = False
+        print("udp-edge demo: preview.gif skipped: rendering needs matplotlib (pip install 'udp-edge[viz]')")
     if render:
         from .render import render_joints
         from .skeleton import forward_kinematics
@@ -91,5 +102,5 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
         "model": str(poser.model.model_dir), "steps": steps,
         "outputs": ["poses.npz", "poses.bvh", "capture.udpcap"] + (["preview.gif"] if render else []),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    (out / "summary.json").write_text(dumps_json(summary, indent=1) + "\n")
     return summary

@@ -13,7 +13,6 @@ Every writer has ``write(pose)`` and ``close()``. What each file holds if the pr
 """
 from __future__ import annotations
 
-import json
 import os
 import sys
 import threading
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .bvh import bvh_hierarchy, bvh_rows
+from .jsonio import dumps_json
 from .motion import save_pose_npz
 from .rotations import matrix_to_quaternion
 
@@ -52,7 +52,7 @@ class JsonlWriter:
                "local_rot_quat_wxyz": np.round(matrix_to_quaternion(pose.local_rot), 6).tolist(),
                "joints": np.round(pose.joints, 5).tolist(), "compute_ms": round(pose.compute_ms, 3),
                "quality": {k: (v.item() if hasattr(v, "item") else v) for k, v in vars(q).items()}}
-        self._f.write(json.dumps(rec) + "\n")
+        self._f.write(dumps_json(rec) + "\n")  # uwb_residual_m is NaN without valid pairs: null, not NaN
         if self._f is sys.stdout:
             self._f.flush()
 
