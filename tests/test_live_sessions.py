@@ -457,3 +457,62 @@ def test_unresolvable_vmc_host_is_one_line(monkeypatch, capsys, bad_files, tiny_
     err = capsys.readouterr().err.strip()
     assert code == 2 and err == ("udp-edge stream: error: --vmc: cannot resolve host 'no-such-host.invalid' "
                                  "(Name or service not known)")
+
+
+# ----------------------------------------------------------------------------- outputs checked first, sinks independent
+
+def test_bad_output_path_is_found_before_streaming(tiny_run, bad_files, tmp_path):
+    ok = tmp_path / "ok.bvh"
+    r = cli("stream", "--replay", bad_files / "ok.udpcap", "--model", tiny_run["model_dir"], "--npz",
+            tmp_path / "nofolder" / "x.npz", "--bvh", ok, "--quiet", timeout=60)
+    assert r.returncode == 2 and "--npz" in r.stderr and "does not exist" in r.stderr
+    assert not ok.exists()  # nothing was opened before every path was checked
+
+
+def test_a_failing_output_is_reported_once_and_the_others_go_on(capsys):
+    from udp_edge.pose import Quality
+    from udp_edge.stream import Status, _Sink
+
+    class Flaky:
+        def __init__(self):
+            self.n = 0
+
+        def write(self, pose):
+            self.n += 1
+            if self.n >= 3:
+                raise OSError(28, "No space left on device")
+
+        def close(self):
+            pass
+
+    class Keep:
+        def __init__(self):
+            self.poses = []
+
+        def write(self, pose):
+            self.poses.append(pose)
+
+        def close(self):
+            pass
+
+    class P:
+        compute_ms = 1.0
+        quality = Quality(True, False, 15, 6, False, False, 0.0)
+
+    src = UdpSource("127.0.0.1", 0)
+    st = Status(Ingest(src), enabled=False)
+    flaky, keep = Flaky(), Keep()
+    sinks = [_Sink("--npz", flaky, st), _Sink("--jsonl", keep, st)]
+    for _ in range(10):
+        for s in sinks:
+            s.write(P())
+    src.close()
+    assert flaky.n == 3 and len(keep.poses) == 10  # the failed one stops, the other never misses a pose
+    assert [s.close() for s in sinks] == [False, True]
+    err = capsys.readouterr().err
+    assert err.count("--npz: output failed") == 1 and "No space left on device" in err
+
+
+def test_stream_without_any_output_says_so(tiny_run, bad_files):
+    r = cli("stream", "--replay", bad_files / "ok.udpcap", "--model", tiny_run["model_dir"], "--quiet", timeout=60)
+    assert r.returncode == 0 and "no output given" in r.stderr and "poses are computed and dropped" in r.stderr

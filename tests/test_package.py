@@ -128,3 +128,25 @@ def test_jsonl_writes_null_for_nan(tmp_path):
     w.close()
     rec = _strict_json((tmp_path / "p.jsonl").read_text())
     assert rec["quality"]["uwb_residual_m"] is None and rec["quality"]["tags_valid"] == 0
+
+
+def test_every_option_explains_itself_and_every_subcommand_has_examples():
+    import argparse
+
+    from udp_edge.cli import build_parser
+
+    subs = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(subs.choices) == set(SUBCOMMANDS)
+    for name, sp in subs.choices.items():
+        missing = [a.dest for a in sp._actions if a.option_strings and a.dest != "help" and not a.help]
+        assert not missing, (name, missing)
+        assert sp.epilog and sp.epilog.startswith("examples:") and f"udp-edge {name}" in sp.epilog, name
+        text = sp.format_help()
+        assert "(default: None)" not in text and "(default: False)" not in text, name
+    flat = " ".join(subs.choices["simulate"].format_help().split())
+    assert "--rate-imu RATE_IMU IMU packets per second per tag (default: 100.0)" in flat
+
+
+def test_render_checks_its_output_before_working(tmp_path):
+    r = cli("render", MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz", "--out", tmp_path / "walk.mp4", timeout=60)
+    assert r.returncode == 2 and r.stderr.strip() == f"udp-edge render: error: --out {tmp_path / 'walk.mp4'}: expected a .gif or .png file name"

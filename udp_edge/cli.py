@@ -134,6 +134,11 @@ def _cmd_render(args) -> int:
     from .motion import load_motion
     from .render import render_motion
 
+    out = Path(args.out)
+    if out.suffix.lower() not in (".gif", ".png"):  # before loading and rendering anything
+        raise CliError(f"--out {out}: expected a .gif or .png file name")
+    if not out.parent.is_dir():
+        raise CliError(f"--out {out}: folder {out.parent} does not exist")
     m = load_motion(args.motion, source_fps=args.source_fps)
     if args.seconds:
         m = m.slice(0, int(args.seconds * m.fps))
@@ -214,44 +219,69 @@ def _cmd_calibrate(args) -> int:
     return run_calibrate(args)
 
 
+class _Fmt(argparse.RawDescriptionHelpFormatter):
+    """An option's help ends in its default where it has one and does not already say it; the examples
+    epilog keeps its lines."""
+
+    def _get_help_string(self, action):
+        h = action.help or ""
+        if "default" in h or not action.option_strings or action.default in (None, False, argparse.SUPPRESS):
+            return h
+        return h + " (default: %(default)s)"
+
+
+_EXAMPLES = {'info': 'udp-edge info\n  udp-edge info --json --model my_model',
+    'demo': 'udp-edge demo --out demo_out\n  udp-edge demo --out d --uwb-noise clean --no-render',
+    'evaluate': 'udp-edge evaluate ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz\n  udp-edge evaluate clips/*.bvh.xz --uwb-noise uip --json eval.json',
+    'stream': 'udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539\n  udp-edge stream --udp 127.0.0.1:9450 --record take.udpcap --jsonl poses.jsonl --exit-on-idle 5\n  udp-edge stream --replay take.udpcap --bvh take.bvh --npz take.npz',
+    'calibrate': 'udp-edge calibrate --port /dev/ttyUSB0 --pose tpose --seconds 3 --out calib.json',
+    'bench': 'udp-edge bench --frames 300\n  udp-edge bench --targets-only --json bench.json',
+    'render': 'udp-edge render ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz --out walk.gif --seconds 3',
+    'simulate': 'udp-edge simulate motion.npz --to udp://127.0.0.1:9450\n  udp-edge simulate motion.npz --to file:sim.udpcap --loss 0.02\n  udp-edge simulate motion.npz --to pty --start-delay 2'}
+
+
+def _epilog(name: str) -> str:
+    return "examples:\n  " + _EXAMPLES[name]
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udp-edge", description="Full-body pose from six IMU + UWB tags (Ultra Diffusion Poser).")
     p.add_argument("--version", action="version", version=f"udp-edge {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    s = sub.add_parser("info", help="versions, model manifest and sha256 check")
+    s = sub.add_parser("info", formatter_class=_Fmt, epilog=_epilog("info"), help="versions, model manifest and sha256 check")
     s.add_argument("--json", action="store_true", help="print JSON")
     s.add_argument("--model", default=None, help="model directory (default: the packaged model)")
     s.set_defaults(func=_cmd_info)
-    s = sub.add_parser("demo", help="simulated tags -> protocol -> ingest -> Poser -> npz, BVH, GIF, summary.json")
-    s.add_argument("--out", default="demo_out")
-    s.add_argument("--model", default=None)
-    s.add_argument("--steps", type=int, default=5)
-    s.add_argument("--seed", type=int, default=0)
+    s = sub.add_parser("demo", formatter_class=_Fmt, epilog=_epilog("demo"), help="simulated tags -> protocol -> ingest -> Poser -> npz, BVH, GIF, summary.json")
+    s.add_argument("--out", default="demo_out", help='output folder')
+    s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
+    s.add_argument("--steps", type=int, default=5, help="diffusion steps (DDIM; 50 with --ddpm for the authors' sampler)")
+    s.add_argument("--seed", type=int, default=0, help='seed of the sampler noise (and of the synthesized noise for evaluate/simulate)')
     s.add_argument("--uwb-noise", default="0.25", help="UWB error the guidance expects (default 0.25: held samples)")
-    s.add_argument("--no-render", action="store_true")
+    s.add_argument("--no-render", action="store_true", help='skip preview.gif')
     s.set_defaults(func=_cmd_demo)
-    s = sub.add_parser("evaluate", help="paper metrics on motion files with synthesized sensors")
-    s.add_argument("motion", nargs="+")
-    s.add_argument("--model", default=None)
-    s.add_argument("--steps", type=int, default=5)
+    s = sub.add_parser("evaluate", formatter_class=_Fmt, epilog=_epilog("evaluate"), help="paper metrics on motion files with synthesized sensors")
+    s.add_argument("motion", nargs="+", help='motion files (.bvh[.xz], .npz AMASS or udp-edge, DeepMimic/exp-map .txt[.xz])')
+    s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
+    s.add_argument("--steps", type=int, default=5, help="diffusion steps (DDIM; 50 with --ddpm for the authors' sampler)")
     s.add_argument("--ddpm", action="store_true", help="with --steps 50: ancestral DDPM instead of DDIM")
-    s.add_argument("--guidance", type=float, default=None)
-    s.add_argument("--no-guidance", action="store_true")
+    s.add_argument("--guidance", type=float, default=None, help="guidance strength: the fraction of the Gauss-Newton step for DDIM (default: the model's)")
+    s.add_argument("--no-guidance", action="store_true", help='no UWB guidance (the denoiser alone)')
     s.add_argument("--uwb-noise", default="clean", help="clean | uip | FLOAT (scale of the UIP table)")
     s.add_argument("--guidance-noise", default=None,
                    help="UWB error the guidance expects (clean | uip | FLOAT); default: the --uwb-noise synthesized")
     s.add_argument("--prior-std", type=float, default=None, help="guidance prior std (default: the model's)")
-    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--json", default=None)
+    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
+    s.add_argument("--seed", type=int, default=0, help='seed of the sampler noise (and of the synthesized noise for evaluate/simulate)')
+    s.add_argument("--json", default=None, help='write the results as JSON here')
     s.add_argument("--batch", type=int, default=32, help="clips estimated together (memory vs speed)")
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
     s.set_defaults(func=_cmd_evaluate)
-    s = sub.add_parser("stream", help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
+    s = sub.add_parser("stream", formatter_class=_Fmt, epilog=_epilog("stream"), help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
     s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")
-    s.add_argument("--baud", type=int, default=921600)
+    s.add_argument("--baud", type=int, default=921600, help='serial baud rate of the tag hub')
     s.add_argument("--udp", help="listen for tag packets on HOST:PORT (default host 127.0.0.1)")
     s.add_argument("--replay", help="a capture file (udp-edge stream --record / simulate --to file:)")
     s.add_argument("--replay-speed", type=float, default=None, help="1 = recorded timing; default as fast as possible")
@@ -269,51 +299,51 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--append", action="store_true", help="--record: add this session to an existing capture")
     s.add_argument("--exit-on-idle", type=float, default=None, metavar="SECONDS",
                    help="end the stream when no packet arrived for SECONDS (default: wait; poses pause after 0.75 s)")
-    s.add_argument("--model", default=None)
-    s.add_argument("--steps", type=int, default=5)
-    s.add_argument("--guidance", type=float, default=None)
+    s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
+    s.add_argument("--steps", type=int, default=5, help="diffusion steps (DDIM; 50 with --ddpm for the authors' sampler)")
+    s.add_argument("--guidance", type=float, default=None, help="guidance strength: the fraction of the Gauss-Newton step for DDIM (default: the model's)")
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
-    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None)
-    s.add_argument("--calibration", default=None)
-    s.add_argument("--seconds", type=float, default=None)
-    s.add_argument("--frames", type=int, default=None)
+    s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
+    s.add_argument("--calibration", default=None, help='calibration JSON from udp-edge calibrate (mounting, heading, UWB biases, body scale)')
+    s.add_argument("--seconds", type=float, default=None, help='stop after S seconds of frames')
+    s.add_argument("--frames", type=int, default=None, help='stop after N frames')
     s.add_argument("--quiet", action="store_true", help="no live status line")
     s.set_defaults(func=_cmd_stream)
-    s = sub.add_parser("calibrate", help="tag mounting, heading, UWB bias and body scale from a still T- or N-pose")
-    s.add_argument("--port")
-    s.add_argument("--baud", type=int, default=921600)
-    s.add_argument("--udp")
-    s.add_argument("--replay")
-    s.add_argument("--pose", choices=["tpose", "npose"], default="tpose")
-    s.add_argument("--seconds", type=float, default=3.0)
-    s.add_argument("--out", required=True)
+    s = sub.add_parser("calibrate", formatter_class=_Fmt, epilog=_epilog("calibrate"), help="tag mounting, heading, UWB bias and body scale from a still T- or N-pose")
+    s.add_argument("--port", help='serial device of the tag hub, e.g. /dev/ttyUSB0')
+    s.add_argument("--baud", type=int, default=921600, help='serial baud rate of the tag hub')
+    s.add_argument("--udp", help='listen for tag packets on HOST:PORT (default host 127.0.0.1)')
+    s.add_argument("--replay", help='a capture file (stream --record / simulate --to file:)')
+    s.add_argument("--pose", choices=["tpose", "npose"], default="tpose", help='the still pose held: T-pose or N-pose (arms down 75 deg)')
+    s.add_argument("--seconds", type=float, default=3.0, help='seconds of still pose to calibrate from')
+    s.add_argument("--out", required=True, help='calibration JSON to write (e.g. calib.json)')
     s.set_defaults(func=_cmd_calibrate)
-    s = sub.add_parser("bench", help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
-    s.add_argument("--model", default=None)
-    s.add_argument("--frames", type=int, default=300)
+    s = sub.add_parser("bench", formatter_class=_Fmt, epilog=_epilog("bench"), help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
+    s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
+    s.add_argument("--frames", type=int, default=300, help='frames per streaming measurement')
     s.add_argument("--run", default=None, help="the model's training run (torch weights): adds the reference-style baseline")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--targets-only", action="store_true", help="only the DDIM-5 guided rows the targets are stated on")
     g.add_argument("--paced-only", action="store_true", help="only the rows pushed at a live 60 Hz pace")
     s.add_argument("--json", default=None, help="write the results here")
     s.set_defaults(func=_cmd_bench)
-    s = sub.add_parser("render", help="render a motion file (skeleton + sensors) to GIF or PNG")
+    s = sub.add_parser("render", formatter_class=_Fmt, epilog=_epilog("render"), help="render a motion file (skeleton + sensors) to GIF or PNG")
     s.add_argument("motion", help="motion file (.bvh[.xz], .npz, DeepMimic/exp-map .txt[.xz])")
     s.add_argument("--out", required=True, help="output .gif or .png")
     s.add_argument("--seconds", type=float, default=None, help="only the first S seconds")
     s.add_argument("--max-frames", type=int, default=120, help="GIF frames at most (subsampled)")
     s.add_argument("--source-fps", type=float, default=None, help="override the file's frame rate")
     s.set_defaults(func=_cmd_render)
-    s = sub.add_parser("simulate", help="simulated tags: a motion file -> protocol bytes (pty, UDP or capture file)")
-    s.add_argument("motion")
+    s = sub.add_parser("simulate", formatter_class=_Fmt, epilog=_epilog("simulate"), help="simulated tags: a motion file -> protocol bytes (pty, UDP or capture file)")
+    s.add_argument("motion", help='motion file the simulated tags are worn through')
     s.add_argument("--to", required=True, help="pty | udp://127.0.0.1:PORT | file:PATH")
-    s.add_argument("--seconds", type=float, default=None)
-    s.add_argument("--rate-imu", type=float, default=100.0)
-    s.add_argument("--rate-uwb", type=float, default=20.0)
+    s.add_argument("--seconds", type=float, default=None, help='only the first S seconds of the motion')
+    s.add_argument("--rate-imu", type=float, default=100.0, help='IMU packets per second per tag')
+    s.add_argument("--rate-uwb", type=float, default=20.0, help='UWB ranges per second per pair')
     s.add_argument("--loss", type=float, default=0.0, help="packet loss probability")
-    s.add_argument("--jitter-ms", type=float, default=3.0)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--jitter-ms", type=float, default=3.0, help='transport jitter (ms, half-normal)')
+    s.add_argument("--seed", type=int, default=0, help='seed of the sampler noise (and of the synthesized noise for evaluate/simulate)')
     s.add_argument("--start-delay", type=float, default=0.0, help="wait before sending (s), to let a reader connect")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="file: replace an existing capture")

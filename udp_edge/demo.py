@@ -61,7 +61,7 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     ing = Ingest(ReplaySource(cap))
     # The simulated tags range exactly, but at their UWB rate: the frame assembler holds each sample for up
     # to a UWB period, so at walking speed a held distance is 1-2 cm off; a quarter of the UIP-DB table
-    # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.2 with 'uip').
+    # (1.2-2.2 cm) says so to the guidance (demo JPE 5.8 cm, vs 7.3 trusting them exactly and 7.3 with 'uip'; measured 2026-12-18).
     poser = Poser.load(model_dir, steps=steps, seed=seed, uwb_noise=uwb_noise)
     poses, frames_in = [], []
     bar = tqdm(total=len(motion), desc="demo frames", disable=None if progress else True)  # None: terminals only
