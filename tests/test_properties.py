@@ -13,9 +13,12 @@ from udp_edge.rotations import (axis_angle_to_matrix, euler_to_matrix, matrix_to
 from udp_edge.synthesis import pairwise_distances
 
 PROFILE = settings(max_examples=150, deadline=None, derandomize=True)
-finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)
+# allow_subnormal=False: onnxruntime / torch, loaded by earlier tests, set flush-to-zero for the process
+# (-ffast-math), and hypothesis refuses subnormal draws then; no rotation or layout needs them.
+floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)  # noqa: E731
+finite = floats(-1e3, 1e3)
 # axis-angle vectors of angle < pi - 1e-3 (the branch cut at pi is tested separately by test_rotations.py)
-aa = arrays(np.float64, (4, 3), elements=st.floats(-1.0, 1.0)).map(
+aa = arrays(np.float64, (4, 3), elements=floats(-1.0, 1.0)).map(
     lambda v: v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
     * np.clip(np.linalg.norm(v, axis=-1, keepdims=True), 0, 1) * (np.pi - 1e-3))
 
@@ -47,7 +50,7 @@ def test_6d_of_any_two_independent_vectors_is_a_rotation(d):
     np.testing.assert_allclose(R[..., :, 0], a / np.linalg.norm(a, axis=-1, keepdims=True), atol=1e-9)
 
 
-points = arrays(np.float64, (6, 3), elements=st.floats(-1.0, 1.0))
+points = arrays(np.float64, (6, 3), elements=floats(-1.0, 1.0))
 
 
 def _spread(X):  # the layout is defined for sensors that span 3-D with a head and wrist off the root's axis
@@ -66,7 +69,7 @@ def test_mds_recovers_any_spread_layout_up_to_a_rigid_motion(X):
 
 
 @PROFILE
-@given(points.filter(_spread), aa, st.floats(-2, 2), st.floats(-2, 2), st.floats(-2, 2))
+@given(points.filter(_spread), aa, floats(-2, 2), floats(-2, 2), floats(-2, 2))
 def test_canonical_layout_is_invariant_to_rotation_and_translation(X, v, tx, ty, tz):
     """Moving and turning the body leaves the canonical layout unchanged: root at 0, head on +y, wrist in XY."""
     R = axis_angle_to_matrix(v[0])
