@@ -179,8 +179,7 @@ class FrameAssembler:
                 if buf and host <= buf[-1][0]:
                     continue  # duplicate or out of order: keep the buffer sorted
                 buf.append((host, np.asarray(s.quat, float), np.asarray(s.acc, float)))
-                self.last_sample = max(self.last_sample, host)
-                self._first_sample = min(self._first_sample, host)
+                self._sampled(host)
             elif isinstance(s, pc.UwbRange):
                 i, j = self.roles.get(s.tag), self.roles.get(s.responder)
                 if i is None or j is None or i == j:
@@ -189,13 +188,12 @@ class FrameAssembler:
                 buf = self.uwb[(min(i, j), max(i, j))]
                 if not buf or host > buf[-1][0]:
                     buf.append((host, np.nan if s.invalid else s.distance_mm * 1e-3))
-                    self.last_sample = max(self.last_sample, host)
-                    self._first_sample = min(self._first_sample, host)
+                    self._sampled(host)
 
     def frames(self, now: float | None = None) -> list[AssembledFrame]:
         """Frames whose grid time is at least ``latency_s`` older than ``now`` (default: newest arrival;
         a later ``now`` is capped at ``idle_s`` past it), after any frames held back by a gap."""
-        out, self._pending = self._pending, []
+        out = self._take_pending()
         if self.paused or not np.isfinite(self.newest):
             return out
         now = self.newest if now is None else min(now, self.newest + self.idle_s)
@@ -216,8 +214,7 @@ class FrameAssembler:
         (the clock fit may place the last sample a little before its frame; a whole period would invent one)."""
         end = self.last_sample + 0.5 / self.fps
         if not np.isfinite(self.last_sample) or self.paused:
-            out, self._pending = self._pending, []
-            return out
+            return self._take_pending()
         return self.frames(min(end + self.latency_s, self.newest + self.idle_s))
 
     def pause_if_idle(self, now: float) -> list[AssembledFrame]:
@@ -225,9 +222,17 @@ class FrameAssembler:
         the newest sample) and a pause; else nothing."""
         if not self.paused and np.isfinite(self.newest) and now - self.newest > self.idle_s:
             self._pause()
-            out, self._pending = self._pending, []
-            return out
+            return self._take_pending()
         return []
+
+    def _take_pending(self) -> list[AssembledFrame]:
+        out, self._pending = self._pending, []
+        return out
+
+    def _sampled(self, host: float) -> None:
+        """Bookkeeping of an accepted IMU/UWB sample's host time."""
+        self.last_sample = max(self.last_sample, host)
+        self._first_sample = min(self._first_sample, host)
 
     def _pause(self) -> None:
         self._pending = self.flush()

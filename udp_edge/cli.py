@@ -153,14 +153,12 @@ def _cmd_simulate(args) -> int:
     import time
 
     from .motion import load_motion
-    from .recording import check_new_output, write_simulated_capture
+    from .recording import capture_mode, check_new_output, write_simulated_capture
     from .simulator import SimConfig, simulate_bytes
 
     to = args.to
     if not (to == "pty" or to.startswith("udp://") or to.startswith("file:")):
         raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
-    if args.overwrite and args.append:
-        raise CliError("--overwrite and --append: give one of them")
     if to.startswith("file:"):
         check_new_output(to[5:], "--to file:", overwrite=args.overwrite, append=args.append)
     if not (args.start_delay >= 0 and np.isfinite(args.start_delay)):
@@ -172,7 +170,7 @@ def _cmd_simulate(args) -> int:
     if not events:
         raise CliError(f"{args.motion}: the simulation produced no packets (motion too short?)")
     if to.startswith("file:"):
-        write_simulated_capture(to[5:], events, mode="append" if args.append else "overwrite" if args.overwrite else "new")
+        write_simulated_capture(to[5:], events, mode=capture_mode(args.overwrite, args.append))
         print(f"wrote {len(events)} packets ({events[-1][0]:.1f} s) to {to[5:]}")
         return 0
     dropped = [0]

@@ -400,15 +400,23 @@ class Ingest:
         now_ns = time.monotonic_ns() - self._mono0
         for data, sender in chunks:
             self._consume(data, now_ns, sender)
-        drops = getattr(self.source, "kernel_drops", 0)
+        self.update_drops()
+        out = self.assembler.frames() if chunks else self.assembler.pause_if_idle(now_ns * 1e-9)
+        self._watch(now_ns * 1e-9)
+        return out
+
+    def update_drops(self, refresh: bool = False) -> int:
+        """Take the UDP source's kernel drop count into :attr:`stats` (announced once); ``refresh`` reads the
+        kernel's counter now instead of at most every 0.5 s (the closing summary)."""
+        if not isinstance(self.source, UdpSource):
+            return 0
+        drops = self.source.refresh_drops() if refresh else self.source.kernel_drops
         if drops > self.stats.kernel_drops:
             if self.stats.kernel_drops == 0:
                 self.events.append("the kernel dropped datagrams (receive queue full): the process reads too slowly "
                                    "for this packet rate")
             self.stats.kernel_drops = drops
-        out = self.assembler.frames() if chunks else self.assembler.pause_if_idle(now_ns * 1e-9)
-        self._watch(now_ns * 1e-9)
-        return out
+        return self.stats.kernel_drops
 
     def _watch(self, now: float) -> None:
         """One line when the input pauses and when it is back; one when single tags go silent or return."""
@@ -417,10 +425,9 @@ class Ingest:
             seen = asm.tag_arrival > -float("inf")
             self.events.append(f"no packets for {asm.idle_s:g} s (silent: {_tags(seen) or 'all tags'}): "
                                f"poses paused until packets return")
+            self._pause_t = asm.newest
         elif self._was_paused and not asm.paused:
             self.events.append(f"packets are back after {now - self._pause_t:.1f} s: poses resume (re-primed)")
-        if asm.paused and not self._was_paused:
-            self._pause_t = asm.newest
         self._was_paused = asm.paused
         if asm.paused:
             return

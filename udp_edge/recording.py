@@ -47,6 +47,11 @@ def check_new_output(path, what: str, overwrite: bool = False, append: bool = Fa
     return path
 
 
+def capture_mode(overwrite: bool = False, append: bool = False) -> str:
+    """:class:`CaptureWriter` mode from the ``--overwrite`` / ``--append`` flags (argparse makes them exclusive)."""
+    return "append" if append else "overwrite" if overwrite else "new"
+
+
 class CaptureWriter:
     """Append-only capture writer. ``t_ns`` given to :meth:`write` is the arrival time since the session's
     origin (ns); without it, the writer's own monotonic clock since :meth:`__init__` is used.
@@ -108,35 +113,59 @@ def write_simulated_capture(path, events, mode: str = "new") -> None:
             w.write(b, int(round(t * 1e9)))
 
 
-def read_capture_file(path) -> tuple[list[tuple[int, bytes]], bool]:
-    """``([(t_ns, bytes)], complete)`` with the raw records (session markers included, as zero-length
-    records); ``complete`` is False when the file ends in a torn record."""
-    path = Path(path)
+def _map_capture(path: Path):
+    """``(file, mmap)`` of a capture file, or a one-line ValueError naming it."""
+    import mmap
+
     try:
-        data = path.read_bytes()
+        f = open(path, "rb")
     except IsADirectoryError as e:
         raise ValueError(f"{path}: is a directory, expected a capture file") from e
     except OSError as e:
         raise ValueError(f"{path}: cannot read ({e.strerror})") from e
-    out = []
+    if os.fstat(f.fileno()).st_size < len(CAPTURE_MAGIC):
+        f.close()
+        raise ValueError(f"{path}: not a udp-edge capture (expected magic {CAPTURE_MAGIC!r})")
+    return f, mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+
+
+class _Records:
+    """Raw ``(t_ns, data)`` records of a capture buffer; ``complete`` (False: a torn tail) is set once an
+    iteration has run to the end."""
+
+    def __init__(self, buf):
+        self.buf, self.complete = buf, False
+
+    def __iter__(self):
+        gen = iter_capture(self.buf)
+        try:
+            while True:
+                yield next(gen)
+        except StopIteration as stop:
+            self.complete = bool(stop.value)
+
+
+def read_capture_file(path) -> tuple[list[tuple[int, bytes]], bool]:
+    """``([(t_ns, bytes)], complete)`` with the raw records (session markers included, as zero-length
+    records); ``complete`` is False when the file ends in a torn record."""
+    path = Path(path)
+    f, mm = _map_capture(path)
     try:
-        it = iter_capture(data)
-        while True:
-            out.append(next(it))
-    except StopIteration as stop:
-        return out, bool(stop.value)
-    except ValueError as e:  # raised by the generator on its first step: the file is not a capture
-        raise ValueError(f"{path}: {e}") from e
+        recs = _Records(mm)
+        try:
+            out = list(recs)
+        except ValueError as e:  # raised on the first step: the file is not a capture
+            raise ValueError(f"{path}: {e}") from e
+        return out, recs.complete
+    finally:
+        mm.close()
+        f.close()
 
 
 @dataclass
 class CaptureSession:
     origin_ns: int  # wall-clock ns at the session's start (0: simulated or unknown)
     records: list  # [(arrival_s since origin, bytes)]
-
-    @property
-    def duration_s(self) -> float:
-        return self.records[-1][0] if self.records else 0.0
 
 
 def _sessions(records):
@@ -182,24 +211,12 @@ class CaptureReader:
     ``(session index, arrival s since its origin, bytes)``."""
 
     def __init__(self, path):
-        import mmap
-
         self.path = Path(path)
-        try:
-            self._file = open(self.path, "rb")
-        except IsADirectoryError as e:
-            raise ValueError(f"{self.path}: is a directory, expected a capture file") from e
-        except OSError as e:
-            raise ValueError(f"{self.path}: cannot read ({e.strerror})") from e
-        size = os.fstat(self._file.fileno()).st_size
-        if size < len(CAPTURE_MAGIC):
-            self._file.close()
-            raise ValueError(f"{self.path}: not a udp-edge capture (expected magic {CAPTURE_MAGIC!r})")
-        self._mm = mmap.mmap(self._file.fileno(), 0, access=mmap.ACCESS_READ)
+        self._file, self._mm = _map_capture(self.path)
+        self._records = _Records(self._mm)
         self.sessions: list[SessionInfo] = []
-        it = self._raw()
         try:
-            for k, origin, t, _ in _sessions(it):
+            for k, origin, t, _ in _sessions(self._records):
                 if k == len(self.sessions):
                     self.sessions.append(SessionInfo(origin, 0, 0.0))
                 self.sessions[k].records += 1
@@ -207,19 +224,10 @@ class CaptureReader:
         except ValueError as e:
             self.close()
             raise ValueError(f"{self.path}: {e}") from e
-        self.complete = self._complete
-
-    def _raw(self):
-        gen = iter_capture(self._mm)
-        self._complete = False
-        try:
-            while True:
-                yield next(gen)
-        except StopIteration as stop:
-            self._complete = bool(stop.value)
+        self.complete = self._records.complete
 
     def __iter__(self):
-        return _sessions(self._raw())
+        return _sessions(self._records)
 
     def close(self) -> None:
         if not self._mm.closed:

@@ -16,10 +16,10 @@ from collections import deque
 import numpy as np
 
 from .assembler import FrameAssembler
-from .ingest import Ingest, IngestError, ReplaySource, SerialSource, UdpSource, check_port
+from .ingest import Ingest, ReplaySource, SerialSource, UdpSource, check_port
 from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender
 from .poser import Poser, SensorFrame
-from .recording import check_new_output
+from .recording import capture_mode, check_new_output
 
 
 def parse_hostport(s: str, what: str) -> tuple[str, int]:
@@ -189,8 +189,6 @@ def _check_outputs(args) -> None:
             check_new_output(path, f"--{flag}", overwrite=True)
     if args.record:
         check_new_output(args.record, "--record", overwrite=args.overwrite, append=args.append)
-    if args.overwrite and args.append:
-        raise ValueError("--overwrite and --append: give one of them")
 
 
 def run_stream(args) -> int:
@@ -210,7 +208,7 @@ def run_stream(args) -> int:
     replay = isinstance(source, ReplaySource)
     try:
         ing = Ingest(source, FrameAssembler(t0=0.0), record=args.record,
-                     record_mode="append" if args.append else "overwrite" if args.overwrite else "new")
+                     record_mode=capture_mode(args.overwrite, args.append))
     except BaseException:
         source.close()
         raise
@@ -281,8 +279,7 @@ def run_stream(args) -> int:
     if code:
         name = {130: "interrupted (SIGINT)", 143: "stopped (SIGTERM)", 129: "stopped (SIGHUP)"}.get(code, f"signal {code - 128}")
         status.say(f"{name}: {n} frames, every output closed")
-    if isinstance(source, UdpSource):
-        ing.stats.kernel_drops = max(ing.stats.kernel_drops, source.refresh_drops())
+    ing.update_drops(refresh=True)
     print(status.line(), file=sys.stderr)
     if replay and not source.complete:
         print(f"udp-edge stream: error: {source.path}: capture is truncated after {source.n_records} records "
@@ -293,4 +290,4 @@ def run_stream(args) -> int:
     return code
 
 
-__all__ = ["run_stream", "run_calibrate", "open_source", "parse_hostport", "Status", "IngestError"]
+__all__ = ["run_stream", "run_calibrate", "open_source", "parse_hostport", "Status"]
