@@ -116,6 +116,21 @@ def _paced_stream(tiny_run, capture, out, *extra):
                              "--bvh", str(out["bvh"]), "--quiet", *extra], cwd=ROOT, stderr=subprocess.PIPE, text=True)
 
 
+def _independent_bvh(path, jsonl=None):
+    """Frame count of a BVH as a reader this project did not write sees it (the ``bvh`` package): header count
+    = rows present, 24 joints, 75 channels a row; the last row's pelvis equals the JSONL's translation."""
+    from bvh import Bvh
+
+    b = Bvh(path.read_text())
+    assert b.nframes == len(b.frames) and len(b.get_joints_names()) == 24
+    assert all(len(row) == 75 for row in b.frames)
+    if jsonl:
+        last = jsonl[b.nframes - 1]["translation"]
+        got = [b.frame_joint_channel(b.nframes - 1, "pelvis", c) for c in ("Xposition", "Yposition", "Zposition")]
+        np.testing.assert_allclose(got, last, atol=2e-5)
+    return b.nframes
+
+
 def _wait_lines(path, n, proc, timeout=60):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
@@ -134,11 +149,12 @@ def test_signals_leave_every_output_complete(tiny_run, long_capture, tmp_path, s
     _, err = p.communicate(timeout=30)
     assert p.returncode == code, err
     assert "Traceback" not in err and "every output closed" in err
-    n = len(_jsonl(out["jsonl"]))
+    lines = _jsonl(out["jsonl"])
+    n = len(lines)
     assert 90 <= n < 400
     d = np.load(out["npz"])
     assert d["poses"].shape == (n, 72)
-    assert len(load_motion(out["bvh"], fps=None)) == n
+    assert len(load_motion(out["bvh"], fps=None)) == n == _independent_bvh(out["bvh"], lines)
 
 
 def test_kill_9_leaves_readable_outputs_up_to_their_last_checkpoint(tiny_run, long_capture, tmp_path):
@@ -147,8 +163,10 @@ def test_kill_9_leaves_readable_outputs_up_to_their_last_checkpoint(tiny_run, lo
     _wait_lines(out["jsonl"], 180, p)
     p.kill()
     p.communicate(timeout=30)
-    n = len(_jsonl(out["jsonl"]))  # JSONL: every line written is complete
+    lines = _jsonl(out["jsonl"])  # JSONL: every line written is complete
+    n = len(lines)
     bvh = len(load_motion(out["bvh"], fps=None))  # BVH: its header count declares only rows already written
+    assert _independent_bvh(out["bvh"], lines) == bvh
     npz = np.load(out["npz"])["poses"].shape[0]  # npz: the last atomic checkpoint
     assert n - 70 <= bvh <= n and n - 130 <= npz <= n and npz >= 60
     assert not list(tmp_path.glob(".k.npz.tmp")) or npz > 0
