@@ -72,16 +72,17 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
             for row in csv.DictReader(f):
                 if "not a motion clip" in row["description"]:
                     continue
-                items.append((Path(mocap) / row["path"], take_key(row), row["source"]))
+                # the index's frame rate, not the header's: some headers state the wrong one (SOURCES.md)
+                items.append((Path(mocap) / row["path"], take_key(row), row["source"], float(row["fps"])))
     if amass is not None:
         for p in sorted(Path(amass).rglob("*.npz")):
             if p.name.endswith(("shape.npz", "_stagei.npz")):
                 continue
-            items.append((p, str(p.relative_to(amass)), "amass"))
+            items.append((p, str(p.relative_to(amass)), "amass", None))
     items = items[:limit] if limit else items
     clips = []
-    for path, key, source in tqdm(items, desc="clips", disable=None if progress else True):
-        m = load_motion(path)
+    for path, key, source, fps in tqdm(items, desc="clips", disable=None if progress else True):
+        m = load_motion(path, source_fps=fps)
         if len(m) < min_frames:
             continue
         name = re.sub(r"[^A-Za-z0-9_]+", "_", str(path.relative_to(path.parents[2]) if len(path.parents) > 2 else path.name))

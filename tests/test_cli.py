@@ -23,13 +23,14 @@ def test_demo_writes_all_outputs(tmp_path):
     # the demo measures JPE ≈ 5.9 cm, UWB residual ≈ 1.6 cm on the packaged model (README, MODEL_CARD.md)
     assert 3.0 < acc["JPE_cm"] < 8.0 and 0.3 < acc["uwb_residual_cm"] < 4.0, acc
     d = np.load(out / "poses.npz")
-    assert d["poses"].shape == (s["frames"], 72) and float(d["mocap_framerate"]) == 60.0
+    assert d["poses"].shape == (s["frames"], 156) and float(d["mocap_framerate"]) == 60.0
 
 
 def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     j = tmp_path / "eval.json"
     clip = MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"
-    r = cli("evaluate", str(clip), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "uip", "--json", str(j))
+    r = cli("evaluate", str(clip), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "uip", "--json", str(j),
+            "--index-csv", str(MOCAP / "index.csv"))  # its true 120 fps (the header rounds it: 138 frames)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "OVERALL" in r.stdout and "JPE_cm" in r.stdout
     res = json.loads(j.read_text())

@@ -1,6 +1,7 @@
 """Every example runs (with the tiny model where it needs one)."""
 import subprocess
 import sys
+import time
 
 from conftest import ROOT
 
@@ -27,16 +28,18 @@ def test_stream_to_vmc(tiny_run, tmp_path):
     from pythonosc.osc_server import ThreadingOSCUDPServer
     import threading
 
-    got = []
+    got, roots = [], []
     d = Dispatcher()
     d.map("/VMC/Ext/Bone/Pos", lambda a, *v: got.append(v[0]))
+    d.map("/VMC/Ext/Root/Pos", lambda a, *v: roots.append(time.monotonic()))
     srv = ThreadingOSCUDPServer(("127.0.0.1", 0), d)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     r = _run([str(ROOT / "examples/stream_to_vmc.py"), "--vmc", f"127.0.0.1:{srv.server_address[1]}", "--seconds",
               "0.5", "--model", str(tiny_run["model_dir"])], tmp_path)
     srv.shutdown()
     assert r.returncode == 0, r.stderr
-    assert len(got) == 21 * 30
+    assert len(got) == 22 * 30 and {"Hips", "LeftHand"} <= set(got)
+    assert roots[-1] - roots[0] > 0.35  # paced at 60 Hz: 30 poses over half a second, not a burst
 
 
 def test_custom_placement(tmp_path):

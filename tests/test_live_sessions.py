@@ -153,7 +153,7 @@ def test_signals_leave_every_output_complete(tiny_run, long_capture, tmp_path, s
     n = len(lines)
     assert 90 <= n < 400
     d = np.load(out["npz"])
-    assert d["poses"].shape == (n, 72)
+    assert d["poses"].shape == (n, 156)
     assert len(load_motion(out["bvh"], fps=None)) == n == _independent_bvh(out["bvh"], lines)
 
 

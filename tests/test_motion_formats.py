@@ -65,12 +65,24 @@ def test_project_npz_round_trip(tmp_path):
     f = tmp_path / "m.npz"
     save_motion(f, m)
     d = np.load(f)
-    assert d["poses"].shape == (len(m), 72) and d["trans"].shape == (len(m), 3)
-    assert float(d["mocap_framerate"]) == 60.0 and str(d["gender"]) == "neutral" and d["betas"].shape == (10,)
+    assert d["poses"].shape == (len(m), 156) and d["trans"].shape == (len(m), 3)  # AMASS: test_app_outputs.py
+    assert float(d["mocap_framerate"]) == 60.0 and str(d["gender"]) == "neutral" and d["betas"].shape == (16,)
     back = load_motion(f)
     np.testing.assert_allclose(back.local_rot, m.local_rot, atol=1e-9)
     np.testing.assert_allclose(back.root_pos, m.root_pos, atol=1e-9)
-    assert back.name == m.name
+    assert back.name == "m"  # AMASS files carry no name: the file's
+
+
+def test_older_y_up_npz_still_loads(tmp_path):
+    """udp-edge before 0.2 wrote poses (N, 72) in its y-up frame, marked up_axis = 'y'."""
+    m = generate("walk", seconds=1.0, seed=3)
+    f = tmp_path / "old.npz"
+    np.savez(f, poses=m.axis_angle(), trans=m.root_pos - REST_JOINTS[0], betas=np.zeros(10), mocap_framerate=60.0,
+             gender="neutral", up_axis="y", name="old_walk")
+    back = load_motion(f)
+    np.testing.assert_allclose(back.local_rot, m.local_rot, atol=1e-9)
+    np.testing.assert_allclose(back.root_pos, m.root_pos, atol=1e-9)
+    assert back.name == "old_walk"
 
 
 def test_npz_errors(tmp_path):

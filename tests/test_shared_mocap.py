@@ -7,7 +7,6 @@ import pytest
 
 from conftest import MOCAP
 from udp_edge.motion import FOOT_JOINT_HEIGHT, load_motion, read_source, source_world
-from udp_edge.retarget import RIG_MAPS
 
 LIMBS = ((16, 18), (18, 20), (17, 19), (19, 21), (1, 4), (4, 7), (2, 5), (5, 8))
 
@@ -44,10 +43,10 @@ def loaded():
     out = {}
     for row in ROWS:
         path = MOCAP / row["path"]
-        m = load_motion(path, fps=None)
+        m = load_motion(path, source_fps=float(row["fps"]), fps=None)  # index.csv has the true rates
         clip, _ = read_source(path)
         _, P, _ = source_world(clip)
-        jm = {j: clip.names.index(n) for j, n in RIG_MAPS[clip.rig].items() if n is not None}
+        jm = {j: clip.names.index(n) for j, n in clip.smpl_map.items() if n is not None}
         _, joints = m.fk()
         ang = []
         for a, b in LIMBS:
@@ -100,11 +99,19 @@ def test_walking_feet_reach_floor_and_root_travels(loaded, path):
 
 
 @pytest.mark.slow
-def test_salsa_frame_time_fixed_from_index(loaded):
+def test_salsa_frame_time_fixed_from_index(loaded, tmp_path):
+    from udp_edge.motion import index_fps
+
+    path = MOCAP / "papagina_cmu/salsa/01.bvh.xz"
+    assert index_fps(path, MOCAP / "index.csv") == 60.0  # the header says 1/120 s
+    (tmp_path / "index.csv").write_text("path,fps\n01.bvh.xz,30\n")
+    assert index_fps(path, tmp_path / "index.csv") is None  # not under that index's folder
+    with pytest.raises(FileNotFoundError, match="no such index file"):
+        index_fps(path, path.parent / "index.csv")
     m = loaded["papagina_cmu/salsa/01.bvh.xz"]["motion"]
-    assert m.fps == 60.0  # header says 1/120 s
-    forced = load_motion(MOCAP / "papagina_cmu/salsa/01.bvh.xz", source_fps=120.0)
-    assert len(forced) == pytest.approx(len(m) / 2, abs=1)
+    assert m.fps == 60.0
+    header = load_motion(path)  # nothing implicit: the file's own (wrong) header plays it twice as fast
+    assert len(header) == pytest.approx(len(m.resample(60.0)) / 2, abs=2)
 
 
 @pytest.mark.slow

@@ -49,8 +49,8 @@ def test_stream_replay_all_outputs_and_vmc(tiny_run, capture, tmp_path):
     assert {"t", "frame", "translation", "local_rot_quat_wxyz", "joints", "quality"} <= set(lines[0])
     assert len(lines[0]["local_rot_quat_wxyz"]) == 24 and len(lines[0]["joints"]) == 24
     d = np.load(out["npz"])
-    assert d["poses"].shape == (n, 72) and d["trans"].shape == (n, 3) and str(d["gender"]) == "neutral"
-    assert float(d["mocap_framerate"]) == 60.0 and d["betas"].shape == (10,)
+    assert d["poses"].shape == (n, 156) and d["trans"].shape == (n, 3) and str(d["gender"]) == "neutral"
+    assert float(d["mocap_framerate"]) == 60.0 and d["betas"].shape == (16,)
     # BVH read back reproduces the npz poses
     a, b = load_motion(out["npz"]), load_motion(out["bvh"])
     from udp_edge.rotations import angle_between_rotations
@@ -59,11 +59,12 @@ def test_stream_replay_all_outputs_and_vmc(tiny_run, capture, tmp_path):
     # the raw bytes were recorded losslessly
     from udp_edge.recording import read_capture_file
     assert b"".join(x for _, x in read_capture_file(out["udpcap"])[0]) == b"".join(x for _, x in read_capture_file(capture)[0])
-    # VMC: every humanoid bone of every frame decoded, root position left-handed (x mirrored)
+    # VMC: every humanoid bone of every frame decoded (values: test_app_outputs.py), Hips left-handed (x mirrored)
     names = {v[0] for v in bones}
-    assert len(names) == 21 and {"LeftUpperArm", "RightLowerLeg", "Head", "UpperChest"} <= names
-    assert len(bones) == 21 * n and len(roots) == n and len(oks) == n
-    np.testing.assert_allclose(roots[-1][1], -lines[-1]["translation"][0], atol=1e-4)
+    assert len(names) == 22 and {"Hips", "LeftUpperArm", "RightLowerLeg", "Head", "UpperChest"} <= names
+    assert len(bones) == 22 * n and len(roots) == n and len(oks) == n
+    hips = [v for v in bones if v[0] == "Hips"]
+    np.testing.assert_allclose(hips[-1][1], -lines[-1]["translation"][0], atol=1e-4)
     q = np.array([v[4:8] for v in bones])
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-4)
 
@@ -160,5 +161,5 @@ def test_ctrl_c_flushes_every_output(tiny_run, capture, tmp_path):
     n = len(out["jsonl"].read_text().splitlines())
     assert 0 < n < 118  # stopped early ...
     d = np.load(out["npz"])
-    assert d["poses"].shape == (n, 72)  # ... and every output holds all frames seen
+    assert d["poses"].shape == (n, 156)  # ... and every output holds all frames seen
     assert len(load_motion(out["bvh"], fps=None)) == n

@@ -133,28 +133,52 @@ def parse_bvh(text: str, source: str = "<bvh>") -> BvhData:
 _SMPL_ORDER = "ZYX"
 
 
+_UNITS = {"m": 1.0, "cm": 100.0}
+
+
+def bvh_scale(units: str) -> float:
+    """File units per metre for ``units`` ``m`` or ``cm``."""
+    if units not in _UNITS:
+        raise ValueError(f"BVH units {units!r}: expected one of {', '.join(_UNITS)}")
+    return _UNITS[units]
+
+
+def bvh_names(names: str) -> tuple[str, ...]:
+    """Joint names of a written BVH: ``smpl`` (``pelvis``, ``left_hip``, ...) or ``mixamo`` (``mixamorig:Hips``, ...)."""
+    from .retarget import MIXAMO_NAMES
+
+    table = {"smpl": JOINT_NAMES, "mixamo": MIXAMO_NAMES}
+    if names not in table:
+        raise ValueError(f"BVH joint names {names!r}: expected one of {', '.join(table)}")
+    return table[names]
+
+
 def write_bvh(path, local_rot: np.ndarray, root_pos: np.ndarray, fps: float = 60.0,
-              offsets: np.ndarray = REST_OFFSETS) -> None:
-    """Write an SMPL-24 motion as BVH in metres (``(T, 24, 3, 3)``, ``(T, 3)``).
+              offsets: np.ndarray = REST_OFFSETS, units: str = "m", names: str = "smpl") -> None:
+    """Write an SMPL-24 motion as BVH (``(T, 24, 3, 3)``, ``(T, 3)``) in ``units`` ``m`` or ``cm`` with
+    ``names`` ``smpl`` or ``mixamo``.
 
     Offsets are the skeleton's rest offsets; the root OFFSET is zero and its position channels hold the
-    pelvis position, so :func:`udp_edge.motion.load_motion` reads the poses back unchanged.
-    Hands are written as End Sites-free joints so every SMPL joint keeps its rotation.
+    pelvis position, so :func:`udp_edge.motion.load_motion` reads the poses back unchanged (either names,
+    either units). Hands are written as End Sites-free joints so every SMPL joint keeps its rotation.
     """
     T = local_rot.shape[0]
-    lines = bvh_hierarchy(offsets) + ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
-    Path(path).write_text("\n".join(lines) + "\n" + bvh_rows(local_rot, root_pos))
+    scale = bvh_scale(units)
+    lines = bvh_hierarchy(offsets, bvh_names(names), scale) + ["MOTION", f"Frames: {T}", f"Frame Time: {1.0 / fps:.8f}"]
+    Path(path).write_text("\n".join(lines) + "\n" + bvh_rows(local_rot, np.asarray(root_pos) * scale))
 
 
-def bvh_hierarchy(offsets: np.ndarray = REST_OFFSETS) -> list[str]:
-    """The HIERARCHY section of the SMPL-24 skeleton as lines (channels in :func:`bvh_rows` order)."""
+def bvh_hierarchy(offsets: np.ndarray = REST_OFFSETS, names: tuple[str, ...] = JOINT_NAMES,
+                  scale: float = 1.0) -> list[str]:
+    """The HIERARCHY section of the SMPL-24 skeleton as lines (channels in :func:`bvh_rows` order), offsets
+    times ``scale`` (file units per metre)."""
     lines = ["HIERARCHY"]
 
     def emit(j: int, depth: int) -> None:
         ind = "  " * depth
         kind = "ROOT" if j == 0 else "JOINT"
-        off = [0.0, 0.0, 0.0] if j == 0 else offsets[j]
-        lines.append(f"{ind}{kind} {JOINT_NAMES[j]}")
+        off = [0.0, 0.0, 0.0] if j == 0 else np.asarray(offsets[j]) * scale
+        lines.append(f"{ind}{kind} {names[j]}")
         lines.append(f"{ind}{{")
         lines.append(f"{ind}  OFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
         rch = " ".join(f"{a}rotation" for a in _SMPL_ORDER)

@@ -68,7 +68,6 @@ def _cmd_evaluate(args) -> int:
     from tqdm import tqdm
 
     from .metrics import combine, pose_metrics, uwb_residual_cm
-    from .motion import load_motion
     from .poser import Poser
     from .synthesis import synthesize
 
@@ -88,7 +87,7 @@ def _cmd_evaluate(args) -> int:
     for g in range(0, len(args.motion), args.batch):
         # Clips of a group run through the Poser together (Poser.estimate_batch): the same poses as one
         # at a time, several times faster.
-        group = [(path, load_motion(path)) for path in args.motion[g : g + args.batch]]
+        group = [(path, _load_motion(args, path)) for path in args.motion[g : g + args.batch]]
         sens = [synthesize(m, noise=noise, seed=args.seed) for _, m in group]
         outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=args.workers)
         for (path, m), s, out in zip(group, sens, outs):
@@ -131,7 +130,6 @@ def _cmd_bench(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from .motion import load_motion
     from .render import render_motion
 
     out = Path(args.out)
@@ -139,7 +137,7 @@ def _cmd_render(args) -> int:
         raise CliError(f"--out {out}: expected a .gif or .png file name")
     if not out.parent.is_dir():
         raise CliError(f"--out {out}: folder {out.parent} does not exist")
-    m = load_motion(args.motion, source_fps=args.source_fps)
+    m = _load_motion(args, args.motion, source_fps=args.source_fps)
     if args.seconds:
         m = m.slice(0, int(args.seconds * m.fps))
     out = render_motion(m, args.out, max_frames=args.max_frames)
@@ -152,7 +150,6 @@ def _cmd_simulate(args) -> int:
     import socket
     import time
 
-    from .motion import load_motion
     from .recording import capture_mode, check_new_output, write_simulated_capture
     from .simulator import SimConfig, simulate_bytes
 
@@ -164,8 +161,8 @@ def _cmd_simulate(args) -> int:
     if not (args.start_delay >= 0 and np.isfinite(args.start_delay)):
         raise CliError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
     cfg = SimConfig(rate_imu=args.rate_imu, rate_uwb=args.rate_uwb, loss=args.loss, jitter_ms=args.jitter_ms,
-                    seconds=args.seconds, seed=args.seed)
-    motion = load_motion(args.motion)
+                    seconds=args.seconds, seed=args.seed, tag_frame=args.tag_frame)
+    motion = _load_motion(args, args.motion)
     events = simulate_bytes(motion, cfg)
     if not events:
         raise CliError(f"{args.motion}: the simulation produced no packets (motion too short?)")
@@ -242,6 +239,41 @@ def _epilog(name: str) -> str:
     return "examples:\n  " + _EXAMPLES[name]
 
 
+def _motion_args(s) -> None:
+    """Options of every command that reads motion files."""
+    s.add_argument("--joint-map", default=None, metavar="FILE.json",
+                   help='BVH rigs not recognised: JSON {"pelvis": "Root", "left_hip": "LThigh", ...} (SMPL joint '
+                   "name or index -> the file's joint; null where it has none)")
+    s.add_argument("--unit-m", type=float, default=None, metavar="M",
+                   help="metres per BVH unit (0.01: centimetres); default: known per rig, else told from the legs")
+    s.add_argument("--index-csv", default=None, metavar="FILE",
+                   help="frame rates from an index.csv (columns path, fps), e.g. ../shared/data/mocap/index.csv, "
+                   "for files whose headers state the wrong rate")
+
+
+def _read_joint_map(path) -> dict:
+    import json
+
+    try:
+        jm = json.loads(Path(path).read_text())
+    except OSError as e:
+        raise CliError(f"--joint-map {path}: {e.strerror or e}") from None
+    except ValueError as e:
+        raise CliError(f"--joint-map {path}: not JSON ({e})") from None
+    if not isinstance(jm, dict) or not all(v is None or isinstance(v, str) for v in jm.values()):
+        raise CliError(f"--joint-map {path}: expected an object {{smpl_joint: bvh_joint_name or null}}")
+    return jm
+
+
+def _load_motion(args, path, source_fps=None):
+    from .motion import index_fps, load_motion
+
+    jm = _read_joint_map(args.joint_map) if args.joint_map else None
+    if source_fps is None and args.index_csv:
+        source_fps = index_fps(path, args.index_csv)
+    return load_motion(path, source_fps=source_fps, joint_map=jm, unit_m=args.unit_m)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="udp-edge", description="Full-body pose from six IMU + UWB tags (Ultra Diffusion Poser).")
     p.add_argument("--version", action="version", version=f"udp-edge {__version__}")
@@ -276,20 +308,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
+    _motion_args(s)
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", formatter_class=_Fmt, epilog=_epilog("stream"), help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
     s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")
     s.add_argument("--baud", type=int, default=921600, help='serial baud rate of the tag hub')
     s.add_argument("--udp", help="listen for tag packets on HOST:PORT (default host 127.0.0.1)")
     s.add_argument("--replay", help="a capture file (udp-edge stream --record / simulate --to file:)")
-    s.add_argument("--replay-speed", type=float, default=None, help="1 = recorded timing; default as fast as possible")
-    s.add_argument("--vmc", help="send VMC/OSC to HOST:PORT (e.g. 127.0.0.1:39539)")
+    s.add_argument("--replay-speed", default=None, metavar="FACTOR|max",
+                   help="replay at FACTOR x the recorded timing, or max (as fast as possible); default: 1 (real "
+                   "time) with --vmc / --vrchat, max otherwise")
+    s.add_argument("--vmc", help="send VMC/OSC to HOST:PORT as a VMC Performer (VSeeFace, EVMC4U, VNyan listen on 127.0.0.1:39539)")
+    s.add_argument("--vrchat", nargs="?", const="127.0.0.1:9000", default=None, metavar="HOST:PORT",
+                   help="send VRChat OSC trackers (hip, chest, feet, knees, elbows, head) to HOST:PORT (given alone: 127.0.0.1:9000)")
     s.add_argument("--jsonl", help="JSON lines per frame to PATH, or - for stdout")
     s.add_argument("--npz", help="SMPL npz (AMASS keys); complete on exit, checkpointed while streaming")
     s.add_argument("--npz-checkpoint-s", type=float, default=10.0, metavar="SECONDS",
                    help="rewrite the npz every SECONDS (or 5%% of the session once longer; default 10), so a killed "
                    "process leaves the poses up to the last checkpoint")
     s.add_argument("--bvh", help="BVH, streamed (its frame count patched every second)")
+    s.add_argument("--bvh-units", choices=("m", "cm"), default="m", help="BVH lengths in metres or centimetres")
+    s.add_argument("--bvh-names", choices=("smpl", "mixamo"), default="smpl",
+                   help="BVH joint names: SMPL (pelvis, left_hip, ...) or Mixamo (mixamorig:Hips, ...)")
     s.add_argument("--record", help="raw capture of the incoming bytes (refuses an existing file unless "
                    "--overwrite or --append)")
     g = s.add_mutually_exclusive_group()
@@ -304,6 +344,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
     s.add_argument("--calibration", default=None, help='calibration JSON from udp-edge calibrate (mounting, heading, UWB biases, body scale)')
+    s.add_argument("--tag-frame", choices=("sdk", "enu", "ned"), default="sdk",
+                   help="world frame of the tags' orientations and accelerations: sdk (y up, the protocol's), or "
+                   "enu / ned (z up / down) from a hub that passes its IMU fusion's output on unconverted")
     s.add_argument("--seconds", type=float, default=None, help='stop after S seconds of frames')
     s.add_argument("--frames", type=int, default=None, help='stop after N frames')
     s.add_argument("--quiet", action="store_true", help="no live status line")
@@ -316,6 +359,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--pose", choices=["tpose", "npose"], default="tpose", help='the still pose held: T-pose or N-pose (arms down 75 deg)')
     s.add_argument("--seconds", type=float, default=3.0, help='seconds of still pose to calibrate from')
     s.add_argument("--out", required=True, help='calibration JSON to write (e.g. calib.json)')
+    s.add_argument("--tag-frame", choices=("sdk", "enu", "ned"), default="sdk",
+                   help="world frame of the tags' orientations and accelerations: sdk (y up, the protocol's), or "
+                   "enu / ned (z up / down) from a hub that passes its IMU fusion's output on unconverted")
     s.set_defaults(func=_cmd_calibrate)
     s = sub.add_parser("bench", formatter_class=_Fmt, epilog=_epilog("bench"), help="streaming/offline speed on this machine (benchmarks/bench_poser.py)")
     s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
@@ -332,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seconds", type=float, default=None, help="only the first S seconds")
     s.add_argument("--max-frames", type=int, default=120, help="GIF frames at most (subsampled)")
     s.add_argument("--source-fps", type=float, default=None, help="override the file's frame rate")
+    _motion_args(s)
     s.set_defaults(func=_cmd_render)
     s = sub.add_parser("simulate", formatter_class=_Fmt, epilog=_epilog("simulate"), help="simulated tags: a motion file -> protocol bytes (pty, UDP or capture file)")
     s.add_argument("motion", help='motion file the simulated tags are worn through')
@@ -343,9 +390,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--jitter-ms", type=float, default=3.0, help='transport jitter (ms, half-normal)')
     s.add_argument("--seed", type=int, default=0, help='seed of the sampler noise (and of the synthesized noise for evaluate/simulate)')
     s.add_argument("--start-delay", type=float, default=0.0, help="wait before sending (s), to let a reader connect")
+    s.add_argument("--tag-frame", choices=("sdk", "enu", "ned"), default="sdk",
+                   help="world frame the simulated tags report in (enu / ned: as an IMU fusion chip's raw output)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="file: replace an existing capture")
     g.add_argument("--append", action="store_true", help="file: add a session to an existing capture")
+    _motion_args(s)
     s.set_defaults(func=_cmd_simulate)
     return p
 

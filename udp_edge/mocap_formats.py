@@ -28,6 +28,13 @@ class SourceClip:
     rig: str
     unit_m: float  # metres per source unit
     drop_first: bool  # frame 0 is a synthetic rest/T-pose frame
+    joint_map: dict | None = None  # SMPL joint -> source name; None: the rig's built-in map (retarget.RIG_MAPS)
+
+    @property
+    def smpl_map(self) -> dict:
+        from .retarget import RIG_MAPS
+
+        return RIG_MAPS[self.rig] if self.joint_map is None else self.joint_map
 
 
 def read_text(path: Path) -> str:

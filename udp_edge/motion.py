@@ -5,8 +5,8 @@
 * ``.bvh`` / ``.bvh.xz``: any hierarchy of a known rig (cgspeed Daz 43-joint, CC3 with or without
   ``RL_BoneRoot``, cgspeed CMU 31-joint), retargeted to SMPL-24 (:mod:`udp_edge.retarget`);
 * ``.txt`` / ``.txt.xz``: DeepMimic humanoid3d JSON or the CMU exp-map CSV (:mod:`udp_edge.mocap_formats`);
-* ``.npz``: AMASS (SMPL+H ``poses (N, 156)`` or SMPL-X stage-ii ``(N, 165)``, Z-up) or this project's own
-  npz (AMASS keys, ``up_axis = 'y'``), written by :func:`save_motion`.
+* ``.npz``: AMASS (SMPL+H ``poses (N, 156)`` or SMPL-X stage-ii ``(N, 165)``, z-up), as :func:`save_motion`
+  writes it too; older udp-edge npz (``poses (N, 72)``, marked ``up_axis = 'y'``) still load.
 
 Every loaded clip is y-up, metres, resampled to ``fps`` (60 by default; slerp for rotations).
 Mocap sources are placed on a floor at y = 0 (see :data:`FOOT_JOINT_HEIGHT`).
@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from . import bvh as _bvh
+from .frames import to_sdk_matrix
 from .mocap_formats import SourceClip, read_deepmimic, read_expmap, read_text
-from .retarget import RIG_MAPS, detect_bvh_rig, retarget, source_fk
+from .retarget import detect_bvh_rig, resolve_joint_map, retarget, source_fk
 from .rotations import (axis_angle_to_matrix, matrix_to_axis_angle, resample_grid, resample_rotations,
                         rotation_between)
 from .skeleton import NUM_JOINTS, REST_JOINTS, Skeleton, forward_kinematics
@@ -30,9 +31,12 @@ from .skeleton import NUM_JOINTS, REST_JOINTS, Skeleton, forward_kinematics
 # Height of the SMPL foot (toe-base) joints above the sole when standing, m (approximate; from the
 # neutral rest pose, toe joint about 4.5 cm above the lowest foot vertex).
 FOOT_JOINT_HEIGHT = 0.045
-# AMASS is Z-up; (x, y, z) -> (x, z, -y) brings it to the y-up frame (udp_reference_spec.md §9).
-ZUP_TO_YUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-_BVH_UNITS = {"daz_hip43": 0.01, "cc3": 0.01, "cmu31": 0.0254 / 0.45, "smpl24": 1.0}
+# AMASS is Z-up; (x, y, z) -> (x, z, -y) brings it to the y-up frame (udp_reference_spec.md §9): the ENU
+# conversion of udp_edge.frames.
+ZUP_TO_YUP = to_sdk_matrix("enu")
+_BVH_UNITS = {"daz_hip43": 0.01, "cc3": 0.01, "cmu31": 0.0254 / 0.45}  # known units of the shared rigs
+_UNIT_CANDIDATES = (1.0, 0.01, 0.001, 0.0254)  # m, cm, mm, inch: what exporters write
+_LEG_M = 0.80  # hip-to-ankle length of an adult, m, to tell the units of an unknown rig apart
 
 
 @dataclass
@@ -95,18 +99,23 @@ class Motion:
 
 # ---------------------------------------------------------------------------------------------- loading
 
-def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0) -> Motion:
+def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0, *,
+                joint_map: dict | None = None, unit_m: float | None = None) -> Motion:
     """Load any supported motion file as a y-up SMPL-24 :class:`Motion` at ``fps`` (None: the source rate).
 
-    ``source_fps`` overrides the file's own frame time (use it where the header is known to be wrong).
-    Without it, an ``index.csv`` (columns ``path, fps``) in a parent folder supplies the true rate for
-    files it lists, as in ``../shared/data/mocap``.
+    Args:
+        source_fps: the file's true frame rate where its header is wrong (e.g. from an ``index.csv``:
+            :func:`index_fps`); default: the file's own.
+        joint_map: for a BVH rig that is not recognised: ``{smpl_joint: bvh_joint_name}`` with SMPL joint
+            indices (0..23) or names (``"left_knee"``) as keys and None for joints the rig lacks; it must
+            cover the pelvis, hips, knees, shoulders and elbows (see :data:`udp_edge.retarget.NAMING_CONVENTIONS`
+            for the rigs recognised without one).
+        unit_m: metres per BVH unit (0.01 for centimetres); default: known per rig, else told from the
+            legs' length.
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such motion file")
-    if source_fps is None:
-        source_fps = _index_fps(path)
     suffixes = [s.lower() for s in path.suffixes]
     stem = suffixes[-2] if suffixes and suffixes[-1] == ".xz" and len(suffixes) > 1 else (suffixes[-1] if suffixes else "")
     name = path.name.split(".")[0]
@@ -115,7 +124,7 @@ def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0)
         if source_fps is not None:
             motion = replace(motion, fps=float(source_fps))
     elif stem in (".bvh", ".txt", ".json", ".csv"):
-        clip, rest_offsets = read_source(path)
+        clip, rest_offsets = read_source(path, joint_map=joint_map, unit_m=unit_m)
         motion = _from_source_clip(clip, source_fps, name, str(path), rest_offsets)
     else:
         raise ValueError(f"{path}: unsupported motion format {''.join(path.suffixes)!r}; "
@@ -123,16 +132,21 @@ def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0)
     return motion if fps is None else motion.resample(fps)
 
 
-def _index_fps(path: Path) -> float | None:
-    for d in list(path.resolve().parents)[:4]:
-        idx = d / "index.csv"
-        if idx.is_file():
-            rel = path.resolve().relative_to(d).as_posix()
-            with open(idx, newline="") as f:
-                for row in csv.DictReader(f):
-                    if row.get("path") == rel and row.get("fps"):
-                        return float(row["fps"])
-            return None
+def index_fps(path, index_csv) -> float | None:
+    """The frame rate an ``index.csv`` (columns ``path, fps``, paths relative to its folder; as in
+    ``../shared/data/mocap``) gives for ``path``, or None where it does not list the file. Pass it to
+    :func:`load_motion` as ``source_fps``: some of those files' headers state the wrong rate."""
+    index_csv = Path(index_csv)
+    if not index_csv.is_file():
+        raise FileNotFoundError(f"{index_csv}: no such index file")
+    try:
+        rel = Path(path).resolve().relative_to(index_csv.resolve().parent).as_posix()
+    except ValueError:
+        return None
+    with open(index_csv, newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("path") == rel and row.get("fps"):
+                return float(row["fps"])
     return None
 
 
@@ -145,18 +159,43 @@ def _up_rotation(P: np.ndarray, jmap: dict[int, int]) -> np.ndarray:
     return rotation_between(axis, np.array([0.0, 1.0, 0.0]))
 
 
-def read_source(path) -> tuple[SourceClip, np.ndarray | None]:
-    """The source skeleton of a mocap file as stored (before retargeting) and its BVH rest offsets."""
+def _bvh_unit(data: _bvh.BvhData, jmap: dict) -> float:
+    """Metres per unit of a BVH from its rest legs: the candidate unit nearest (in ratio) to an adult's."""
+    idx = {n: i for i, n in enumerate(data.names)}
+
+    def bone(a: int, b: int) -> float:  # rest distance between two mapped joints, through the hierarchy
+        pos = np.zeros((len(data.names), 3))
+        for i, p in enumerate(data.parents):
+            pos[i] = data.offsets[i] + (pos[p] if p >= 0 else 0.0)
+        return float(np.linalg.norm(pos[idx[jmap[b]]] - pos[idx[jmap[a]]]))
+
+    leg = bone(1, 4) + (bone(4, 7) if jmap.get(7) else bone(1, 4))
+    if not leg > 0:
+        raise ValueError(f"{data.path}: the rest pose has zero-length legs; give unit_m (metres per BVH unit)")
+    return min(_UNIT_CANDIDATES, key=lambda u: abs(np.log(u * leg / _LEG_M)))
+
+
+def read_source(path, joint_map: dict | None = None, unit_m: float | None = None) -> tuple[SourceClip, np.ndarray | None]:
+    """The source skeleton of a mocap file as stored (before retargeting) and its BVH rest offsets
+    (``joint_map``, ``unit_m``: as in :func:`load_motion`)."""
     path = Path(path)
     suffixes = [s.lower() for s in path.suffixes]
+    if unit_m is not None and not (np.isfinite(unit_m) and unit_m > 0):
+        raise ValueError(f"{path}: unit_m: expected metres per unit > 0, got {unit_m}")
     if ".bvh" in suffixes:
         data = _bvh.read_bvh(path)
-        rig = detect_bvh_rig(data.names, str(path))
+        if joint_map is not None:
+            rig, jmap = "custom", resolve_joint_map(joint_map, data.names, str(path))
+        else:
+            rig, jmap = detect_bvh_rig(data.names, str(path))
+        unit = unit_m or _BVH_UNITS.get(rig) or _bvh_unit(data, jmap)
         rot, trans = data.local_transforms()
         # cgspeed files prepend a synthetic T-pose with zero root rotation; drop it.
         rcols = [i for i, c in enumerate(data.channels[0]) if c.endswith("rotation")]
         drop = rig in ("daz_hip43", "cmu31") and len(data.motion) > 1 and bool(np.all(np.abs(data.motion[0, rcols]) < 1e-9))
-        return SourceClip(data.names, data.parents, rot, trans, data.fps, rig, _BVH_UNITS[rig], drop), data.offsets
+        return SourceClip(data.names, data.parents, rot, trans, data.fps, rig, unit, drop, jmap), data.offsets
+    if joint_map is not None:
+        raise ValueError(f"{path}: joint_map applies to BVH files (this format has a fixed skeleton)")
     text = read_text(path)
     clip = read_deepmimic(path, text) if text.lstrip()[:1] == "{" else read_expmap(path, text)
     return clip, None
@@ -171,7 +210,7 @@ def source_world(clip: SourceClip) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     G, P = source_fk(clip.parents, rot, trans * clip.unit_m)
     if clip.rig == "smpl24":  # written by udp-edge, y-up by construction: guessing would turn odd poses over
         return G, P, np.eye(3)
-    jmap = {j: clip.names.index(n) for j, n in RIG_MAPS[clip.rig].items() if n is not None and n in clip.names}
+    jmap = {j: clip.names.index(n) for j, n in clip.smpl_map.items() if n is not None and n in clip.names}
     U = _up_rotation(P, jmap)
     return U @ G, P @ U.T, U
 
@@ -184,7 +223,7 @@ def _from_source_clip(clip: SourceClip, source_fps: float | None, name: str, sou
     G, P, U = source_world(clip)
     if not (np.all(np.isfinite(G)) and np.all(np.isfinite(P))):
         raise ValueError(f"{source}: non-finite values in the motion data")
-    jmap_names = RIG_MAPS[clip.rig]
+    jmap_names = clip.smpl_map
     rest = None
     if rest_trans is not None:
         J = len(clip.names)
@@ -263,24 +302,43 @@ def _from_npz(path: Path, name: str) -> Motion:
 
 
 def save_motion(path, motion: Motion, gender: str = "neutral") -> None:
-    """Write the project's npz: AMASS keys (``poses (T, 72)``, ``trans``, ``betas``, ``mocap_framerate``,
-    ``gender``) in the y-up frame, marked ``up_axis = 'y'``. ``trans`` follows smplx (pelvis − J0)."""
-    save_pose_npz(path, motion.axis_angle(), motion.root_pos, motion.fps, motion.name, motion.betas, gender)
+    """Write ``motion`` as an AMASS npz (:func:`save_pose_npz`)."""
+    save_pose_npz(path, motion.axis_angle(), motion.root_pos, motion.fps, motion.betas, gender)
 
 
-def save_pose_npz(path, poses: np.ndarray, root_pos: np.ndarray, fps: float, name: str, betas=None,
+AMASS_BETAS = 16  # SMPL+H shape coefficients in AMASS files
+AMASS_DMPLS = 8
+
+
+def save_pose_npz(path, poses: np.ndarray, root_pos: np.ndarray, fps: float, betas=None,
                   gender: str = "neutral") -> None:
-    """:func:`save_motion` from axis-angle ``poses (T, 72)`` and pelvis positions ``root_pos (T, 3)``
-    (``path``: a file name or an open binary file)."""
+    """An AMASS npz, as AMASS's own loaders (``amass``/``human_body_prior``, ``smplx``, Blender's SMPL-X
+    add-on) read it, from axis-angle ``poses (T, 72)`` and pelvis positions ``root_pos (T, 3)`` (y-up).
+
+    Keys: ``poses (T, 156)`` SMPL+H (root, 21 body joints, 2 × 15 hand joints: each SMPL hand joint's
+    rotation on its hand's first joint, where :func:`load_motion` reads it back, the other fingers zero),
+    ``trans (T, 3)``, ``betas (16,)``, ``gender``, ``mocap_framerate``, ``dmpls (T, 8)`` (zero). The world
+    is AMASS's z-up: the root orientation and ``trans`` are turned from y-up by :data:`ZUP_TO_YUP`ᵀ, and
+    ``trans`` follows smplx (the pelvis sits at ``trans + J0``, J0 the rest pelvis, which the axis change
+    does not turn). ``path``: a file name or an open binary file.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    T = poses.shape[0]
+    aa = poses.reshape(T, 24, 3).copy()
+    aa[:, 0] = matrix_to_axis_angle(ZUP_TO_YUP.T @ axis_angle_to_matrix(aa[:, 0]))
+    full = np.zeros((T, 52, 3))
+    full[:, :22], full[:, 22], full[:, 37] = aa[:, :22], aa[:, 22], aa[:, 23]
+    b = np.zeros(AMASS_BETAS)
+    if betas is not None:
+        b[: min(len(betas), AMASS_BETAS)] = np.asarray(betas, dtype=np.float64)[:AMASS_BETAS]
     np.savez(
         path,
-        poses=np.asarray(poses, dtype=np.float64),
-        trans=(np.asarray(root_pos) - REST_JOINTS[0]).astype(np.float64),
-        betas=np.asarray(np.zeros(10) if betas is None else betas, dtype=np.float64),
-        mocap_framerate=np.float64(fps),
+        poses=full.reshape(T, 156),
+        trans=(np.asarray(root_pos, dtype=np.float64) @ ZUP_TO_YUP - REST_JOINTS[0]),
+        betas=b,
         gender=np.str_(gender),
-        up_axis=np.str_("y"),
-        name=np.str_(name),
+        mocap_framerate=np.float64(fps),
+        dmpls=np.zeros((T, AMASS_DMPLS)),
     )
 
 

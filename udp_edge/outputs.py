@@ -21,10 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from .bvh import bvh_hierarchy, bvh_rows
+from .bvh import bvh_hierarchy, bvh_names, bvh_rows, bvh_scale
 from .jsonio import dumps_json
 from .motion import save_pose_npz
-from .rotations import matrix_to_quaternion
+from .rotations import matrix_to_quaternion, quaternion_to_matrix
+from .skeleton import REST_OFFSETS
 
 # SMPL joint -> Unity humanoid bone (VMC /VMC/Ext/Bone/Pos names). Hands 22/23 have no humanoid bone.
 UNITY_BONES = {
@@ -36,7 +37,9 @@ UNITY_BONES = {
 
 
 def to_unity(pos: np.ndarray, quat_wxyz: np.ndarray):
-    """Right-handed y-up (SMPL) -> Unity's left-handed y-up: mirror x; (w, x, y, z) -> (x, −y, −z, w) order xyzw."""
+    """Right-handed y-up (SMPL, +z forward, +x the body's left) -> Unity's left-handed y-up (+z forward,
+    +x right): mirror x, so a body facing +z faces +z as a Unity avatar does; ``(w, x, y, z)`` ->
+    ``(x, −y, −z, w)``. (Mirroring z, as SlimeVR does for its own frame, would turn the avatar round.)"""
     p = pos * np.array([-1.0, 1.0, 1.0])
     w, x, y, z = np.moveaxis(quat_wxyz, -1, 0)
     return p, np.stack([x, -y, -z, w], -1)
@@ -108,7 +111,7 @@ class NpzWriter:
     def _save(self, poses, trans, n) -> None:
         tmp = self.path.with_name(f".{self.path.name}.tmp")
         with open(tmp, "wb") as fh:
-            save_pose_npz(fh, poses[:n], trans[:n], self.fps, self.path.stem)
+            save_pose_npz(fh, poses[:n], trans[:n], self.fps)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, self.path)  # atomic: readers see the old or the new file, never half of one
@@ -126,10 +129,17 @@ class NpzWriter:
 class BvhWriter:
     _COUNT_WIDTH = 12  # "Frames: " then the count, space-padded so it can be patched in place
 
-    def __init__(self, path, flush_s: float = 1.0, fps: float = 60.0):
+    """BVH of the SMPL-24 hierarchy with this body's rest ``offsets``, in ``units`` (``m`` or ``cm``, as Blender's
+    and Maya's importers expect at scale 1) with ``names`` ``smpl`` or ``mixamo`` (``mixamorig:Hips``, ...,
+    which Mixamo-rigged characters and retargeting add-ons map without setup)."""
+
+    def __init__(self, path, flush_s: float = 1.0, fps: float = 60.0, offsets: np.ndarray = REST_OFFSETS,
+                 units: str = "m", names: str = "smpl"):
         self.path, self.flush_s = Path(path), flush_s
+        self._scale = bvh_scale(units)
+        hierarchy = bvh_hierarchy(offsets, names=bvh_names(names), scale=self._scale)
         self._f = open(self.path, "w")
-        self._f.write("\n".join(bvh_hierarchy() + ["MOTION"]) + "\n")
+        self._f.write("\n".join(hierarchy + ["MOTION"]) + "\n")
         self._count_at = self._f.tell() + len("Frames: ")
         self._f.write(f"Frames: {0:<{self._COUNT_WIDTH}d}\nFrame Time: {1.0 / fps:.8f}\n")
         self._f.flush()
@@ -147,7 +157,7 @@ class BvhWriter:
         self._last = time.monotonic()
         if not self._rot:
             return
-        self._f.write(bvh_rows(np.stack(self._rot), np.stack(self._trans)))
+        self._f.write(bvh_rows(np.stack(self._rot), np.stack(self._trans) * self._scale))
         self.frames += len(self._rot)
         self._rot, self._trans = [], []
         self._f.flush()  # rows first, then the count that declares them
@@ -167,21 +177,21 @@ class BvhWriter:
             self.path.unlink(missing_ok=True)  # no poses: no BVH (a 0-frame BVH is not a motion)
 
 
-class VmcSender:
-    """VMC over OSC (python-osc, ``vmc`` extra). Bundles stay under ``mtu`` bytes."""
+class _OscSender:
+    """OSC over UDP (python-osc, ``vmc`` extra): bundles of messages kept under ``mtu`` bytes."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 39539, mtu: int = 1400):
+    def __init__(self, host: str, port: int, flag: str, mtu: int = 1400):
         try:
             from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
             from pythonosc.osc_message_builder import OscMessageBuilder
             from pythonosc.udp_client import SimpleUDPClient
         except ImportError as e:  # pragma: no cover
-            raise RuntimeError("VMC output needs python-osc: pip install 'udp-edge[vmc]'") from e
+            raise RuntimeError(f"{flag} needs python-osc: pip install 'udp-edge[vmc]'") from e
         from .ingest import check_port, resolve_host
 
-        check_port(port, "--vmc")
+        check_port(port, flag)
         self._B, self._M, self._now = OscBundleBuilder, OscMessageBuilder, IMMEDIATELY
-        self.client = SimpleUDPClient(resolve_host(host, port, "--vmc"), port)
+        self.client = SimpleUDPClient(resolve_host(host, port, flag), port)
         self.mtu = mtu
         self.sent_bundles = 0
 
@@ -191,18 +201,7 @@ class VmcSender:
             m.add_arg(a)
         return m.build()
 
-    def write(self, pose) -> None:
-        quat = matrix_to_quaternion(pose.local_rot)
-        msgs = []
-        p, q = to_unity(pose.translation, quat[0])
-        msgs.append(self._msg("/VMC/Ext/Root/Pos", ["root", *map(float, p), *map(float, q)]))
-        _, qs = to_unity(np.zeros((24, 3)), quat)
-        for j, name in UNITY_BONES.items():
-            if j == 0:
-                continue
-            msgs.append(self._msg("/VMC/Ext/Bone/Pos", [name, 0.0, 0.0, 0.0, *map(float, qs[j])]))
-        msgs.append(self._msg("/VMC/Ext/OK", [1]))
-        msgs.append(self._msg("/VMC/Ext/T", [float(pose.timestamp)]))
+    def _send_all(self, msgs) -> None:
         bundle, size = self._B(self._now), 16
         for m in msgs:
             if size + m.size + 4 > self.mtu:
@@ -218,3 +217,80 @@ class VmcSender:
 
     def close(self) -> None:
         pass
+
+
+class VmcSender(_OscSender):
+    """VMC (Performer -> Marionette, port 39539) as VirtualMotionCapture sends it, so a receiver that copies
+    bone positions (EVMC4U's default) and one that applies rotations only both get a standing avatar.
+
+    Per pose, in bundles under ``mtu`` bytes: ``/VMC/Ext/Root/Pos`` the identity at the world origin (the
+    floor under the tracking space), then ``/VMC/Ext/Bone/Pos`` for every humanoid bone *including Hips*
+    with its **local** transform in Unity's frame: Hips' position is the pelvis in the world (so the feet
+    stand on y = 0 as the model places them) and its rotation the body's orientation; every other bone's
+    position is this body's rest offset from its parent (``offsets (24, 3)``: the Poser's skeleton) and its
+    rotation the SMPL local rotation. SMPL's rest pose is a T-pose with identity rotations and +z forward,
+    as a VRM-normalised avatar's, so the rotations need no per-bone retargeting. Then ``/VMC/Ext/OK 1`` and
+    ``/VMC/Ext/T`` (the pose's time).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 39539, mtu: int = 1400,
+                 offsets: np.ndarray = REST_OFFSETS):
+        super().__init__(host, port, "--vmc", mtu)
+        self._rest, _ = to_unity(np.asarray(offsets, dtype=np.float64), np.zeros((24, 4)))
+
+    def write(self, pose) -> None:
+        p, q = to_unity(pose.translation, matrix_to_quaternion(pose.local_rot))
+        msgs = [self._msg("/VMC/Ext/Root/Pos", ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])]
+        for j, name in UNITY_BONES.items():
+            pos = p if j == 0 else self._rest[j]
+            msgs.append(self._msg("/VMC/Ext/Bone/Pos", [name, *map(float, pos), *map(float, q[j])]))
+        msgs.append(self._msg("/VMC/Ext/OK", [1]))
+        msgs.append(self._msg("/VMC/Ext/T", [float(pose.timestamp)]))
+        self._send_all(msgs)
+
+
+# VRChat OSC trackers (https://docs.vrchat.com/docs/osc-trackers): up to 8 body trackers, the same set a
+# SlimeVR full-body setup gives (hip, chest, feet, knees, elbows), each at the SMPL joint it is worn on.
+VRCHAT_TRACKERS = {1: 0, 2: 9, 3: 7, 4: 8, 5: 4, 6: 5, 7: 18, 8: 19}
+VRCHAT_HEAD = 15
+
+
+def unity_euler_zxy(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Unity Euler angles (degrees, ``(..., 3)`` as x, y, z) of Unity quaternions ``(..., 4)`` xyzw.
+
+    Unity (and VRChat's tracker ``/rotation``) applies z, then x, then y about the world axes:
+    ``R = Ry(y) · Rx(x) · Rz(z)``.
+    """
+    R = quaternion_to_matrix(np.concatenate([quat_xyzw[..., 3:], quat_xyzw[..., :3]], -1))
+    x = np.arcsin(np.clip(-R[..., 1, 2], -1.0, 1.0))
+    y = np.arctan2(R[..., 0, 2], R[..., 2, 2])
+    z = np.arctan2(R[..., 1, 0], R[..., 1, 1])
+    return np.rad2deg(np.stack([x, y, z], -1))
+
+
+class VrchatSender(_OscSender):
+    """VRChat OSC trackers (VRChat listens on 127.0.0.1:9000): ``/tracking/trackers/1..8/position`` and
+    ``/rotation`` for :data:`VRCHAT_TRACKERS`, and ``/tracking/trackers/head/…`` so VRChat aligns the
+    trackers with the headset. Positions in metres and rotations as Unity Euler degrees
+    (:func:`unity_euler_zxy`), world frame converted to Unity's; at most ``max_hz`` bundles a second
+    (VRChat reads trackers at up to 60 Hz; poses in between are skipped, never queued)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 9000, max_hz: float = 60.0, mtu: int = 1400):
+        super().__init__(host, port, "--vrchat", mtu)
+        self.min_dt = 1.0 / max_hz
+        self._last_t: float | None = None
+        self.skipped = 0
+
+    def write(self, pose) -> None:
+        t = float(pose.timestamp)
+        if self._last_t is not None and 0.0 <= t - self._last_t < self.min_dt - 1e-6:
+            self.skipped += 1
+            return
+        self._last_t = t
+        p, q = to_unity(pose.joints, matrix_to_quaternion(pose.global_rot))
+        eul = unity_euler_zxy(q)
+        msgs = []
+        for name, j in [*VRCHAT_TRACKERS.items(), ("head", VRCHAT_HEAD)]:
+            msgs.append(self._msg(f"/tracking/trackers/{name}/position", list(map(float, p[j]))))
+            msgs.append(self._msg(f"/tracking/trackers/{name}/rotation", list(map(float, eul[j]))))
+        self._send_all(msgs)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .placement import Placement
-from .rotations import matrix_to_axis_angle
+from .rotations import matrix_to_axis_angle, matrix_to_quaternion
 from .skeleton import forward_kinematics
 
 
@@ -24,9 +24,34 @@ class Quality:
     rejected_readings: int = 0  # readings no body can give (distance outside 0-3 m, |acc| > 16 g, non-rotation ori)
 
 
+def _xyzw(R: np.ndarray) -> np.ndarray:
+    q = matrix_to_quaternion(R)
+    return np.concatenate([q[..., 1:], q[..., :1]], -1)
+
+
 class _AxisAngle:
     """``axis_angle`` computed from ``local_rot`` on first use: most consumers (VMC, BVH, FK) never read it,
-    and the conversion is a tenth of a streamed frame's numpy time."""
+    and the conversion is a tenth of a streamed frame's numpy time. World rotations and quaternions are
+    computed when read, never stored.
+
+    All in the SDK world frame (right-handed, y up, metres; :mod:`udp_edge.frames`)."""
+
+    @property
+    def global_rot(self) -> np.ndarray:
+        """World rotation of every joint's frame: ``(24, 3, 3)`` (``(T, 24, 3, 3)`` for a sequence);
+        ``global_rot[..., j] @ v`` turns a vector in joint j's frame into the world frame."""
+        return forward_kinematics(self.local_rot)[0]
+
+    @property
+    def quat_xyzw(self) -> np.ndarray:
+        """``local_rot`` as unit quaternions ``(24, 4)`` (``(T, 24, 4)``), scalar last (x, y, z, w) as Unity,
+        three.js and scipy write them; w >= 0."""
+        return _xyzw(self.local_rot)
+
+    @property
+    def global_quat_xyzw(self) -> np.ndarray:
+        """``global_rot`` as unit quaternions ``(24, 4)`` (``(T, 24, 4)``), x, y, z, w; w >= 0."""
+        return _xyzw(self.global_rot)
 
     @property
     def axis_angle(self) -> np.ndarray:

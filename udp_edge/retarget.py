@@ -16,6 +16,8 @@ CC3 bone-local axes, DeepMimic, ASF), so nothing assumes the source's zero pose 
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from .rotations import kabsch, rotation_between
@@ -64,21 +66,121 @@ RIG_MAPS: dict[str, dict[int, str | None]] = {
     },
 }
 
-# BVH files written by udp_edge.bvh.write_bvh use the SMPL joint names themselves.
+# BVH files written by udp_edge.bvh.write_bvh use the SMPL joint names themselves, or (names="mixamo")
+# MIXAMO_NAMES below with the "mixamorig:" prefix.
 RIG_MAPS["smpl24"] = {j: n for j, n in enumerate(JOINT_NAMES)}
 
-# Name that identifies each BVH rig.
-_RIG_KEYS = (("CC_Base_Hip", "cc3"), ("lShldr", "daz_hip43"), ("LeftForeArm", "cmu31"), ("left_elbow", "smpl24"))
+# Naming conventions of common exporters, SMPL joint -> joint name. Matched case-insensitively after a
+# namespace prefix shared by the file's joints ("mixamorig:", "Skeleton1_") is stripped. Joints in
+# _OPTIONAL may be missing (spines with fewer segments, rigs without toes, collars or fingers); every other
+# name must be present for the convention to be recognised.
+NAMING_CONVENTIONS: dict[str, dict[int, str]] = {
+    # Adobe Mixamo (also Maya HumanIK / MotionBuilder, Rokoko's "Mixamo" export, many FBX->BVH tools)
+    "mixamo": {
+        0: "Hips", 1: "LeftUpLeg", 2: "RightUpLeg", 3: "Spine", 4: "LeftLeg", 5: "RightLeg", 6: "Spine1",
+        7: "LeftFoot", 8: "RightFoot", 9: "Spine2", 10: "LeftToeBase", 11: "RightToeBase", 12: "Neck",
+        13: "LeftShoulder", 14: "RightShoulder", 15: "Head", 16: "LeftArm", 17: "RightArm", 18: "LeftForeArm",
+        19: "RightForeArm", 20: "LeftHand", 21: "RightHand", 22: "LeftHandMiddle1", 23: "RightHandMiddle1",
+    },
+    # Rokoko Studio (Newton skeleton): four spine segments.
+    "rokoko": {
+        0: "Hips", 1: "LeftThigh", 2: "RightThigh", 3: "Spine1", 4: "LeftShin", 5: "RightShin", 6: "Spine2",
+        7: "LeftFoot", 8: "RightFoot", 9: "Spine4", 10: "LeftToe", 11: "RightToe", 12: "Neck",
+        13: "LeftShoulder", 14: "RightShoulder", 15: "Head", 16: "LeftArm", 17: "RightArm", 18: "LeftForeArm",
+        19: "RightForeArm", 20: "LeftHand", 21: "RightHand", 22: "LeftFingerMiddle1", 23: "RightFingerMiddle1",
+    },
+    # Xsens MVN (MVN Analyze / Animate BVH): pelvis, L5, L3, T12, T8 spine segments.
+    "xsens_mvn": {
+        0: "Pelvis", 1: "LeftUpperLeg", 2: "RightUpperLeg", 3: "L3", 4: "LeftLowerLeg", 5: "RightLowerLeg",
+        6: "T12", 7: "LeftFoot", 8: "RightFoot", 9: "T8", 10: "LeftToe", 11: "RightToe", 12: "Neck",
+        13: "LeftShoulder", 14: "RightShoulder", 15: "Head", 16: "LeftUpperArm", 17: "RightUpperArm",
+        18: "LeftForeArm", 19: "RightForeArm", 20: "LeftHand", 21: "RightHand",
+    },
+    # OptiTrack Motive skeletons.
+    "optitrack_motive": {
+        0: "Hip", 1: "LThigh", 2: "RThigh", 3: "Ab", 4: "LShin", 5: "RShin", 7: "LFoot", 8: "RFoot",
+        9: "Chest", 10: "LToe", 11: "RToe", 12: "Neck", 13: "LShoulder", 14: "RShoulder", 15: "Head",
+        16: "LUArm", 17: "RUArm", 18: "LFArm", 19: "RFArm", 20: "LHand", 21: "RHand",
+    },
+    # Unity humanoid (HumanBodyBones) names, as Unity-side recorders and VMC-to-BVH tools write them.
+    "unity_humanoid": {
+        0: "Hips", 1: "LeftUpperLeg", 2: "RightUpperLeg", 3: "Spine", 4: "LeftLowerLeg", 5: "RightLowerLeg",
+        6: "Chest", 7: "LeftFoot", 8: "RightFoot", 9: "UpperChest", 10: "LeftToes", 11: "RightToes", 12: "Neck",
+        13: "LeftShoulder", 14: "RightShoulder", 15: "Head", 16: "LeftUpperArm", 17: "RightUpperArm",
+        18: "LeftLowerArm", 19: "RightLowerArm", 20: "LeftHand", 21: "RightHand", 22: "LeftMiddleProximal",
+        23: "RightMiddleProximal",
+    },
+}
+_OPTIONAL = frozenset({6, 9, 10, 11, 13, 14, 22, 23})
+MIXAMO_PREFIX = "mixamorig:"
+MIXAMO_NAMES = tuple(MIXAMO_PREFIX + NAMING_CONVENTIONS["mixamo"][j] for j in range(NUM_JOINTS))
+
+# Name that identifies each of the rigs of ../shared/data/mocap, whose maps need every name they list.
+_RIG_KEYS = (("CC_Base_Hip", "cc3"), ("lShldr", "daz_hip43"), ("Neck1", "cmu31"), ("left_elbow", "smpl24"))
+_REQUIRED = (0, 1, 2, 4, 5, 16, 17, 18, 19)  # what retargeting cannot do without
 
 
-def detect_bvh_rig(names: list[str], source: str = "<bvh>") -> str:
+def _strip_namespace(names: list[str]) -> list[str]:
+    """Names without a namespace (``mixamorig:``) or a prefix every joint shares (``Skeleton1_``), lower-cased."""
+    out = [n.rsplit(":", 1)[-1] for n in names]
+    prefix = os.path.commonprefix([n for n in out if not n.endswith("_End")])
+    prefix = prefix[: prefix.rfind("_") + 1]  # a whole "Name_" prefix only, never part of a joint's name
+    return [(n[len(prefix):] if prefix and n.startswith(prefix) else n).lower() for n in out]
+
+
+def _match_convention(names: list[str], convention: dict[int, str]) -> dict[int, str | None] | None:
+    keys = {k: i for i, k in reversed(list(enumerate(_strip_namespace(names))))}
+    out: dict[int, str | None] = {}
+    for j, want in convention.items():
+        i = keys.get(want.lower())
+        if i is None and j not in _OPTIONAL:
+            return None
+        out[j] = None if i is None else names[i]
+    return out
+
+
+def detect_bvh_rig(names: list[str], source: str = "<bvh>") -> tuple[str, dict[int, str | None]]:
+    """``(rig, joint_map)`` of a BVH hierarchy: one of the rigs of ``../shared/data/mocap`` by its names, this
+    project's own output (SMPL or Mixamo names), or a naming convention of :data:`NAMING_CONVENTIONS`."""
+    joints = {n for n in names if not n.endswith("_End")}
+    if joints == set(MIXAMO_NAMES):  # udp-edge's own BVH written with Mixamo names: the SMPL hierarchy itself
+        return "smpl24", dict(enumerate(MIXAMO_NAMES))
     for key, rig in _RIG_KEYS:
-        if key in names:
-            return rig
+        if key in names and all(n is None or n in names for n in RIG_MAPS[rig].values()):
+            return rig, RIG_MAPS[rig]
+    for rig, convention in NAMING_CONVENTIONS.items():
+        jm = _match_convention(names, convention)
+        if jm is not None:
+            return rig, jm
     raise ValueError(
-        f"{source}: unknown BVH rig (root {names[0]!r}, {len(names)} joints); supported rigs: "
-        f"{', '.join(r for _, r in _RIG_KEYS)}; pass joint_map={{smpl_index: name}} for others"
+        f"{source}: unknown BVH rig (root {names[0]!r}, {len(names)} joints); recognised: "
+        f"{', '.join(r for _, r in _RIG_KEYS)}, {', '.join(NAMING_CONVENTIONS)} names; for others give a joint "
+        "map {smpl_joint: bvh_joint_name} (load_motion(joint_map=...), --joint-map FILE.json)"
     )
+
+
+def resolve_joint_map(joint_map: dict, names: list[str], source: str = "<bvh>") -> dict[int, str | None]:
+    """A user's joint map (keys: SMPL joint index or name, e.g. ``0`` or ``"left_knee"``; values: joint names
+    of the file, or None) checked against the file's joints -> ``{smpl_index: name}``."""
+    out: dict[int, str | None] = {}
+    for k, v in joint_map.items():
+        if isinstance(k, str) and k.strip().isdigit():
+            k = int(k)
+        if isinstance(k, str):
+            if k not in JOINT_NAMES:
+                raise ValueError(f"{source}: joint map key {k!r}: not an SMPL joint (expected 0..23 or one of "
+                                 f"{', '.join(JOINT_NAMES)})")
+            k = JOINT_NAMES.index(k)
+        if not (isinstance(k, int) and 0 <= k < NUM_JOINTS):
+            raise ValueError(f"{source}: joint map key {k!r}: expected an SMPL joint index 0..23 or name")
+        if v is not None and v not in names:
+            raise ValueError(f"{source}: joint map {JOINT_NAMES[k]} -> {v!r}: the file has no joint {v!r} "
+                             f"(it has {', '.join(names[:8])}{', ...' if len(names) > 8 else ''})")
+        out[k] = v
+    missing = [JOINT_NAMES[j] for j in _REQUIRED if out.get(j) is None]
+    if missing:
+        raise ValueError(f"{source}: joint map must name the file's joints for {', '.join(missing)}")
+    return out
 
 
 def source_fk(parents: np.ndarray, local_rot: np.ndarray, local_trans: np.ndarray):

@@ -13,6 +13,7 @@ import numpy as np
 
 from firmware_protocol import codec as pc
 
+from .frames import rotations_from_sdk, to_sdk_matrix, vectors_from_sdk
 from .motion import Motion
 from .placement import NUM_SENSORS, PAIRS
 from .rotations import axis_angle_to_matrix, matrix_to_quaternion
@@ -36,6 +37,9 @@ class SimConfig:
     mounting: np.ndarray | None = None
     heading_deg: float = 0.0
     tag_bias_m: np.ndarray | None = None
+    # The world frame the tags report in (udp_edge.frames): "sdk" (y up, the protocol's), or "enu" / "ned"
+    # as a hub passing its fusion chip's output on unconverted would (read with stream --tag-frame).
+    tag_frame: str = "sdk"
 
     def __post_init__(self):
         for name, lo in (("rate_imu", 0.0), ("rate_uwb", 0.0)):
@@ -50,6 +54,7 @@ class SimConfig:
                 raise ValueError(f"--{name.replace('_', '-')}: expected a finite value >= 0, got {v}")
         if self.seconds is not None and not (np.isfinite(self.seconds) and self.seconds > 0):
             raise ValueError(f"--seconds: expected a duration > 0 s, got {self.seconds}")
+        to_sdk_matrix(self.tag_frame)  # a frame it knows
 
 
 def _tag_clocks(cfg: SimConfig, rng) -> tuple[np.ndarray, np.ndarray]:
@@ -74,6 +79,7 @@ def simulate_packets(motion: Motion, cfg: SimConfig = SimConfig()):
     W = axis_angle_to_matrix(np.array([0.0, np.deg2rad(cfg.heading_deg), 0.0]))
     ori = W @ ori @ (np.eye(3) if cfg.mounting is None else cfg.mounting)
     acc = acc @ W.T
+    ori, acc = rotations_from_sdk(ori, cfg.tag_frame), vectors_from_sdk(acc, cfg.tag_frame)
     bias = np.zeros(NUM_SENSORS) if cfg.tag_bias_m is None else np.asarray(cfg.tag_bias_m, float)
     quat = matrix_to_quaternion(ori)
     T = len(m)

@@ -16,8 +16,9 @@ from collections import deque
 import numpy as np
 
 from .assembler import FrameAssembler
+from .frames import to_sdk_matrix
 from .ingest import Ingest, ReplaySource, SerialSource, UdpSource, check_port
-from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender
+from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender, VrchatSender
 from .poser import Poser, SensorFrame
 from .recording import capture_mode, check_new_output
 
@@ -118,6 +119,8 @@ class _Signals:
         self.closing = False
         self.received: list[int] = []
         self._old = {}
+        self._held = False  # inside one pose's writes: a signal waits, so every output gets that pose or none
+        self._pending: int | None = None
 
     def __enter__(self):
         if self.main:
@@ -127,9 +130,25 @@ class _Signals:
 
     def _handle(self, signum, frame):
         self.received.append(signum)
-        if not self.closing:
-            self.closing = True
-            raise KeyboardInterrupt if signum == signal.SIGINT else _Stop(signum)
+        if self.closing:
+            return
+        if self._held:
+            self._pending = signum
+            return
+        self._raise(signum)
+
+    def _raise(self, signum: int):
+        self.closing = True
+        raise KeyboardInterrupt if signum == signal.SIGINT else _Stop(signum)
+
+    def hold(self) -> None:
+        self._held = True
+
+    def release(self) -> None:
+        """End of a pose's writes: a signal that came during them takes effect now."""
+        self._held = False
+        if self._pending is not None and not self.closing:
+            self._raise(self._pending)
 
     def __exit__(self, *exc):
         for s, h in self._old.items():
@@ -144,15 +163,43 @@ def _positive(args, name: str, integer: bool = False) -> None:
         raise ValueError(f"--{name.replace('_', '-')}: expected a {'whole number' if integer else 'number'} > 0, got {v}")
 
 
-def open_source(args):
-    """The one input of ``stream`` / ``calibrate``: serial port, UDP listener or capture replay."""
+def open_source(args, replay_speed: float | None = None):
+    """The one input of ``stream`` / ``calibrate``: serial port, UDP listener or capture replay (at
+    ``replay_speed`` × the recorded timing; None: as fast as possible)."""
     if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
         raise ValueError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
     if args.port:
         return SerialSource(args.port, args.baud)
     if args.udp:
         return UdpSource(*parse_hostport(args.udp, "--udp"))
-    return ReplaySource(args.replay, speed=getattr(args, "replay_speed", None))
+    return ReplaySource(args.replay, speed=replay_speed)
+
+
+def replay_speed(requested, live_outputs: bool) -> float | None:
+    """``--replay-speed``: a factor, ``max`` (as fast as possible) or unset: real time (1×) when poses go to
+    a live receiver (VMC, VRChat), which would otherwise see a capture played at hundreds of Hz, and as fast
+    as possible when they only go to files."""
+    if requested is None:
+        return 1.0 if live_outputs else None
+    if requested == "max":
+        return None
+    try:
+        v = float(requested)
+    except ValueError:
+        v = math.nan
+    if not (v > 0 and math.isfinite(v)):
+        raise ValueError(f"--replay-speed: expected a positive factor (1 = recorded timing) or max, got {requested!r}")
+    return v
+
+
+def tag_frame_matrix(frame: str) -> np.ndarray | None:
+    """``--tag-frame``: the rotation into the SDK world frame of the tags' readings, None for the SDK's own."""
+    if frame is None or frame.lower() == "sdk":
+        return None
+    try:
+        return to_sdk_matrix(frame)
+    except ValueError as e:
+        raise ValueError(f"--tag-frame: {e}") from None
 
 
 def run_calibrate(args) -> int:
@@ -174,7 +221,11 @@ def run_calibrate(args) -> int:
     if len(frames) < need:
         raise ValueError(f"calibration needs {args.seconds:g} s of frames, the input gave {len(frames) / 60:.1f} s")
     st = lambda k: np.stack([getattr(f, k) for f in frames])  # noqa: E731
-    cal = calibrate(st("acc"), st("ori"), st("dist"), st("mask"), pose=args.pose)
+    acc, ori = st("acc"), st("ori")
+    C = tag_frame_matrix(getattr(args, "tag_frame", "sdk"))
+    if C is not None:
+        acc, ori = acc @ C.T, C @ ori
+    cal = calibrate(acc, ori, st("dist"), st("mask"), pose=args.pose)
     cal.save(args.out)
     print(f"wrote {args.out}: body scale {cal.scale:.3f}, UWB tag biases (cm) "
           f"{' '.join(f'{100 * b:+.1f}' for b in cal.tag_bias_m)}, distance fit RMS {cal.residual_cm:.1f} cm")
@@ -203,8 +254,12 @@ def run_stream(args) -> int:
         cal = Calibration.load(args.calibration)
     poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
                        scale=cal.scale if cal else 1.0, uwb_noise=getattr(args, "uwb_noise", None))
-    vmc = VmcSender(*parse_hostport(args.vmc, "--vmc")) if args.vmc else None
-    source = open_source(args)
+    live = []
+    if args.vmc:
+        live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
+    if getattr(args, "vrchat", None):
+        live.append(("--vrchat", VrchatSender(*parse_hostport(args.vrchat, "--vrchat"))))
+    source = open_source(args, replay_speed(getattr(args, "replay_speed", None), bool(live)))
     replay = isinstance(source, ReplaySource)
     try:
         ing = Ingest(source, FrameAssembler(t0=0.0), record=args.record,
@@ -215,12 +270,12 @@ def run_stream(args) -> int:
     status = Status(ing, not args.quiet)
     ckpt = getattr(args, "npz_checkpoint_s", 10.0)
     writers = [("--jsonl", JsonlWriter, args.jsonl), ("--npz", lambda p: NpzWriter(p, checkpoint_s=ckpt), args.npz),
-               ("--bvh", BvhWriter, args.bvh)]
+               ("--bvh", lambda p: BvhWriter(p, offsets=poser.skeleton.offsets, units=getattr(args, "bvh_units", "m"),
+                                              names=getattr(args, "bvh_names", "smpl")), args.bvh)]
     sinks = [_Sink(flag, make(path), status) for flag, make, path in writers if path]
-    if vmc is not None:
-        sinks.append(_Sink("--vmc", vmc, status))
+    sinks += [_Sink(flag, sender, status) for flag, sender in live]
     if not sinks and not args.record:
-        status.say("no output given (--jsonl, --npz, --bvh, --vmc or --record): poses are computed and dropped")
+        status.say("no output given (--jsonl, --npz, --bvh, --vmc, --vrchat or --record): poses are computed and dropped")
     if isinstance(source, UdpSource) and not args.quiet:
         host, port = source.address
         status.say(f"waiting for tag packets on UDP {host}:{port}")
@@ -229,16 +284,24 @@ def run_stream(args) -> int:
     max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
     n = 0
     code = 0
+    sig = _Signals()
 
     def emit(pose):
-        for o in sinks:
-            o.write(pose)
+        sig.hold()
+        try:
+            for o in sinks:
+                o.write(pose)
+        finally:
+            sig.release()
         status.update(pose)
+
+    C = tag_frame_matrix(getattr(args, "tag_frame", "sdk"))
 
     def push(frames) -> bool:
         nonlocal n
         for f in frames:
-            acc, ori, dist = cal.apply(f.acc, f.ori, f.dist) if cal else (f.acc, f.ori, f.dist)
+            acc, ori = (f.acc, f.ori) if C is None else (f.acc @ C.T, C @ f.ori)
+            acc, ori, dist = cal.apply(acc, ori, f.dist) if cal else (acc, ori, f.dist)
             pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
             n += 1
             if pose is not None:
@@ -247,7 +310,6 @@ def run_stream(args) -> int:
                 return False
         return True
 
-    sig = _Signals()
     with sig:
         try:
             while True:
@@ -290,4 +352,4 @@ def run_stream(args) -> int:
     return code
 
 
-__all__ = ["run_stream", "run_calibrate", "open_source", "parse_hostport", "Status"]
+__all__ = ["run_stream", "run_calibrate", "open_source", "replay_speed", "parse_hostport", "Status"]
