@@ -9,10 +9,7 @@ import argparse
 
 import numpy as np
 
-from udp_edge.demo import SAMPLE_MOTION
-from udp_edge.motion import load_motion
-from udp_edge.placement import DEFAULT_PLACEMENT, Placement
-from udp_edge.synthesis import synthesize
+from udp_edge import DEFAULT_PLACEMENT, SAMPLE_MOTION, Placement, load_motion, synthesize
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--out", default="my_mount.json")

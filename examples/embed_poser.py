@@ -5,10 +5,7 @@ Here the frames come from synthesized tags; in an app they come from your transp
 """
 import argparse
 
-from udp_edge import Poser, SensorFrame
-from udp_edge.demo import SAMPLE_MOTION
-from udp_edge.motion import load_motion
-from udp_edge.synthesis import synthesize
+from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion, synthesize
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--seconds", type=float, default=2.0)

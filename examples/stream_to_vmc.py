@@ -10,12 +10,7 @@ The same thing from the command line, with real tags: `udp-edge stream --port /d
 import argparse
 import time
 
-from udp_edge import Poser, SensorFrame
-from udp_edge.demo import SAMPLE_MOTION
-from udp_edge.motion import load_motion
-from udp_edge.outputs import VmcSender
-from udp_edge.stream import parse_hostport
-from udp_edge.synthesis import synthesize
+from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, VmcSender, load_motion, synthesize
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--vmc", default="127.0.0.1:39539")
@@ -23,7 +18,8 @@ ap.add_argument("--seconds", type=float, default=10.0)
 ap.add_argument("--model", default=None)
 a = ap.parse_args()
 poser = Poser.load(a.model)
-vmc = VmcSender(*parse_hostport(a.vmc, "--vmc"), offsets=poser.skeleton.offsets)  # this body's bone lengths
+host, _, port = a.vmc.rpartition(":")
+vmc = VmcSender(host or "127.0.0.1", int(port), offsets=poser.skeleton.offsets)  # this body's bone lengths
 tags = synthesize(load_motion(SAMPLE_MOTION), seed=0)
 start = time.monotonic()
 for i in range(min(len(tags), int(a.seconds * 60))):

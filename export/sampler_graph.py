@@ -136,7 +136,7 @@ class DistanceJacobian(nn.Module):
         self.register_buffer("vec_expand", torch.eye(3).repeat_interleave(6, 1), persistent=False)  # (3, 18)
         self.register_buffer("vec_sum", torch.eye(6).repeat(3, 1), persistent=False)  # (18, 6)
         # Batched 4 × 4 and 3 × 3 products as expand / multiply / sum with constant 2-D matrices: onnxruntime
-        # runs a batched MatMul as one small GEMM per matrix (~0.2 µs each), which dominates at batch 16.
+        # runs a batched MatMul as one small GEMM per matrix, whose per-call cost dominates at batch 16.
         self.register_buffer("mm_a", _expand((4, 4), (4, 4, 4), lambda i, m, k: (i, m)), persistent=False)
         self.register_buffer("mm_b", _expand((4, 4), (4, 4, 4), lambda i, m, k: (m, k)), persistent=False)
         self.register_buffer("mm_sum", _reduce((4, 4, 4), (4, 4), lambda i, m, k: (i, k)), persistent=False)

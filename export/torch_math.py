@@ -1,7 +1,7 @@
 """Torch mirrors of the numpy reference math in :mod:`udp_edge` (rotations, FK, sensor points, layout).
 
 Constants (skeleton offsets, parents, sensor mounts) are taken from the numpy modules, never copied.
-``tests/test_torch_parity.py`` checks every function here against its numpy original.
+``tests/test_model_export.py`` checks these functions against their numpy originals.
 """
 from __future__ import annotations
 

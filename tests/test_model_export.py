@@ -430,7 +430,7 @@ def test_int8_estimator_graph_and_its_re_warm_spread_over_the_history_frames(pos
     a = Poser(q, seed=1).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     b = Poser(q, seed=1)
     pushed = np.stack([b.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])).joints for i in range(len(seq))])
-    assert a.quality["segment_start"].sum() >= 2 and np.abs(pushed - a.joints).max() <= 1e-4
+    assert a.quality.segment_start.sum() >= 2 and np.abs(pushed - a.joints).max() <= 1e-4
     two = Poser(q, seed=1).estimate_batch([(seq.acc, seq.ori, seq.dist, seq.mask), (seq.acc[:70], seq.ori[:70], seq.dist[:70])])
     assert np.abs(two[0].joints - a.joints).max() <= 1e-4
 

@@ -97,10 +97,34 @@ def test_wheel_ships_runtime_and_protocol_files_not_training(tmp_path):
     req = [ln.split(":", 1)[1].strip() for ln in meta.splitlines() if ln.startswith("Requires-Dist:")]
     assert any(x.startswith("tqdm") and "extra" not in x for x in req), req
     assert all("extra ==" in x for x in req if x.startswith(("torch", "onnx>", "onnx ", "matplotlib"))), req
+    import udp_edge
+
+    assert f"Version: {udp_edge.__version__}" in meta.splitlines()  # the one version, from udp_edge/__init__.py
     import firmware_protocol
 
     assert (firmware_protocol.c_sources() / "udpe_proto.h").is_file() and firmware_protocol.spec().is_file()
     assert (firmware_protocol.vectors_dir() / "v1.txt").is_file()
+
+
+def test_readme_api_lists_exactly_what_udp_edge_exports():
+    """README "API" names every public name, and only those; every one of them is importable and documented."""
+    import inspect
+
+    import udp_edge
+
+    text = (ROOT / "README.md").read_text()
+    table = text.split("### API", 1)[1].split("\n\n", 2)[2].split("\n\n", 1)[0]
+    listed = {n for row in table.splitlines()[2:] for n in re.findall(r"`([A-Za-z_][A-Za-z_0-9]*)`", row.split("|")[1])}
+    assert listed == set(udp_edge.__all__), (listed ^ set(udp_edge.__all__))
+    for name in udp_edge.__all__:
+        obj = getattr(udp_edge, name)
+        if inspect.isclass(obj) or inspect.isfunction(obj) or inspect.ismodule(obj):
+            assert (obj.__doc__ or "").strip(), f"{name} has no docstring"
+    assert "**kwargs" not in str(inspect.signature(udp_edge.Poser.load))  # every parameter spelt out
+    import tomllib
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert "version" not in project and "version" in project["dynamic"]  # defined once: udp_edge.__version__
 
 
 def test_demo_runs_without_matplotlib_and_writes_strict_json(tmp_path):

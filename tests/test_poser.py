@@ -36,7 +36,7 @@ def test_push_equals_estimate(model, seq, sampler, steps):
     assert np.abs(pushed.translation - est.translation).max() <= 1e-4
     assert len(est) == len(seq)
     # segments of 40 frames (tiny config): primed at 0, 40, 80, ...
-    assert est.quality["segment_start"].nonzero()[0].tolist() == list(range(0, len(seq), 40))
+    assert est.quality.segment_start.nonzero()[0].tolist() == list(range(0, len(seq), 40))
 
 
 def test_pose_fields(model, seq):
@@ -60,7 +60,7 @@ def test_guidance_pulls_toward_measured_distances(model):
     s = synthesize(generate("walk", seconds=2.0, seed=5))
     off = Poser(model, steps=5, guidance=0).estimate(s.acc, s.ori, s.dist)
     on = Poser(model, steps=5, guidance=0.5).estimate(s.acc, s.ori, s.dist)
-    r_off, r_on = np.nanmean(off.quality["uwb_residual_m"]), np.nanmean(on.quality["uwb_residual_m"])
+    r_off, r_on = np.nanmean(off.quality.uwb_residual_m), np.nanmean(on.quality.uwb_residual_m)
     assert r_on < 0.8 * r_off, (r_on, r_off)
 
 
@@ -75,10 +75,10 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     out = p.estimate(acc, ori, dist, mask)
     assert np.all(np.isfinite(out.local_rot)) and np.all(np.isfinite(out.translation))
     q = out.quality
-    assert q["tags_valid"][[12, 16, 20, 35]].tolist() == [5, 4, 5, 6]
-    assert q["pairs_valid"][45] == 0 and q["layout_completed"][45]
-    assert q["pairs_valid"][65] == 10
-    assert q["pairs_valid"][80] == 14
+    assert q.tags_valid[[12, 16, 20, 35]].tolist() == [5, 4, 5, 6]
+    assert q.pairs_valid[45] == 0 and q.layout_completed[45]
+    assert q.pairs_valid[65] == 10
+    assert q.pairs_valid[80] == 14
     # the same through push
     p.reset()
     pushed = PoseSequence.from_poses([p.push(SensorFrame(acc[i], ori[i], dist[i], mask[i])) for i in range(len(acc))])
@@ -92,12 +92,12 @@ def test_gap_reprimes_without_jump(model, seq):
     t[150:] += 1.0  # and again, twice in a row
     t[151:] += 1.0
     out = p.estimate(seq.acc, seq.ori, seq.dist, seq.mask, t=t)
-    assert out.quality["reprimed"].nonzero()[0].tolist() == [90, 150, 151]
-    assert out.quality["segment_start"][[90, 150, 151]].all()
+    assert out.quality.reprimed.nonzero()[0].tolist() == [90, 150, 151]
+    assert out.quality.segment_start[[90, 150, 151]].all()
     p.reset()
     poses = [p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i], t=t[i])) for i in range(len(seq))]
     pushed = PoseSequence.from_poses(poses)
-    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [90, 150, 151]
+    assert pushed.quality.reprimed.nonzero()[0].tolist() == [90, 150, 151]
     assert [q.frame for q in poses] == list(range(len(seq)))  # frame numbers run on across a re-prime
     assert np.abs(pushed.local_rot - out.local_rot).max() <= 1e-4
     # translation continues from where it was (x, z), no jump back to the origin
@@ -123,7 +123,7 @@ def test_smoothing_keeps_every_pose_across_a_gap(model, seq):
     np.testing.assert_allclose([x.timestamp for x in got], t)
     pushed = PoseSequence.from_poses(got)
     assert np.abs(pushed.local_rot - est.local_rot).max() <= 1e-4
-    assert pushed.quality["reprimed"].nonzero()[0].tolist() == [60]
+    assert pushed.quality.reprimed.nonzero()[0].tolist() == [60]
     # each side of the gap is smoothed on its own: frame 59 is the last of the first part ('nearest' padding)
     alone = Poser(model, steps=5, seed=4, smoothing="gaussian").estimate(seq.acc[:60], seq.ori[:60], seq.dist[:60],
                                                                        seq.mask[:60])
@@ -152,6 +152,38 @@ def test_bad_model_dirs(tiny_run, tmp_path):
     (bad / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelError, match="field 'format'"):
         Poser.load(bad)
+
+
+def test_manifest_skeleton_and_placement_are_the_posers(tiny_run, tmp_path, seq):
+    """A model exported with another body or tag placement: the Poser uses the manifest's (scaled by ``scale``),
+    so its joints and sensor points are that body's."""
+    from udp_edge import Placement, Skeleton
+
+    d = tmp_path / "m"
+    shutil.copytree(tiny_run["model_dir"], d)
+    man = json.loads((d / "manifest.json").read_text())
+    skel = Skeleton.from_dict(man["skeleton"])
+    place = Placement.from_dict(man["placement"])
+    man["skeleton"]["offsets"] = (skel.offsets * 1.1).tolist()
+    man["placement"] = Placement(place.joints, place.offsets + [0.0, 0.02, 0.0]).to_dict()
+    (d / "manifest.json").write_text(json.dumps(man))
+    p = Poser.load(d, scale=1.05)
+    np.testing.assert_allclose(p.skeleton.offsets, skel.offsets * 1.1 * 1.05)
+    np.testing.assert_allclose(p.placement.offsets, (place.offsets + [0.0, 0.02, 0.0]) * 1.05, atol=1e-6)
+    pose = p.push(SensorFrame(seq.acc[0], seq.ori[0], seq.dist[0]))
+    from udp_edge.skeleton import forward_kinematics
+
+    _, j = forward_kinematics(pose.local_rot, pose.translation, p.skeleton.offsets)
+    np.testing.assert_allclose(pose.joints, j, atol=1e-9)
+
+
+def test_quality_is_one_type(model, seq):
+    from udp_edge import Quality
+
+    est = Poser(model, steps=5).estimate(seq.acc[:30], seq.ori[:30], seq.dist[:30], seq.mask[:30])
+    assert isinstance(est.quality, Quality) and est.quality.pairs_valid.shape == (30,)
+    assert isinstance(est[3].quality, Quality) and est[3].quality.pairs_valid == est.quality.pairs_valid[3]
+    assert est.take(slice(5, 9)).quality.tags_valid.tolist() == est.quality.tags_valid[5:9].tolist()
 
 
 def test_argument_errors(model):
@@ -243,10 +275,10 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing, pa
         ref = q.estimate(*r)
         assert np.abs(g.joints - ref.joints).max() <= 1e-4
         assert np.abs(g.translation - ref.translation).max() <= 1e-4
-        assert np.array_equal(g.quality["segment_start"], ref.quality["segment_start"])
-        assert np.array_equal(g.quality["pairs_valid"], ref.quality["pairs_valid"])
+        assert np.array_equal(g.quality.segment_start, ref.quality.segment_start)
+        assert np.array_equal(g.quality.pairs_valid, ref.quality.pairs_valid)
         assert np.all(g.compute_ms > 0)
-    assert got[0].quality["pairs_valid"][10:14].tolist() == [14] * 4
+    assert got[0].quality.pairs_valid[10:14].tolist() == [14] * 4
     # split over two worker threads: the same poses, in the order given
     two = p.estimate_batch(recs, workers=2)
     for g, t in zip(got, two):
@@ -371,7 +403,7 @@ def test_prefetched_segment_starts_give_the_same_poses(model, seq):
     a, b = PoseSequence.from_poses(a), PoseSequence.from_poses(b)
     np.testing.assert_array_equal(a.local_rot, b.local_rot)
     np.testing.assert_array_equal(a.translation, b.translation)
-    assert a.quality["segment_start"].nonzero()[0].tolist() == list(range(0, len(seq), 40))
+    assert a.quality.segment_start.nonzero()[0].tolist() == list(range(0, len(seq), 40))
     # estimate continuing a pushed stream uses the prefetched start too
     on.reset(), off.reset()
     for p in (on, off):

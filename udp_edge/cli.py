@@ -203,15 +203,15 @@ def _cmd_simulate(args) -> int:
 
 
 def _cmd_stream(args) -> int:
-    from .stream import run_stream
+    from .stream import StreamConfig, run_stream
 
-    return run_stream(args)
+    return run_stream(StreamConfig.from_namespace(args))
 
 
 def _cmd_calibrate(args) -> int:
-    from .stream import run_calibrate
+    from .stream import CalibrateConfig, run_calibrate
 
-    return run_calibrate(args)
+    return run_calibrate(CalibrateConfig.from_namespace(args))
 
 
 class _Fmt(argparse.RawDescriptionHelpFormatter):

@@ -35,10 +35,6 @@ def make_sample_motion(path: Path = SAMPLE_MOTION) -> Motion:
     return m
 
 
-def sequence_to_motion(seq: PoseSequence, name: str = "udp_edge") -> Motion:
-    return Motion(seq.local_rot, seq.translation, seq.fps, name)
-
-
 def _have_matplotlib() -> bool:
     try:
         import matplotlib  # noqa: F401
@@ -77,7 +73,7 @@ def run_demo(out_dir, model_dir=None, motion_path=None, steps: int = 5, loss: fl
     dist = np.stack([f.dist for f in frames_in])
     mask = np.stack([f.mask for f in frames_in])
     acc["uwb_residual_cm"] = uwb_residual_cm(seq.sensors, dist, mask)
-    pred = sequence_to_motion(seq, "demo")
+    pred = seq.to_motion("demo")
     save_motion(out / "poses.npz", pred)
     write_bvh(out / "poses.bvh", pred.local_rot, pred.root_pos, pred.fps)
     if render and not _have_matplotlib():

@@ -42,8 +42,27 @@ class IngestError(RuntimeError):
     pass
 
 
-class _Source:
+class Source:
+    """What every tag source offers :class:`Ingest` (and closes with ``with``, as pyserial's ports do).
+
+    A live source's ``read()`` returns ``[(bytes, sender)]`` read now (``sender`` None for a serial port);
+    a recorded one (``recorded = True``) has ``read_records()`` -> ``[(arrival_s, bytes)]`` with the times
+    they arrived at when recorded, and ``done`` once it is exhausted. ``kernel_drops`` counts what the
+    operating system dropped before the source could read it (``refresh_drops()`` re-reads it now);
+    ``rcvbuf`` is its receive buffer in bytes (0: none to speak of).
+    """
+
+    recorded = False
     disconnects = 0
+    kernel_drops = 0
+    rcvbuf = 0
+
+    @property
+    def done(self) -> bool:
+        return False
+
+    def refresh_drops(self) -> int:
+        return self.kernel_drops
 
     def __enter__(self):
         return self
@@ -55,7 +74,10 @@ class _Source:
         pass
 
 
-class SerialSource(_Source):
+class SerialSource(Source):
+    """A tag hub on a serial port (pyserial): reads what arrived; when the device disappears (unplugged) it
+    keeps trying to reopen it every ``reopen_s`` and counts :attr:`disconnects`."""
+
     def __init__(self, port: str, baud: int = 921600, timeout: float = 0.05, reopen_s: float = 0.2):
         import serial
 
@@ -134,7 +156,7 @@ def wait_for_udp_listener(port: int, host: str = "127.0.0.1", timeout: float = 6
     return False
 
 
-class UdpSource(_Source):
+class UdpSource(Source):
     """UDP listener. Each read drains what the kernel holds (up to ``drain`` datagrams), so bursts do not
     pile up behind the Poser; the receive buffer is enlarged to ``rcvbuf`` bytes and datagrams the kernel
     still had to drop are counted in :attr:`kernel_drops` (``SO_RXQ_OVFL``)."""
@@ -226,13 +248,15 @@ def _proc_udp_drops(inode: str) -> int:
     return 0
 
 
-class ReplaySource(_Source):
+class ReplaySource(Source):
     """Replay a capture: as fast as possible (``speed=None``) or at ``speed`` × recorded timing.
 
     Every session of the file is replayed in order; arrival times are rebased to each session's origin
     (recording.capture_sessions) and sessions follow each other with a gap of ``session_gap_s``, so the
     frame grid pauses between them and the Poser re-primes.
     """
+
+    recorded = True
 
     def __init__(self, path, speed: float | None = None, session_gap_s: float = 2.0):
         path = Path(path)
@@ -314,7 +338,7 @@ class Ingest:
         self.source = source
         self.decoder = Decoder()
         self.assembler = assembler or FrameAssembler(t0=0.0)
-        self.replay = isinstance(source, ReplaySource)
+        self.replay = bool(source.recorded)
         self.recorder = CaptureWriter(record, mode=record_mode) if record else None
         self._mono0 = time.monotonic_ns()
         self.stats = IngestStats()
@@ -406,10 +430,8 @@ class Ingest:
         return out
 
     def update_drops(self, refresh: bool = False) -> int:
-        """Take the UDP source's kernel drop count into :attr:`stats` (announced once); ``refresh`` reads the
+        """Take the source's kernel drop count into :attr:`stats` (announced once); ``refresh`` reads the
         kernel's counter now instead of at most every 0.5 s (the closing summary)."""
-        if not isinstance(self.source, UdpSource):
-            return 0
         drops = self.source.refresh_drops() if refresh else self.source.kernel_drops
         if drops > self.stats.kernel_drops:
             if self.stats.kernel_drops == 0:

@@ -80,7 +80,6 @@ class LayoutState:
 
     last_dist: np.ndarray  # (6, 6) last valid value of each pair
     last_layout: np.ndarray  # (6, 3) last valid normalized (unresolved) layout
-    last_resolved: np.ndarray  # (6, 3)
     parity: int = 0
     started: bool = False
 
@@ -88,7 +87,7 @@ class LayoutState:
     def initial(cls, rest_dist: np.ndarray | None = None) -> "LayoutState":
         rest_dist = default_rest_distances() if rest_dist is None else rest_dist
         lay, _ = normalize_layout(classical_mds(rest_dist))
-        return cls(rest_dist.copy(), lay, lay.copy(), 0, False)
+        return cls(rest_dist.copy(), lay, 0, False)
 
 
 @dataclass
@@ -147,7 +146,7 @@ def spatial_layout(dist: np.ndarray, mask: np.ndarray | None = None, state: Layo
         flips[0] = 0
     parity = (state.parity + np.cumsum(flips)) % 2
     resolved = np.where((parity == 1)[:, None, None], norm * _MIRROR, norm)
-    new_state = LayoutState(filled[-1].copy(), norm[-1].copy(), resolved[-1].copy(), int(parity[-1]), True) if T else state
+    new_state = LayoutState(filled[-1].copy(), norm[-1].copy(), int(parity[-1]), True) if T else state
     return LayoutResult(resolved, resolved * _MIRROR, valid, completed, filled, new_state)
 
 

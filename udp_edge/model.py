@@ -61,13 +61,13 @@ def _options(threads: int, frame: bool = False):
     opts.log_severity_level = 3
     if threads > 1 and frame:
         # A frame call is a chain of small nodes: a sleeping worker woken for each parallel node costs more
-        # than the split saves (paper sampler replayed: 1.77 ms vs 1.72 on one thread; spinning: 1.22), and a
-        # worker still spinning after the call would take the core from the caller's numpy and the next session.
+        # than the split saves (spinning wins: BENCHMARKS.md, frame_threads), and a worker still spinning
+        # after the call would take the core from the caller's numpy and the next session.
         opts.add_session_config_entry("session.intra_op.allow_spinning", "1")
         opts.add_session_config_entry("session.force_spinning_stop", "1")
     elif threads > 1:
         # Idle workers spinning between the many small nodes cost the caller's core: without spinning the
-        # float32 graphs run 1.3-1.7x faster offline and streaming loses its 10 ms p99 tail (BENCHMARKS.md).
+        # float32 graphs run faster offline and streaming loses its p99 tail (BENCHMARKS.md).
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return opts
 

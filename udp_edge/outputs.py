@@ -46,6 +46,9 @@ def to_unity(pos: np.ndarray, quat_wxyz: np.ndarray):
 
 
 class JsonlWriter:
+    """One JSON object per pose and line (``path`` or ``-`` for stdout): ``t``, ``frame``, ``translation``,
+    ``local_rot_quat_wxyz (24, 4)``, ``joints (24, 3)``, ``compute_ms``, ``quality``; NaN written as null."""
+
     def __init__(self, path):
         self._f = sys.stdout if str(path) == "-" else open(path, "w", buffering=1)  # line-buffered
 
@@ -81,6 +84,9 @@ class _Frames:
 
 
 class NpzWriter:
+    """An AMASS npz of the poses (:func:`udp_edge.motion.save_pose_npz`), checkpointed atomically while
+    streaming (module docstring) and complete on :meth:`close`."""
+
     def __init__(self, path, checkpoint_s: float = 10.0, fps: float = 60.0):
         self.path, self.checkpoint_s, self.fps = Path(path), checkpoint_s, fps
         self._frames = _Frames()
@@ -127,11 +133,11 @@ class NpzWriter:
 
 
 class BvhWriter:
-    _COUNT_WIDTH = 12  # "Frames: " then the count, space-padded so it can be patched in place
+    """BVH of the SMPL-24 hierarchy with this body's rest ``offsets``, in ``units`` ``m`` or ``cm`` (what Maya and
+    MotionBuilder expect) with ``names`` ``smpl`` or ``mixamo`` (``mixamorig:Hips``, ..., which Mixamo-rigged
+    characters and retargeting add-ons map without setup); streamed, its frame count patched every ``flush_s``."""
 
-    """BVH of the SMPL-24 hierarchy with this body's rest ``offsets``, in ``units`` (``m`` or ``cm``, as Blender's
-    and Maya's importers expect at scale 1) with ``names`` ``smpl`` or ``mixamo`` (``mixamorig:Hips``, ...,
-    which Mixamo-rigged characters and retargeting add-ons map without setup)."""
+    _COUNT_WIDTH = 12  # "Frames: " then the count, space-padded so it can be patched in place
 
     def __init__(self, path, flush_s: float = 1.0, fps: float = 60.0, offsets: np.ndarray = REST_OFFSETS,
                  units: str = "m", names: str = "smpl"):

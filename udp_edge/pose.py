@@ -1,7 +1,7 @@
 """Pose outputs of the Poser: one frame (:class:`Pose`) or a sequence (:class:`PoseSequence`)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -12,16 +12,29 @@ from .skeleton import forward_kinematics
 
 @dataclass
 class Quality:
-    """Per-frame quality flags."""
+    """Quality flags of a pose: scalars on a :class:`Pose`, ``(T,)`` arrays (one per frame) on a
+    :class:`PoseSequence` (``seq.quality.pairs_valid[i]`` is ``seq[i].quality.pairs_valid``)."""
 
-    layout_valid: bool
-    layout_completed: bool
-    pairs_valid: int
-    tags_valid: int
-    segment_start: bool
-    reprimed: bool
-    uwb_residual_m: float
-    rejected_readings: int = 0  # readings no body can give (distance outside 0-3 m, |acc| > 16 g, non-rotation ori)
+    layout_valid: bool  # the frame's own distances gave a usable sensor layout
+    layout_completed: bool  # some pair was missing and was filled in
+    pairs_valid: int  # UWB pairs measured (0-15)
+    tags_valid: int  # tags with an IMU reading (0-6)
+    segment_start: bool  # first frame of a model segment (every 2 s)
+    reprimed: bool  # the stream restarted here (a gap in the timestamps)
+    uwb_residual_m: float  # mean |predicted - measured| tag distance, m (NaN without valid pairs)
+    rejected_readings: int = 0  # readings no body can give (distance outside 0-3 m, |acc| > 100 g, non-rotation ori)
+
+    def at(self, i: int) -> "Quality":
+        """Frame ``i`` of a sequence's flags."""
+        return Quality(**{f.name: getattr(self, f.name)[i].item() for f in fields(self)})
+
+    def take(self, idx) -> "Quality":
+        return Quality(**{f.name: np.asarray(getattr(self, f.name))[idx] for f in fields(self)})
+
+    @classmethod
+    def stack(cls, items: list["Quality"]) -> "Quality":
+        """Per-frame flags (scalars or arrays) -> one :class:`Quality` of arrays."""
+        return cls(**{f.name: np.concatenate([np.atleast_1d(getattr(q, f.name)) for q in items]) for f in fields(cls)})
 
 
 def _xyzw(R: np.ndarray) -> np.ndarray:
@@ -83,7 +96,7 @@ class PoseSequence(_AxisAngle):
     sensors: np.ndarray  # (T, 6, 3)
     timestamp: np.ndarray  # (T,)
     compute_ms: np.ndarray  # (T,)
-    quality: dict = field(default_factory=dict)  # name -> (T,) array
+    quality: Quality | None = None  # (T,) arrays; None for poses not from the Poser (e.g. a motion file)
     fps: float = 60.0
     _axis_angle: np.ndarray | None = field(default=None, repr=False)
     frame: np.ndarray | None = None  # (T,) stream frame numbers (None: 0..T-1)
@@ -95,7 +108,7 @@ class PoseSequence(_AxisAngle):
         return np.arange(len(self)) if self.frame is None else self.frame
 
     def __getitem__(self, i: int) -> Pose:
-        q = Quality(**{k: v[i].item() for k, v in self.quality.items()})
+        q = None if self.quality is None else self.quality.at(i)
         return Pose(self.local_rot[i], self.translation[i], self.joints[i], self.sensors[i], float(self.timestamp[i]),
                     float(self.compute_ms[i]), int(self._frames()[i]), q,
                     None if self._axis_angle is None else self._axis_angle[i])
@@ -103,30 +116,36 @@ class PoseSequence(_AxisAngle):
     @classmethod
     def from_poses(cls, poses: list[Pose], fps: float = 60.0) -> "PoseSequence":
         st = lambda k: np.stack([getattr(p, k) for p in poses])  # noqa: E731
-        q = {k: np.array([getattr(p.quality, k) for p in poses]) for k in Quality.__dataclass_fields__}
+        q = None if any(p.quality is None for p in poses) else Quality.stack([p.quality for p in poses])
         return cls(st("local_rot"), st("translation"), st("joints"), st("sensors"), st("timestamp"), st("compute_ms"), q, fps,
                    frame=np.array([p.frame for p in poses], int))
+
+    def to_motion(self, name: str = "udp_edge"):
+        """The poses as a :class:`udp_edge.motion.Motion` (for ``save_motion``, ``write_bvh``, ``render``)."""
+        from .motion import Motion
+
+        return Motion(self.local_rot, self.translation, self.fps, name)
 
     def take(self, idx) -> "PoseSequence":
         """Rows ``idx`` (an index array or slice) as a new sequence."""
         return PoseSequence(self.local_rot[idx], self.translation[idx], self.joints[idx], self.sensors[idx],
-                            self.timestamp[idx], self.compute_ms[idx], {k: v[idx] for k, v in self.quality.items()},
+                            self.timestamp[idx], self.compute_ms[idx], None if self.quality is None else self.quality.take(idx),
                             self.fps, None if self._axis_angle is None else self._axis_angle[idx], self._frames()[idx])
 
     @classmethod
     def concat(cls, parts: list["PoseSequence"], fps: float = 60.0) -> "PoseSequence":
         cat = lambda k: np.concatenate([getattr(p, k) for p in parts])  # noqa: E731
-        q = {k: np.concatenate([p.quality[k] for p in parts]) for k in parts[0].quality}
+        q = None if any(p.quality is None for p in parts) else Quality.stack([p.quality for p in parts])
         return cls(cat("local_rot"), cat("translation"), cat("joints"), cat("sensors"), cat("timestamp"), cat("compute_ms"),
                    q, fps, frame=np.concatenate([p._frames() for p in parts]))
 
 
 def pose_sequence(local_rot: np.ndarray, trans: np.ndarray, offsets: np.ndarray, placement: Placement,
                   timestamp: np.ndarray | None = None, compute_ms: np.ndarray | None = None,
-                  quality: dict | None = None, fps: float = 60.0) -> PoseSequence:
+                  quality: Quality | None = None, fps: float = 60.0) -> PoseSequence:
     """FK and sensor points for ``local_rot (T, 24, 3, 3)``, ``trans (T, 3)`` -> :class:`PoseSequence`."""
     T = len(local_rot)
     g, joints = forward_kinematics(local_rot, trans, offsets)
     return PoseSequence(local_rot, trans, joints, placement.sensor_positions(g, joints),
                         np.zeros(T) if timestamp is None else timestamp, np.zeros(T) if compute_ms is None else compute_ms,
-                        quality or {}, fps)
+                        quality, fps)

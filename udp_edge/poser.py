@@ -34,7 +34,7 @@ from .diffusion import (ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad
 from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
 from .layout import LayoutState, forward_fill, spatial_layout
 from .model import OrtModel
-from .pose import Pose, PoseSequence, pose_sequence
+from .pose import Pose, PoseSequence, Quality, pose_sequence
 from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, Placement
@@ -125,9 +125,13 @@ class Poser:
         if not 0.5 < scale < 1.5:
             raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
         self.scale = float(scale)
-        # Body scale is uniform, as in training: bones and tag offsets grow together.
-        self.skeleton = Skeleton(Skeleton.neutral().offsets * self.scale)
-        self.placement = Placement(offsets=DEFAULT_PLACEMENT.offsets * self.scale)
+        # The body and tag placement the model was trained and exported with (its manifest), scaled uniformly
+        # as in training: bones and tag offsets grow together.
+        man = model.manifest
+        skel = Skeleton.from_dict(man["skeleton"]) if "skeleton" in man else Skeleton.neutral()
+        place = Placement.from_dict(man["placement"], "model manifest placement") if "placement" in man else DEFAULT_PLACEMENT
+        self.skeleton = Skeleton(skel.offsets * self.scale)
+        self.placement = Placement(place.joints, place.offsets * self.scale)
         self.H = int(cfg["history"])
         self.N = int(cfg["segment"])
         self.gap_s = float(gap_s)
@@ -140,9 +144,22 @@ class Poser:
         self.reset()
 
     @classmethod
-    def load(cls, model_dir=None, *, steps: int = 5, guidance: float | None = None, seed: int = 0,
-             threads: int = 1, precision: str = "int8", frame_threads: int = 1, **kwargs) -> "Poser":
+    def load(cls, model_dir=None, *, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
+             guidance_start: int | None = None, uwb_noise=None, prior_std: float | None = None, seed: int = 0,
+             scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
+             fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
+             frame_threads: int = 1) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
+
+        Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
+        authors' procedure); guidance from step ``guidance_start`` down (None: the manifest's). ``seed`` seeds
+        the sampler's noise. ``scale``: body size relative to the neutral SMPL body (bones and tag offsets
+        together; ``udp-edge calibrate`` measures it). ``smoothing``: None, ``'gaussian'`` (the paper's,
+        8 frames of delay) or ``'causal'`` (EMA). ``gap_s``: a timestamp gap longer than this restarts the
+        stream. ``fps``: the frame rate pushed. ``fused``: the fused per-frame DDIM + guidance graph (False:
+        one onnxruntime call per step, guidance in numpy; the same poses). ``prefetch``: start the next
+        segment's work in a worker thread in the idle time after a push. ``prior_std``: the guidance prior's
+        std (None: the manifest's).
 
         ``threads`` is onnxruntime's intra-op thread count for batched and sequence calls (2 helps long
         offline ``estimate`` calls); a streamed frame's calls run on ``frame_threads`` (default 1: a frame's
@@ -157,7 +174,9 @@ class Poser:
         ``push`` and ``estimate`` of one Poser always agree.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
-        return cls(model, steps=steps, guidance=guidance, seed=seed, **kwargs)
+        return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
+                   scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
+                   prior_std=prior_std, prefetch=prefetch)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -212,11 +231,6 @@ class Poser:
                 return p
             self._held.append(p)
         return self._held.popleft() if self._held else None
-
-    def run(self, frames):
-        """Generator over :meth:`push` results."""
-        for f in frames:
-            yield self.push(f)
 
     def estimate(self, acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarray | None = None,
                  t: np.ndarray | None = None) -> PoseSequence:
@@ -444,10 +458,10 @@ class Poser:
         reprimed[0] = st.reprimed
         st.reprimed = False
         dt_ms = (time.perf_counter() - c.t0) * 1e3 / S
-        out.quality = {"layout_valid": lay.valid, "layout_completed": lay.completed,
-                       "pairs_valid": (m.sum((1, 2)) // 2).astype(int), "tags_valid": c.tag_ok.sum(1).astype(int),
-                       "segment_start": c.seg_start, "reprimed": reprimed, "uwb_residual_m": resid_m,
-                       "rejected_readings": c.rejected.astype(int)}
+        out.quality = Quality(layout_valid=lay.valid, layout_completed=lay.completed,
+                              pairs_valid=(m.sum((1, 2)) // 2).astype(int), tags_valid=c.tag_ok.sum(1).astype(int),
+                              segment_start=c.seg_start, reprimed=reprimed, uwb_residual_m=resid_m,
+                              rejected_readings=c.rejected.astype(int))
         out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
         out.frame = np.arange(st.frame - S, st.frame)
         return out

@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -64,7 +65,7 @@ class Status:
         bat = " ".join(f"{k}:{v}%" for k, v in sorted(ast.battery_pct.items()))
         src = ing.source
         kernel = (f"kernel drops {ing.stats.kernel_drops} (rcvbuf {src.rcvbuf // 1024} kB)"
-                  if isinstance(src, UdpSource) else None)
+                  if src.rcvbuf else None)
         parts = [f"{self.frames} frames {rate:5.1f} fps", f"compute p50 {np.percentile(ms, 50):.1f} ms p99 "
                  f"{np.percentile(ms, 99):.1f} ms", f"loss {loss or '-'}", f"battery {bat or '-'}",
                  f"stale pair-frames {ast.stale_pair_frames}", f"bad crc {st.bad_crc} frames {st.bad_frames}"]
@@ -155,6 +156,68 @@ class _Signals:
             signal.signal(s, h)
 
 
+@dataclass
+class TagInput:
+    """Where the tags' bytes come from: exactly one of a serial ``port``, a ``udp`` ``HOST:PORT`` listener or a
+    ``replay`` capture file, and the world frame their readings are in (``tag_frame``: :mod:`udp_edge.frames`)."""
+
+    port: str | None = None
+    baud: int = 921600
+    udp: str | None = None
+    replay: str | None = None
+    replay_speed: float | str | None = None  # factor, "max", or None: 1 with a live receiver, else max
+    tag_frame: str = "sdk"
+
+    @classmethod
+    def from_namespace(cls, ns):
+        """From an argparse namespace (or any object) holding these names; missing ones keep their defaults."""
+        return cls(**{f.name: getattr(ns, f.name) for f in fields(cls) if hasattr(ns, f.name)})
+
+
+@dataclass
+class StreamConfig(TagInput):
+    """Everything ``udp-edge stream`` does, as :func:`run_stream` takes it (the CLI builds one from its options).
+
+    Outputs (any combination; paths are checked before streaming starts): ``jsonl`` (a path or ``-``),
+    ``npz`` (AMASS, checkpointed every ``npz_checkpoint_s``), ``bvh`` (``bvh_units`` ``m``/``cm``, ``bvh_names``
+    ``smpl``/``mixamo``), ``vmc`` and ``vrchat`` (``HOST:PORT``), ``record`` (raw capture; an existing file
+    needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
+    ``uwb_noise``, ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``). Ending: ``seconds`` or
+    ``frames`` of input, ``exit_on_idle`` seconds without packets; ``quiet``: no live status line."""
+
+    jsonl: str | None = None
+    npz: str | None = None
+    npz_checkpoint_s: float = 10.0
+    bvh: str | None = None
+    bvh_units: str = "m"
+    bvh_names: str = "smpl"
+    vmc: str | None = None
+    vrchat: str | None = None
+    record: str | None = None
+    overwrite: bool = False
+    append: bool = False
+    model: str | None = None
+    steps: int = 5
+    guidance: float | None = None
+    uwb_noise: str | None = None
+    smoothing: str | None = None
+    calibration: str | None = None
+    seconds: float | None = None
+    frames: int | None = None
+    exit_on_idle: float | None = None
+    quiet: bool = False
+
+
+
+@dataclass
+class CalibrateConfig(TagInput):
+    """``udp-edge calibrate``: hold ``pose`` (``tpose`` / ``npose``) still for ``seconds``; writes ``out``."""
+
+    out: str = "calib.json"
+    pose: str = "tpose"
+    seconds: float = 3.0
+
+
 def _positive(args, name: str, integer: bool = False) -> None:
     v = getattr(args, name, None)
     if v is None:
@@ -163,16 +226,17 @@ def _positive(args, name: str, integer: bool = False) -> None:
         raise ValueError(f"--{name.replace('_', '-')}: expected a {'whole number' if integer else 'number'} > 0, got {v}")
 
 
-def open_source(args, replay_speed: float | None = None):
-    """The one input of ``stream`` / ``calibrate``: serial port, UDP listener or capture replay (at
-    ``replay_speed`` × the recorded timing; None: as fast as possible)."""
-    if sum(bool(x) for x in (args.port, args.udp, args.replay)) != 1:
+def open_source(port: str | None = None, udp: str | None = None, replay: str | None = None, *, baud: int = 921600,
+                replay_speed: float | None = None):
+    """The one input of ``stream`` / ``calibrate``: a serial ``port``, a ``udp`` ``HOST:PORT`` listener or a
+    capture ``replay`` (at ``replay_speed`` × the recorded timing; None: as fast as possible)."""
+    if sum(bool(x) for x in (port, udp, replay)) != 1:
         raise ValueError("give exactly one input: --port DEVICE, --udp HOST:PORT or --replay FILE")
-    if args.port:
-        return SerialSource(args.port, args.baud)
-    if args.udp:
-        return UdpSource(*parse_hostport(args.udp, "--udp"))
-    return ReplaySource(args.replay, speed=replay_speed)
+    if port:
+        return SerialSource(port, baud)
+    if udp:
+        return UdpSource(*parse_hostport(udp, "--udp"))
+    return ReplaySource(replay, speed=replay_speed)
 
 
 def replay_speed(requested, live_outputs: bool) -> float | None:
@@ -202,12 +266,12 @@ def tag_frame_matrix(frame: str) -> np.ndarray | None:
         raise ValueError(f"--tag-frame: {e}") from None
 
 
-def run_calibrate(args) -> int:
+def run_calibrate(args: CalibrateConfig) -> int:
     from .calibration import calibrate
 
     _positive(args, "seconds")
     check_new_output(args.out, "--out", overwrite=True)
-    source = open_source(args)
+    source = open_source(args.port, args.udp, args.replay, baud=args.baud, replay_speed=replay_speed(args.replay_speed, False))
     ing = Ingest(source)
     frames, need = [], int(args.seconds * 60)
     try:
@@ -222,7 +286,7 @@ def run_calibrate(args) -> int:
         raise ValueError(f"calibration needs {args.seconds:g} s of frames, the input gave {len(frames) / 60:.1f} s")
     st = lambda k: np.stack([getattr(f, k) for f in frames])  # noqa: E731
     acc, ori = st("acc"), st("ori")
-    C = tag_frame_matrix(getattr(args, "tag_frame", "sdk"))
+    C = tag_frame_matrix(args.tag_frame)
     if C is not None:
         acc, ori = acc @ C.T, C @ ori
     cal = calibrate(acc, ori, st("dist"), st("mask"), pose=args.pose)
@@ -242,7 +306,9 @@ def _check_outputs(args) -> None:
         check_new_output(args.record, "--record", overwrite=args.overwrite, append=args.append)
 
 
-def run_stream(args) -> int:
+def run_stream(args: StreamConfig) -> int:
+    """Stream tags to poses and outputs until the input ends, a limit is reached or a signal comes; the exit
+    code: 0, 130 (SIGINT), 143 (SIGTERM), 129 (SIGHUP), 1 (an output failed), 2 (a truncated capture)."""
     for name in ("seconds", "exit_on_idle", "npz_checkpoint_s"):
         _positive(args, name)
     _positive(args, "frames", integer=True)
@@ -253,14 +319,15 @@ def run_stream(args) -> int:
 
         cal = Calibration.load(args.calibration)
     poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
-                       scale=cal.scale if cal else 1.0, uwb_noise=getattr(args, "uwb_noise", None))
+                       scale=cal.scale if cal else 1.0, uwb_noise=args.uwb_noise)
     live = []
     if args.vmc:
         live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
-    if getattr(args, "vrchat", None):
+    if args.vrchat:
         live.append(("--vrchat", VrchatSender(*parse_hostport(args.vrchat, "--vrchat"))))
-    source = open_source(args, replay_speed(getattr(args, "replay_speed", None), bool(live)))
-    replay = isinstance(source, ReplaySource)
+    source = open_source(args.port, args.udp, args.replay, baud=args.baud,
+                         replay_speed=replay_speed(args.replay_speed, bool(live)))
+    replay = source.recorded
     try:
         ing = Ingest(source, FrameAssembler(t0=0.0), record=args.record,
                      record_mode=capture_mode(args.overwrite, args.append))
@@ -268,10 +335,10 @@ def run_stream(args) -> int:
         source.close()
         raise
     status = Status(ing, not args.quiet)
-    ckpt = getattr(args, "npz_checkpoint_s", 10.0)
+    ckpt = args.npz_checkpoint_s
     writers = [("--jsonl", JsonlWriter, args.jsonl), ("--npz", lambda p: NpzWriter(p, checkpoint_s=ckpt), args.npz),
-               ("--bvh", lambda p: BvhWriter(p, offsets=poser.skeleton.offsets, units=getattr(args, "bvh_units", "m"),
-                                              names=getattr(args, "bvh_names", "smpl")), args.bvh)]
+               ("--bvh", lambda p: BvhWriter(p, offsets=poser.skeleton.offsets, units=args.bvh_units,
+                                              names=args.bvh_names), args.bvh)]
     sinks = [_Sink(flag, make(path), status) for flag, make, path in writers if path]
     sinks += [_Sink(flag, sender, status) for flag, sender in live]
     if not sinks and not args.record:
@@ -295,7 +362,7 @@ def run_stream(args) -> int:
             sig.release()
         status.update(pose)
 
-    C = tag_frame_matrix(getattr(args, "tag_frame", "sdk"))
+    C = tag_frame_matrix(args.tag_frame)
 
     def push(frames) -> bool:
         nonlocal n
@@ -352,4 +419,5 @@ def run_stream(args) -> int:
     return code
 
 
-__all__ = ["run_stream", "run_calibrate", "open_source", "replay_speed", "parse_hostport", "Status"]
+__all__ = ["StreamConfig", "CalibrateConfig", "TagInput", "run_stream", "run_calibrate", "open_source", "replay_speed",
+           "parse_hostport", "Status"]

@@ -1,0 +1,112 @@
+"""Mutation testing: how many deliberately broken versions of the code the tests catch, per module.
+
+    pip install mutmut==3.10.0
+    python benchmarks/bench_mutation.py                      # every module below
+    python benchmarks/bench_mutation.py codec assembler      # some of them
+    python benchmarks/bench_mutation.py --json mutation.json --survivors survivors.txt
+
+Each module runs in its own copy of the checkout (under a temporary folder: nothing is written here) with
+mutmut 3 mutating only that module and running only the tests listed for it (mutmut then runs, per mutant,
+the tests that execute the mutated function). Not part of CI: it takes minutes per module. Results and
+the surviving mutants' reasons are recorded in BENCHMARKS.md "Mutation testing".
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("UDP_EDGE_SHARED", ROOT.parent / "shared")).resolve()
+
+# module -> (file, tests that exercise it; fast ones, so a mutant is judged in seconds)
+MODULES = {
+    "codec": ("firmware_protocol/codec.py", ["tests/test_protocol.py", "tests/test_properties.py"]),
+    "assembler": ("udp_edge/assembler.py", ["tests/test_ingest.py"]),
+    "layout": ("udp_edge/layout.py", ["tests/test_layout.py", "tests/test_properties.py"]),
+    "diffusion": ("udp_edge/diffusion.py", ["tests/test_diffusion.py"]),
+    "outputs": ("udp_edge/outputs.py", ["tests/test_app_outputs.py", "tests/test_stream.py"]),
+    "frames": ("udp_edge/frames.py", ["tests/test_frames.py"]),
+    "rotations": ("udp_edge/rotations.py", ["tests/test_rotations.py", "tests/test_properties.py"]),
+    "poser": ("udp_edge/poser.py", ["tests/test_poser.py"]),
+}
+
+
+def run_module(name: str, children: int, keep: Path | None) -> dict:
+    path, tests = MODULES[name]
+    work = Path(tempfile.mkdtemp(prefix=f"udpe-mut-{name}-"))
+    for d in ("udp_edge", "firmware_protocol", "export", "tests"):
+        shutil.copytree(ROOT / d, work / d, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "build"))
+    shutil.copy(ROOT / "pyproject.toml", work / "pyproject.toml")
+    (work / "setup.cfg").write_text(
+        "[mutmut]\n"
+        "source_paths =\n    udp_edge\n    firmware_protocol\n"
+        f"only_mutate =\n    {path}\n"
+        "also_copy =\n    export\n"
+        "pytest_add_cli_args = -p no:cacheprovider -q\n"
+        f"pytest_add_cli_args_test_selection =\n" + "".join(f"    {t}\n" for t in tests)
+    )
+    env = {**os.environ, "UDP_EDGE_SHARED": str(SHARED), "OMP_NUM_THREADS": "1"}
+    mutmut = [sys.executable, "-m", "mutmut"]
+    t0 = time.monotonic()
+    r = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=work, env=env, capture_output=True, text=True)
+    took = time.monotonic() - t0
+    res = subprocess.run([*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True)
+    status: dict[str, list[str]] = {}
+    for line in res.stdout.splitlines():
+        m = re.match(r"\s*(\S+): (.+)$", line)
+        if m:
+            status.setdefault(m.group(2).strip(), []).append(m.group(1))
+    # caught: a test failed (killed) or hung (timeout, as mutmut's own score counts it); judged: every mutant
+    # that ran (not the ones mutmut skipped or could not check)
+    killed = len(status.get("killed", [])) + len(status.get("timeout", []))
+    total = sum(len(v) for k, v in status.items() if k not in ("skipped", "not checked"))
+    survivors = []
+    for mid in status.get("survived", []) + status.get("no tests", []):
+        diff = subprocess.run([*mutmut, "show", mid], cwd=work, env=env, capture_output=True, text=True).stdout
+        survivors.append({"id": mid, "diff": diff.strip()})
+    out = {"module": name, "file": path, "tests": tests, "mutants": total, "killed": killed,
+           "kill_rate": killed / total if total else float("nan"), "by_status": {k: len(v) for k, v in status.items()},
+           "seconds": round(took, 1), "survivors": survivors, "mutmut_rc": r.returncode,
+           "mutmut_tail": r.stdout[-800:] + r.stderr[-800:] if r.returncode else ""}
+    if keep:
+        shutil.copytree(work, keep / name, dirs_exist_ok=True)
+    shutil.rmtree(work, ignore_errors=True)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("modules", nargs="*", default=list(MODULES), help=f"some of {', '.join(MODULES)}")
+    ap.add_argument("--max-children", type=int, default=2, help="mutants judged in parallel (2 cores: 2)")
+    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--survivors", default=None, help="write every surviving mutant's diff here")
+    ap.add_argument("--keep", default=None, help="keep each module's mutmut folder under this folder")
+    a = ap.parse_args()
+    unknown = [m for m in a.modules if m not in MODULES]
+    if unknown:
+        ap.error(f"unknown modules {unknown}; expected some of {', '.join(MODULES)}")
+    rows = []
+    for m in a.modules:
+        r = run_module(m, a.max_children, Path(a.keep) if a.keep else None)
+        rows.append(r)
+        print(f"{m:10s} {r['file']:32s} mutants {r['mutants']:4d} killed {r['killed']:4d} "
+              f"({100 * r['kill_rate']:.0f} %) {r['by_status']} {r['seconds']:.0f} s", flush=True)
+        if r["mutmut_rc"]:
+            print(r["mutmut_tail"], file=sys.stderr)
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+    if a.survivors:
+        Path(a.survivors).write_text("\n\n".join(f"## {r['module']} {s['id']}\n{s['diff']}" for r in rows for s in r["survivors"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
