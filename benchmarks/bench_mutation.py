@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -26,10 +27,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("UDP_EDGE_SHARED", ROOT.parent / "shared")).resolve()
 
+MEMORY_CAP = 6 << 30  # bytes of address space per process
+
 # module -> (file, tests that exercise it; fast ones, so a mutant is judged in seconds)
 MODULES = {
-    "codec": ("firmware_protocol/codec.py", ["tests/test_protocol.py", "tests/test_properties.py"]),
-    "assembler": ("udp_edge/assembler.py", ["tests/test_ingest.py"]),
+    "codec": ("firmware_protocol/codec.py", ["tests/test_protocol.py", "tests/test_protocol_exact.py", "tests/test_properties.py"]),
+    "assembler": ("udp_edge/assembler.py", ["tests/test_assembler.py", "tests/test_ingest.py"]),
     "layout": ("udp_edge/layout.py", ["tests/test_layout.py", "tests/test_properties.py"]),
     "diffusion": ("udp_edge/diffusion.py", ["tests/test_diffusion.py"]),
     "outputs": ("udp_edge/outputs.py", ["tests/test_app_outputs.py", "tests/test_stream.py"]),
@@ -39,7 +42,17 @@ MODULES = {
 }
 
 
-def run_module(name: str, children: int, keep: Path | None) -> dict:
+def build_tiny_run(folder: Path) -> Path:
+    """Train the tests' tiny model once (tests/conftest.py ``tiny_run``) into ``folder``; every mutant's test
+    run then reuses it (``UDP_EDGE_TINY_RUN``) instead of training its own."""
+    if not (folder / "model" / "manifest.json").is_file():
+        env = {**os.environ, "UDP_EDGE_TINY_RUN": str(folder), "UDP_EDGE_SHARED": str(SHARED)}
+        subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_poser.py", "-k",
+                        "test_pose_fields"], cwd=ROOT, env=env, check=True, capture_output=True)
+    return folder
+
+
+def run_module(name: str, children: int, keep: Path | None, tiny: Path) -> dict:
     path, tests = MODULES[name]
     work = Path(tempfile.mkdtemp(prefix=f"udpe-mut-{name}-"))
     for d in ("udp_edge", "firmware_protocol", "export", "tests"):
@@ -53,10 +66,14 @@ def run_module(name: str, children: int, keep: Path | None) -> dict:
         "pytest_add_cli_args = -p no:cacheprovider -q\n"
         f"pytest_add_cli_args_test_selection =\n" + "".join(f"    {t}\n" for t in tests)
     )
-    env = {**os.environ, "UDP_EDGE_SHARED": str(SHARED), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "UDP_EDGE_SHARED": str(SHARED), "OMP_NUM_THREADS": "1", "UDP_EDGE_TINY_RUN": str(tiny)}
     mutmut = [sys.executable, "-m", "mutmut"]
     t0 = time.monotonic()
-    r = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=work, env=env, capture_output=True, text=True)
+    # A mutant that loops while allocating (a grid that never advances) must fail, not take the machine down:
+    # address space capped per process, so it dies with MemoryError, a caught mutant.
+    cap = lambda: resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))  # noqa: E731
+    r = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=work, env=env, capture_output=True,
+                       text=True, preexec_fn=cap)
     took = time.monotonic() - t0
     res = subprocess.run([*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True)
     status: dict[str, list[str]] = {}
@@ -94,17 +111,19 @@ def main() -> int:
     if unknown:
         ap.error(f"unknown modules {unknown}; expected some of {', '.join(MODULES)}")
     rows = []
+    tiny = build_tiny_run(Path(tempfile.gettempdir()) / "udpe-mutation-tiny-run")
     for m in a.modules:
-        r = run_module(m, a.max_children, Path(a.keep) if a.keep else None)
+        r = run_module(m, a.max_children, Path(a.keep) if a.keep else None, tiny)
         rows.append(r)
         print(f"{m:10s} {r['file']:32s} mutants {r['mutants']:4d} killed {r['killed']:4d} "
               f"({100 * r['kill_rate']:.0f} %) {r['by_status']} {r['seconds']:.0f} s", flush=True)
         if r["mutmut_rc"]:
             print(r["mutmut_tail"], file=sys.stderr)
-    if a.json:
-        Path(a.json).write_text(json.dumps(rows, indent=1))
-    if a.survivors:
-        Path(a.survivors).write_text("\n\n".join(f"## {r['module']} {s['id']}\n{s['diff']}" for r in rows for s in r["survivors"]))
+        # written after every module: a long run that is stopped keeps what it finished
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=1))
+        if a.survivors:
+            Path(a.survivors).write_text("\n\n".join(f"## {r['module']} {s['id']}\n{s['diff']}" for r in rows for s in r["survivors"]))
     return 0
 
 
