@@ -1,3 +1,4 @@
+import json
 import os
 import subprocess
 import sys
@@ -40,9 +41,16 @@ def tiny_run(tmp_path_factory):
     from udp_edge.motion import save_motion
     from udp_edge.procedural import generate
 
-    root = tmp_path_factory.mktemp("tiny")
+    cached = os.environ.get("UDP_EDGE_TINY_RUN")  # a folder holding a previous tiny run (benchmarks/bench_mutation.py)
+    if cached and (Path(cached) / "model" / "manifest.json").is_file():
+        root = Path(cached)
+        model, _ = load_run(root / "run")
+        rec = json.loads((root / "last.json").read_text())
+        return {"root": root, "data": root / "data", "run": root / "run", "model_dir": root / "model", "model": model,
+                "last": rec}
+    root = Path(cached) if cached else tmp_path_factory.mktemp("tiny")
     src = root / "src"
-    src.mkdir()
+    src.mkdir(parents=True, exist_ok=True)
     for i, kind in enumerate(["walk", "arms", "squat", "turn", "mix", "walk", "mix", "squat"]):
         save_motion(src / f"clip{i}.npz", generate(kind, seconds=5.0, seed=i))
     build_dataset(None, root / "data", amass=src, progress=False)
@@ -50,5 +58,6 @@ def tiny_run(tmp_path_factory):
     model, ck = load_run(root / "run")
     # float32 LSTM weights: these graphs are compared with torch to 1e-4 (the int8 export has its own test)
     export_model(model, root / "model", {"test": True, **ck}, lstm_weights="fp32")
+    (root / "last.json").write_text(json.dumps(rec, default=float))
     return {"root": root, "data": root / "data", "run": root / "run", "model_dir": root / "model", "model": model,
             "last": rec}
