@@ -14,6 +14,7 @@ from .motion import Motion, index_fps, load_motion, save_motion
 from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender, VrchatSender
 from .placement import DEFAULT_PLACEMENT, Placement
 from .pose import Pose, PoseSequence, Quality
+from .pose_model import PoseModel
 from .poser import Poser, SensorFrame
 from .procedural import generate
 from .recording import CaptureReader, write_simulated_capture
@@ -25,7 +26,7 @@ from .synthesis import SensorSequence, synthesize
 __version__ = "0.2.0"
 __all__ = [
     # estimation
-    "Poser", "SensorFrame", "Pose", "PoseSequence", "Quality",
+    "Poser", "PoseModel", "SensorFrame", "Pose", "PoseSequence", "Quality",
     # motion and bodies
     "Motion", "load_motion", "save_motion", "index_fps", "write_bvh", "Skeleton", "forward_kinematics", "JOINT_NAMES",
     "Placement", "DEFAULT_PLACEMENT", "frames",

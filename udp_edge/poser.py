@@ -122,16 +122,7 @@ class Poser:
         # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
         self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if fused and sampler == "ddim" else None
         self.seed = int(seed)
-        if not 0.5 < scale < 1.5:
-            raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
-        self.scale = float(scale)
-        # The body and tag placement the model was trained and exported with (its manifest), scaled uniformly
-        # as in training: bones and tag offsets grow together.
-        man = model.manifest
-        skel = Skeleton.from_dict(man["skeleton"]) if "skeleton" in man else Skeleton.neutral()
-        place = Placement.from_dict(man["placement"], "model manifest placement") if "placement" in man else DEFAULT_PLACEMENT
-        self.skeleton = Skeleton(skel.offsets * self.scale)
-        self.placement = Placement(place.joints, place.offsets * self.scale)
+        self._set_scale(scale)
         self.H = int(cfg["history"])
         self.N = int(cfg["segment"])
         self.gap_s = float(gap_s)
@@ -142,6 +133,18 @@ class Poser:
         self.prefetch = bool(prefetch)
         self._worker = None
         self.reset()
+
+    def _set_scale(self, scale: float) -> None:
+        """The body: the skeleton and tag placement the model was trained and exported with (its manifest),
+        scaled uniformly as in training (bones and tag offsets grow together)."""
+        if not 0.5 < scale < 1.5:
+            raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
+        self.scale = float(scale)
+        man = self.model.manifest
+        skel = Skeleton.from_dict(man["skeleton"]) if "skeleton" in man else Skeleton.neutral()
+        place = Placement.from_dict(man["placement"], "model manifest placement") if "placement" in man else DEFAULT_PLACEMENT
+        self.skeleton = Skeleton(skel.offsets * self.scale)
+        self.placement = Placement(place.joints, place.offsets * self.scale)
 
     @classmethod
     def load(cls, model_dir=None, *, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
@@ -209,6 +212,15 @@ class Poser:
         earlier (None while the first ones fill the window; :meth:`flush` returns the rest).
         """
         t0 = time.perf_counter()
+        frame, ts = self._begin(frame)
+        seq = self._run(frame.acc[None], frame.ori[None], frame.dist[None],
+                        None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts]))
+        if self.prefetch and self._st.n == 0:
+            self._prefetch([self])
+        return self._end(seq, t0)
+
+    def _begin(self, frame: SensorFrame) -> tuple[SensorFrame, float]:
+        """A pushed frame checked, its timestamp, and the stream re-primed after a gap."""
         st = self._st
         frame = _check_frame(frame, st.last_t)
         ts = frame.t if frame.t is not None else st.frame / self.fps
@@ -216,21 +228,27 @@ class Poser:
             drained = self._reprime()
             if drained is not None:  # the new window fills for delay_frames pushes: hand these out meanwhile
                 self._held.extend(drained[i] for i in range(len(drained)))
-            st = self._st
-        st.last_t = ts
-        seq = self._smooth(self._run(frame.acc[None], frame.ori[None], frame.dist[None],
-                                     None if frame.mask is None else np.asarray(frame.mask)[None], np.array([ts])))
-        if self.prefetch and st.n == 0:
-            if self._worker is None:
-                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
-            st.pending = self._worker.submit(_start_segments, self, [st])
+        self._st.last_t = ts
+        return frame, ts
+
+    def _end(self, raw: PoseSequence, t0: float, share: int = 1) -> Pose | None:
+        """A pushed frame's raw pose through the smoother and the queue of poses held back at a gap."""
+        seq = self._smooth(raw)
         if seq is not None:
             p = seq[0]
-            p.compute_ms = (time.perf_counter() - t0) * 1e3
+            p.compute_ms = (time.perf_counter() - t0) * 1e3 / share
             if not self._held:
                 return p
             self._held.append(p)
         return self._held.popleft() if self._held else None
+
+    def _prefetch(self, posers: list) -> None:
+        """Start these streams' next segment in the worker thread, in the idle time before their next frame."""
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
+        fut = self._worker.submit(_start_segments, self, [p._st for p in posers])
+        for p in posers:
+            p._st.pending = fut
 
     def estimate(self, acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarray | None = None,
                  t: np.ndarray | None = None) -> PoseSequence:
@@ -563,12 +581,14 @@ def _advance_warm(posers: list, feat: list, pre: list) -> None:
         x.warm_h, x.warm_c = hj, cj
 
 
-def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
+def _prepare_streams(posers: list, inputs: list, ts) -> list:
     """:meth:`Poser._prepare` for streams at the same place in their segment, given ``(acc, ori, dist, mask)``
-    each: layouts per stream, segment starts and the Rotation Estimator batched over the streams. Each
-    stream's result is the one it gets alone (the graphs treat batch rows independently)."""
+    each and the frames' timestamps ``ts`` (one ``(S,)`` array for all, or a list of one per stream): layouts
+    per stream, segment starts and the Rotation Estimator batched over the streams. Each stream's result is
+    the one it gets alone (the graphs treat batch rows independently)."""
     t0 = time.perf_counter()
-    S = len(ts)
+    ts_of = ts if isinstance(ts, list) else [ts] * len(posers)
+    S = len(ts_of[0])
     seg_start = np.zeros(S, bool)
     if posers[0]._st.n == 0:
         todo = [p._st for p in posers if not _claim_prefetched(p._st)]
@@ -591,8 +611,8 @@ def _prepare_streams(posers: list, inputs: list, ts: np.ndarray) -> list:
         cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
         dp = np.where(pm, lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)  # completed distances: finite
-        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts, pm, dp,
-                          rejected))
+        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts_of[j],
+                          pm, dp, rejected))
     return out
 
 

@@ -1,0 +1,80 @@
+"""Several people from one process: ``PoseModel.push_many`` (all streams in one onnxruntime call per graph)
+against the same streams pushed one after another, at a live 60 Hz pace, on the packaged model.
+
+    taskset -c 0,1 python benchmarks/bench_many_people.py --people 4 --seconds 20 --json docs/bench/many_people.json
+
+The two ways alternate in blocks of one second (interleaved: the shared VM's slow phases hit both), each
+tick is timed as a whole (all people's frames in, all poses out); medians and p99 with min/max over blocks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
+from udp_edge.pose_model import PoseModel  # noqa: E402
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--people", type=int, default=4)
+    ap.add_argument("--seconds", type=float, default=20.0, help="per way")
+    ap.add_argument("--model", default=None)
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    m = load_motion(SAMPLE_MOTION)
+    tags = [synthesize(m, noise="uip", seed=k) for k in range(a.people)]
+    model = PoseModel.load(a.model)
+    ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
+            "separate": [model.create_stream(seed=k) for k in range(a.people)]}
+    ticks = {w: [] for w in ways}
+    T = len(tags[0].acc)
+    n_blocks = int(a.seconds)
+    frame = {w: 0 for w in ways}
+    for b in range(2 * n_blocks):
+        w = "push_many" if b % 2 == 0 else "separate"
+        streams = ways[w]
+        block = []
+        start = time.perf_counter()
+        for j in range(60):
+            time.sleep(max(0.0, start + j / 60 - time.perf_counter()))  # live pace
+            i = frame[w] % T
+            t = frame[w] / 60
+            frames = [SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], t) for s in tags]
+            t0 = time.perf_counter()
+            if w == "push_many":
+                model.push_many(streams, frames)
+            else:
+                for s, f in zip(streams, frames):
+                    s.push(f)
+            block.append((time.perf_counter() - t0) * 1e3)
+            frame[w] += 1
+        ticks[w].append(block)
+    res = {"command": "taskset -c 0,1 python benchmarks/bench_many_people.py " + " ".join(sys.argv[1:]),
+           "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people, "ticks_per_way": 60 * n_blocks}
+    for w, blocks in ticks.items():
+        arr = np.array(blocks)
+        p50 = np.median(arr, 1)
+        p99 = np.percentile(arr, 99, 1)
+        res[w] = {"p50_ms": round(float(np.median(arr)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
+                  "block_p50_min_max": [round(float(p50.min()), 3), round(float(p50.max()), 3)],
+                  "block_p99_min_max": [round(float(p99.min()), 3), round(float(p99.max()), 3)]}
+    res["ratio_p50"] = round(res["push_many"]["p50_ms"] / res["separate"]["p50_ms"], 3)
+    res["ratio_p99"] = round(res["push_many"]["p99_ms"] / res["separate"]["p99_ms"], 3)
+    print(json.dumps(res, indent=1))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
