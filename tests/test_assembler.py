@@ -205,3 +205,79 @@ def test_hello_roles_at_the_ends_of_the_range_and_batches():
     # an IMU sample at the very time of the last one is a duplicate: not added
     a.feed(pc.Imu(20, 1, 1_040_000, (1.0, 0, 0, 0), (9.0, 0, 0)), 1.04)
     assert len(a.imu[0]) == 5 and a.imu[0][-1][2][0] == 4.0
+
+
+def test_held_values_first_sample_and_future_ranges():
+    """Past the newest sample its own values are held (not the one before); a frame up to one period before
+    a tag's first sample takes that sample; a range taken after the frame is never used for it."""
+    a = FrameAssembler(latency_s=0.05)
+    fr = a.frames()
+    for i in range(11):  # from 0.02 s: frame 0.0 is more than a period before, frame 1/60 within one
+        t = round(0.02 + i * 0.01, 6)
+        if t in (0.02, 0.10):  # ranges taken at 0.02 s (1 m) and 0.10 s (2 m)
+            a.feed(pc.UwbRange(0, i, int(round(t * 1e6)), responder=1, distance_mm=1000 if t == 0.02 else 2000), t)
+        fr += _feed_all(a, t)
+    fr += a.frames(now=0.12 + 0.05 + 0.08)
+    by_t = {round(f.t * FPS): f for f in fr}
+    assert 0 not in by_t or not by_t[0].tag_valid.any()
+    assert by_t[1].tag_valid.all() and by_t[1].acc[0, 0] == pytest.approx(0.02)  # 1/60 s: the first sample's
+    late = [f for f in fr if f.t > 0.12 + 1e-9]
+    assert late and all(f.acc[0, 0] == pytest.approx(0.12) for f in late if f.tag_valid[0])
+    for f in fr:
+        if 0.02 <= f.t < 0.10 - 1e-9:
+            assert f.dist[0, 1] == pytest.approx(1.0), f.t  # the 2 m range is from later: not yet
+        if f.t >= 0.10:
+            assert f.dist[0, 1] == pytest.approx(2.0)
+        assert np.all(np.diag(f.age) == 0.0)
+
+
+def test_late_threshold_counters_and_loops():
+    """A sample is late only when older than the frame already out minus one period and stale_imu_s; counters
+    count every event; one bad sample in a batch does not drop the rest."""
+    a = FrameAssembler(latency_s=0.05, roles={10 + k: k for k in range(6)})
+    assert a.roles == {10 + k: k for k in range(6)}
+    for i in range(40):
+        for k in range(6):
+            a.feed(_imu(10 + k, i * 10_000, acc=(i * 0.01, 0, 0)), i * 0.01)
+        a.frames()
+    limit = a.next_t - 1 / FPS - a.stale_imu_s
+    n = len(a.imu[0])
+    batch = pc.Batch(10, 0, int(round((limit - 0.01) * 1e6)), [
+        _imu(10, int(round((limit - 0.01) * 1e6))),  # older than the limit: late
+        _imu(10, int(round((limit + 0.005) * 1e6))),  # inside it: kept if newer than the buffer's last
+        pc.UwbRange(10, 0, int(round((limit + 0.006) * 1e6)), responder=99, distance_mm=5),  # unknown responder
+        pc.UwbRange(10, 0, int(round((limit + 0.007) * 1e6)), responder=11, distance_mm=1234),
+    ])
+    a.feed(batch, 0.40)
+    assert a.stats.late_packets == 1 and a.stats.unknown_tags == 1
+    assert len(a.imu[0]) == n  # the kept one is older than the buffer's newest: sorted buffers drop it
+    assert a.uwb[(0, 1)][-1][1] == pytest.approx(1.234)  # the range after the unknown one still counted
+    a.feed(_imu(42, 400_000), 0.40)
+    a.feed(_imu(43, 400_000), 0.40)
+    assert a.stats.unknown_tags == 3
+
+
+def test_two_pauses_add_up_and_the_grid_starts_late_when_frames_are_asked_late():
+    a = FrameAssembler(latency_s=0.05, idle_s=0.75)
+    _run(a, [i * 0.01 for i in range(11)])
+    _run(a, [1.1 + i * 0.01 for i in range(11)])  # 1.0 s of silence
+    _run(a, [2.2 + i * 0.01 for i in range(11)])  # another 1.0 s
+    assert a.stats.idle_gaps == 2 and a.stats.idle_s == pytest.approx(2.0)
+    b = FrameAssembler(latency_s=0.05)
+    for i in range(31):
+        for k in range(6):
+            b.feed(_imu(k, i * 10_000), i * 0.01)
+    first = b.frames()[0].t  # asked only now: from newest - latency, not from the first sample
+    assert first == pytest.approx(np.ceil((0.30 - 0.05) * FPS) / FPS)
+    c = FrameAssembler(latency_s=0.05, t0=0.1)
+    assert _run(c, [i * 0.01 for i in range(31)])[0].t == pytest.approx(0.1)
+
+
+def test_clock_switches_to_a_line_at_three_points_and_counts_every_reset():
+    c = TagClock()
+    for t in np.arange(0, 1.03, 0.01):  # windows from 0, 0.51, 1.02: three points
+        c.update(t, 2.0 + 1.001 * t)
+    assert len(c.mins) == 2 and c.drift == pytest.approx(0.001, abs=1e-9)
+    c.update(50.0, 10.0)
+    c.update(80.0, 60.0)
+    assert c.resets == 2
