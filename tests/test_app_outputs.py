@@ -2,6 +2,7 @@
 the bones as a Unity avatar does, python-osc as VRChat's tracker input, the ``bvh`` package with scipy's
 rotations for BVH, numpy's npz reader for AMASS files."""
 import json
+import socket
 import threading
 import time
 
@@ -44,6 +45,9 @@ class OscRecorder:
         d = Dispatcher()
         d.set_default_handler(lambda addr, *args: self.msgs.append((time.monotonic(), addr, args)))
         self.server = ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+        # A 4 MB receive buffer, as a real receiver on a busy PC should have: with the default ~200 kB a
+        # loaded machine (2 cores, the sender and this thread sharing them) drops whole VMC bundles.
+        self.server.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         self.port = self.server.server_address[1]
         threading.Thread(target=self.server.serve_forever, daemon=True).start()
 
