@@ -28,10 +28,11 @@ sys.path.insert(0, str(ROOT))
 
 from udp_edge.motion import _from_source_clip, index_fps, load_motion, read_source  # noqa: E402
 from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix  # noqa: E402
-from udp_edge.skeleton import JOINT_NAMES, forward_kinematics  # noqa: E402
+from udp_edge.skeleton import JOINT_NAMES, REST_JOINTS, forward_kinematics  # noqa: E402
 
 JOINTS = {"pelvis": [0], "hips": [1, 2], "knees": [4, 5], "spine3": [9], "shoulders": [16, 17], "forearms": [18, 19],
           "head": [15]}
+BONES = {"thigh": (1, 4), "upper_arm": (16, 18), "forearm": (18, 20)}
 FPS = 30.0
 
 
@@ -40,16 +41,21 @@ def take_key(row) -> str | None:
     return f"{int(m.group(1)):02d}_{int(m.group(2)):02d}" if m else None
 
 
+def tpose_clip(clip):
+    """The rig's T-pose frame as a clip of its own (frame 0 of the file, repeated; the loader drops the first)."""
+    rep = lambda a: np.repeat(a[:1], 3, 0)  # noqa: E731
+    return type(clip)(clip.names, clip.parents, rep(clip.local_rot), rep(clip.local_trans), clip.fps, clip.rig,
+                      clip.unit_m, True, clip.joint_map)
+
+
 def tpose_frames(mocap: Path, rows) -> dict:
-    """Retarget each rig's T-pose frame itself (the loader drops it from the motion)."""
+    """Retarget each rig's T-pose frame itself (daz_hip43 frame 0: the cgspeed T-pose; exp-map row 0: the ASF
+    rest pose), local rotations in degrees."""
     out = {}
     for rig in ("daz_hip43", "cmu_asf_expmap38"):
         row = next(r for r in rows if r["skeleton"] == rig)
         clip, rest = read_source(mocap / row["path"])
-        clip.drop_first = False
-        one = type(clip)(clip.names, clip.parents, clip.local_rot[:2], clip.local_trans[:2], clip.fps, clip.rig,
-                         clip.unit_m, False, clip.joint_map)
-        m = _from_source_clip(one, None, "t", row["path"], rest)
+        m = _from_source_clip(tpose_clip(clip), None, "t", row["path"], rest)
         ang = np.degrees(angle_between_rotations(m.local_rot[0], np.eye(3)))
         out[rig] = {"file": row["path"], **{JOINT_NAMES[j]: round(float(a), 1) for j, a in enumerate(ang)}}
     return out
@@ -117,6 +123,11 @@ def two_conversions(mocap: Path, rows) -> list[dict]:
         ang = np.degrees(angle_between_rotations(ga, gb))  # (T, 24)
         rec = {"take": k, "rigs": f"{ra} vs {rb}", "corr": round(corr, 2), "lag_frames": lag,
                **{name: round(float(np.median(ang[:, js])), 1) for name, js in JOINTS.items()}}
+        # how far the two conversions' bones themselves point apart (the data, not the convention)
+        for name, (j, c) in BONES.items():
+            d = REST_JOINTS[c] - REST_JOINTS[j]
+            ua, ub = ga[:, j] @ (d / np.linalg.norm(d)), gb[:, j] @ (d / np.linalg.norm(d))
+            rec[f"{name}_dir"] = round(float(np.median(np.degrees(np.arccos(np.clip((ua * ub).sum(-1), -1, 1))))), 1)
         out.append(rec)
     return out
 
@@ -135,9 +146,10 @@ def main() -> int:
         print(f"  {rig:18s}", " ".join(f"{k}={v}" for k, v in r.items() if k != "file" and v >= 5.0))
     print("pelvis up vs world up, median (deg):", res["pelvis_tilt_deg"])
     print("one take, two conversions: median angle between global rotations (deg)")
-    print("  take   rigs                  corr " + " ".join(f"{n:>9s}" for n in JOINTS))
+    cols = list(JOINTS) + [f"{b}_dir" for b in BONES]
+    print("  take   rigs                  corr " + " ".join(f"{n:>13s}" for n in cols))
     for r in res["two_conversions"]:
-        print(f"  {r['take']} {r['rigs']:22s} {r['corr']:4.2f} " + " ".join(f"{r[n]:9.1f}" for n in JOINTS))
+        print(f"  {r['take']} {r['rigs']:22s} {r['corr']:4.2f} " + " ".join(f"{r[n]:13.1f}" for n in cols))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))
     return 0

@@ -23,7 +23,7 @@ import numpy as np
 from . import bvh as _bvh
 from .frames import to_sdk_matrix
 from .mocap_formats import SourceClip, read_deepmimic, read_expmap, read_text
-from .retarget import detect_bvh_rig, resolve_joint_map, retarget, source_fk
+from .retarget import detect_bvh_rig, resolve_joint_map, retarget, rig_bind, source_fk
 from .rotations import (axis_angle_to_matrix, matrix_to_axis_angle, resample_grid, resample_rotations,
                         rotation_between)
 from .skeleton import NUM_JOINTS, REST_JOINTS, Skeleton, forward_kinematics
@@ -224,15 +224,24 @@ def _from_source_clip(clip: SourceClip, source_fps: float | None, name: str, sou
     if not (np.all(np.isfinite(G)) and np.all(np.isfinite(P))):
         raise ValueError(f"{source}: non-finite values in the motion data")
     jmap_names = clip.smpl_map
-    rest = None
-    if rest_trans is not None:
+    if clip.rig == "smpl24":  # udp-edge's own BVH: SMPL's hierarchy and rest offsets, its rotations are SMPL's
+        idx = [clip.names.index(jmap_names[j]) for j in range(NUM_JOINTS)]
+        rot = clip.local_rot[int(clip.drop_first):]
+        local = np.concatenate([G[:, idx[:1]], rot[:, idx[1:]]], 1)
+        return Motion(local, P[:, idx[0]], fps, name)
+    # The rig's rest: the file's synthetic first frame where it has one (cgspeed T-pose, the exp-map files'
+    # zero row: the ASF rest pose), else its zero-rotation pose (BVH rest offsets, the text formats' fixed
+    # offsets). The retargeting's T-pose reference when it is one (udp_edge.retarget.reference_pose).
+    if clip.drop_first:
+        Gr, Pr = source_fk(clip.parents, clip.local_rot[:1], clip.local_trans[:1] * clip.unit_m)
+    else:
         J = len(clip.names)
-        Gr, Pr = source_fk(clip.parents, np.broadcast_to(np.eye(3), (1, J, 3, 3)), rest_trans[None] * clip.unit_m)
-        rest = (U @ Gr[0], Pr[0] @ U.T)
-    own = clip.rig == "smpl24"  # our own SMPL BVH: already SMPL-sized and placed, keep it exact
-    local, root = retarget(G, P, clip.names, jmap_names, rest=rest, source=source, scale_translation=not own)
-    motion = Motion(local, root, fps, name)
-    return motion if own else place_on_floor(motion)
+        offs = rest_trans if rest_trans is not None else clip.local_trans[0]
+        Gr, Pr = source_fk(clip.parents, np.broadcast_to(np.eye(3), (1, J, 3, 3)), offs[None] * clip.unit_m)
+    rest = (U @ Gr[0], Pr[0] @ U.T)
+    bind = rig_bind(clip.rig)  # None for rigs without a calibrated bind (and for user joint maps: "custom")
+    local, root = retarget(G, P, clip.names, jmap_names, rest=rest, source=source, bind=bind)
+    return place_on_floor(Motion(local, root, fps, name))
 
 
 def place_on_floor(motion: Motion, percentile: float = 5.0) -> Motion:

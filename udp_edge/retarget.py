@@ -1,26 +1,39 @@
-"""Retarget any articulated source skeleton onto SMPL-24.
+"""Retarget any articulated source skeleton onto SMPL-24, with one convention for every rig.
 
 The source is given as world joint positions ``P (T, J, 3)`` and world joint rotations ``G (T, J, 3, 3)``
 (metres, y-up) plus a map from SMPL joints to source joints. Rest poses differ between rigs (Daz T-pose,
-CC3 bone-local axes, DeepMimic, ASF), so nothing assumes the source's zero pose is SMPL's T-pose:
+CC3 bone-local axes, DeepMimic arms down, the ASF rest), so every joint's rotation is measured against a
+**reference pose** whose SMPL rotations are known (:func:`reference_pose`, :func:`reference_globals`):
 
-* Joints with two or more mapped descendants (pelvis, chest) take the rotation that best aligns SMPL's
-  rest bone directions with the source's observed ones (Kabsch, per frame).
-* Single-bone joints (limbs, neck) take the source joint's rotation times a constant per-joint correction
-  ``A_j``, then the minimal extra rotation that points the bone exactly at the source child. So bone
-  directions match the source exactly and twist (forearm pronation, head yaw) comes from the source.
-* ``A_j`` is fixed from a reference pose in which SMPL's rotations are the *minimal-twist* solution (each
-  bone swung from its parent's frame). The reference is the source's zero pose when it is a T-pose
-  (cgspeed, ASF), otherwise the first frame.
+* **The reference.** The rig's T-pose where it has one (cgspeed Daz frame 0, the exp-map files' ASF rest
+  row, a BVH whose zero-rotation pose is a T-pose: most exporters): there SMPL is the zero pose. Else a
+  standing zero-rotation pose (DeepMimic's arms down): SMPL's torso upright and each limb swung from the
+  T-pose onto the rig's bone directions (arms abducted down, no twist). Else (CC3, whose zero-rotation pose
+  is no pose) the rig's bind calibrated over many takes (:func:`rig_bind`, ``export/calibrate_rigs.py``),
+  or this take's first frame (CMU takes start standing).
+* **Torso, head, collars, hands and feet** (pelvis, spine, neck, head: joints at landmarks each rig places
+  differently, e.g. Daz's hip joint level with the thighs, SMPL's head joint 38° in front of its neck):
+  SMPL's rotation is the source joint's rotation relative to the reference, ``G_t · G_refᵀ · R_ref``. So a
+  T-pose is the zero pose, the pelvis of a standing body is upright (its up axis near world up on every rig)
+  and faces the hip line's way, and twist comes from the source.
+* **Limbs** (hips, knees, shoulders, elbows: bones between anatomical joint centres): the same, then the
+  minimal swing that points the SMPL bone exactly at the source's child joint. Bone directions are the
+  measurement; where a rig's T-pose bends a joint (Daz's elbows 17°) the SMPL pose keeps that bend.
 * Unmapped SMPL joints (e.g. spine2 on a 3-segment spine) copy their parent's rotation.
+
+What a rig cannot express stays as the rig has it (DeepMimic: hinge elbows and knees, no forearm twist, no
+head joint, no toes or hands); docs/retargeting.md lists per rig what agrees and what does not.
 """
 from __future__ import annotations
 
+import json
 import os
+from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
-from .rotations import kabsch, rotation_between
+from .rotations import quaternion_to_matrix, rotation_between
 from .skeleton import CHILDREN, JOINT_NAMES, NUM_JOINTS, PARENTS, REST_JOINTS, Skeleton, global_to_local
 
 # SMPL joint -> source joint name, per rig. None: not present in that rig.
@@ -215,61 +228,135 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
 
 
-def _solve(G: np.ndarray, P: np.ndarray, jmap: dict[int, int], A: dict[int, np.ndarray] | None,
-           tpose: bool = False):
-    """SMPL global rotations for frames ``(T, ...)``.
+# Joints whose bone runs between anatomical joint centres (hip to knee to ankle, shoulder to elbow to
+# wrist): every rig places these where the body's joints are, so the SMPL bone is pointed exactly at the
+# source's child joint. The other joints (pelvis, spine, neck, head, collars, feet, hands) end at landmarks
+# each rig chooses differently (toe tip or toe base, finger base or hand end) (Daz's hip joint is level with the thighs, SMPL's head joint is 38° in front of
+# its neck), so their directions are not comparable between rigs and they take the source's rotation
+# relative to its T-pose only.
+LIMB_JOINTS = frozenset({1, 2, 4, 5, 16, 17, 18, 19})
+TORSO_JOINTS = frozenset({0, 3, 6, 9, 12, 13, 14, 15})  # upright and facing the hip line's way in a T-pose
 
-    ``A=None`` gives the reference solution: each single-bone joint swung minimally from its parent's
-    frame, or from the world axes when the reference is a T-pose (``tpose``), where SMPL's rotations are
-    the identity by definition.
+
+def _limb_child(j: int, tg: dict[int, list[int]]) -> int | None:
+    """The mapped child a limb joint's bone points at (None: a leaf, or not a limb)."""
+    if j not in LIMB_JOINTS:
+        return None
+    kids = [c for c in tg[j] if np.linalg.norm(REST_JOINTS[c] - REST_JOINTS[j]) > 1e-6]
+    return kids[0] if len(kids) == 1 else None
+
+
+def _heading(P: np.ndarray, jmap: dict[int, int]) -> np.ndarray:
+    """Rotation about +y that turns SMPL's rest hip line (right to left hip, ≈ +x) to the source's
+    ``(..., J, 3)`` hip line seen from above -> ``(..., 3, 3)``."""
+    x = P[..., jmap[1], :] - P[..., jmap[2], :]
+    x0 = REST_JOINTS[1] - REST_JOINTS[2]  # not exactly +x: SMPL's rest itself is then heading 0
+    th = np.arctan2(-x[..., 2], x[..., 0]) - np.arctan2(-x0[2], x0[0])
+    c, s = np.cos(th), np.sin(th)
+    R = np.zeros(th.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 2], R[..., 1, 1], R[..., 2, 0], R[..., 2, 2] = c, s, 1.0, -s, c
+    return R
+
+
+def _limb_dirs_agree(P: np.ndarray, jmap: dict[int, int], pairs, max_deg: float) -> bool:
+    """Whether a source pose ``(J, 3)``, turned to face SMPL's way, has SMPL's rest bone directions for
+    ``pairs`` of mapped joints (within ``max_deg``)."""
+    Y = _heading(P, jmap)
+    for a, b in pairs:
+        if a in jmap and b in jmap:
+            u = _unit(P[jmap[b]] - P[jmap[a]])
+            if float(u @ (Y @ _unit(REST_JOINTS[b] - REST_JOINTS[a]))) < np.cos(np.deg2rad(max_deg)):
+                return False
+    return True
+
+
+_TPOSE_BONES = ((16, 18), (17, 19), (18, 20), (19, 21), (1, 4), (2, 5))
+_STANDING = ((1, 4), (2, 5), (4, 7), (5, 8))
+
+
+def reference_pose(G: np.ndarray, P: np.ndarray, jmap: dict[int, int],
+                   rest: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray, str]:
+    """The source pose that defines the SMPL zero pose's twist: ``(G_ref (J, 3, 3), P_ref (J, 3), kind)``.
+
+    ``kind``: ``"rest T-pose"`` (the rig's zero-rotation pose is a T-pose: cgspeed Daz, CMU ASF, most
+    exporters), ``"rest pose"`` (a standing zero pose with other arm directions, e.g. DeepMimic's arms down)
+    or ``"first frame"`` (the zero pose is no pose at all, as CC3's bone-local axes make it; CMU takes start
+    standing, arms down).
     """
+    if rest is not None:
+        Gr, Pr = rest
+        if _limb_dirs_agree(Pr, jmap, _TPOSE_BONES, 30.0):
+            return Gr, Pr, "rest T-pose"
+        up = Pr[jmap[12 if 12 in jmap else 9]] - Pr[jmap[0]]
+        if _limb_dirs_agree(Pr, jmap, _STANDING, 30.0) and _unit(up)[1] > np.cos(np.deg2rad(30)):
+            return Gr, Pr, "rest pose"
+    return G[0], P[0], "first frame"
+
+
+def reference_globals(P_ref: np.ndarray, jmap: dict[int, int]) -> np.ndarray:
+    """SMPL global rotations ``(24, 3, 3)`` of the reference pose ``P_ref (J, 3)``: upright torso, head and
+    collars turned to the hip line's heading; each limb bone swung minimally from its parent's frame onto
+    the reference's bone direction, hands and feet in line with their limb (for a T-pose: the small differences between the rig's T-pose and
+    SMPL's; for arms down: the abduction from T-pose), which fixes the twist the source's own rotations are
+    measured against."""
+    tg = _targets(jmap)
+    out = np.empty((NUM_JOINTS, 3, 3))
+    Y = _heading(P_ref, jmap)
+    for j in range(NUM_JOINTS):
+        par = PARENTS[j]
+        base = Y if j in TORSO_JOINTS else out[par]  # hands and feet: straight on their limb
+        c = _limb_child(j, tg) if j in jmap else None
+        if c is None:
+            out[j] = base
+            continue
+        d = _unit(REST_JOINTS[c] - REST_JOINTS[j])
+        out[j] = rotation_between(base @ d, _unit(P_ref[jmap[c]] - P_ref[jmap[j]])) @ base
+    return out
+
+
+def _solve(G: np.ndarray, P: np.ndarray, jmap: dict[int, int], A: dict[int, np.ndarray]) -> np.ndarray:
+    """SMPL global rotations ``(T, 24, 3, 3)`` of source frames: each mapped joint's source rotation times
+    its calibration ``A_j`` (source rotation at the reference -> SMPL's there), limbs then swung minimally
+    to point exactly at the source's child joint; unmapped joints follow their parent."""
     T = P.shape[0]
     tg = _targets(jmap)
     out = np.empty((T, NUM_JOINTS, 3, 3))
     for j in range(NUM_JOINTS):
-        par = PARENTS[j]
-        eye = np.broadcast_to(np.eye(3), (T, 3, 3))
-        parent_rot = out[:, par] if par >= 0 and not (tpose and A is None) else eye
         if j not in jmap:
-            out[:, j] = out[:, par] if par >= 0 else eye
+            out[:, j] = out[:, PARENTS[j]] if PARENTS[j] >= 0 else np.eye(3)
             continue
-        s = jmap[j]
-        kids = [c for c in tg[j] if np.linalg.norm(REST_JOINTS[c] - REST_JOINTS[j]) > 1e-6]
-        d = np.stack([_unit(REST_JOINTS[c] - REST_JOINTS[j]) for c in kids]) if kids else None
-        u = np.stack([_unit(P[:, jmap[c]] - P[:, s]) for c in kids], 1) if kids else None
-        if kids and len(kids) >= 2:
-            out[:, j] = kabsch(np.broadcast_to(d, u.shape), u)
-        elif kids:
-            base = parent_rot if A is None else G[:, s] @ A[j]
-            cur = np.einsum("tij,j->ti", base, d[0])
-            out[:, j] = rotation_between(cur, u[:, 0]) @ base
-        else:
-            out[:, j] = parent_rot if A is None else G[:, s] @ A[j]
+        base = G[:, jmap[j]] @ A[j]
+        c = _limb_child(j, tg)
+        if c is None:
+            out[:, j] = base
+            continue
+        cur = np.einsum("tij,j->ti", base, _unit(REST_JOINTS[c] - REST_JOINTS[j]))
+        out[:, j] = rotation_between(cur, _unit(P[:, jmap[c]] - P[:, jmap[j]])) @ base
     return out
 
 
-def _looks_like_tpose(P: np.ndarray, jmap: dict[int, int]) -> bool:
-    """True when a single source pose ``(1, J, 3)`` has SMPL's T-pose limb directions (within 30°)."""
-    R = _solve(np.broadcast_to(np.eye(3), P.shape[:2] + (3, 3)), P, {j: jmap[j] for j in (0, 1, 2, 3, 6, 9) if j in jmap}, None)
-    ok = True
-    for a, b in ((16, 18), (17, 19), (1, 4), (2, 5), (18, 20), (19, 21)):
-        if a in jmap and b in jmap:
-            u = _unit(P[0, jmap[b]] - P[0, jmap[a]])
-            d = R[0, 0] @ _unit(REST_JOINTS[b] - REST_JOINTS[a])
-            ok &= float(np.dot(u, d)) > np.cos(np.deg2rad(30))
-    return bool(ok)
+@lru_cache(maxsize=None)
+def rig_bind(rig: str) -> dict[int, np.ndarray] | None:
+    """The calibrated bind ``{smpl_joint: A_j (3, 3)}`` of a rig whose zero-rotation pose is no pose
+    (``udp_edge/data/rig_bind.json``, written by ``python -m export.calibrate_rigs``), or None."""
+    table = json.loads((Path(__file__).parent / "data" / "rig_bind.json").read_text())
+    if rig not in table:
+        return None
+    return {int(j): quaternion_to_matrix(np.asarray(q, float)) for j, q in table[rig]["quat_wxyz"].items()}
 
 
 def retarget(G: np.ndarray, P: np.ndarray, names: list[str], joint_map: dict[int, str | None],
              rest: tuple[np.ndarray, np.ndarray] | None = None, skeleton: Skeleton | None = None,
-             source: str = "<source>", scale_translation: bool = True):
+             source: str = "<source>", scale_translation: bool = True, bind: dict | None = None):
     """Retarget a source motion to SMPL-24.
 
     Args:
         G: ``(T, J, 3, 3)`` source world rotations; P: ``(T, J, 3)`` source world positions, metres, y-up.
         names: source joint names; joint_map: SMPL joint -> source name (or None).
-        rest: optional ``(G_rest (J, 3, 3), P_rest (J, 3))`` zero pose of the source, used as the twist
-            reference when it is a T-pose.
+        rest: optional ``(G_rest (J, 3, 3), P_rest (J, 3))`` zero pose of the source, the twist reference
+            when it is a T-pose or a standing pose (:func:`reference_pose`).
+        bind: the rig's calibrated ``{smpl_joint: A_j}`` (:func:`rig_bind`), used when neither the rest pose
+            nor anything else gives a reference (else the first frame is the reference).
         skeleton: target SMPL skeleton (neutral by default); with ``scale_translation`` the root path is
             scaled by the leg-length ratio so the SMPL body's feet stay planted.
 
@@ -283,10 +370,12 @@ def retarget(G: np.ndarray, P: np.ndarray, names: list[str], joint_map: dict[int
     for j in (0, 1, 2, 4, 5, 16, 17, 18, 19):
         if j not in jmap:
             raise ValueError(f"{source}: joint map must cover SMPL joint {j}")
-    tpose = rest is not None and _looks_like_tpose(rest[1][None], jmap)
-    ref_G, ref_P = (rest[0][None], rest[1][None]) if tpose else (G[:1], P[:1])
-    ref = _solve(ref_G, ref_P, jmap, None, tpose)
-    A = {j: ref_G[0, s].T @ ref[0, j] for j, s in jmap.items()}
+    G_ref, P_ref, kind = reference_pose(G, P, jmap, rest)
+    if kind == "first frame" and bind is not None and all(j in bind for j in jmap):
+        A = {j: bind[j] for j in jmap}  # the rig's calibrated bind, not this take's first frame
+    else:
+        ref = reference_globals(P_ref, jmap)
+        A = {j: G_ref[s].T @ ref[j] for j, s in jmap.items()}
     glob = _solve(G, P, jmap, A)
     local = global_to_local(glob)
     skel = skeleton or Skeleton.neutral()

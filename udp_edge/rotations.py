@@ -278,3 +278,17 @@ def resample_grid(T: int, src_fps: float, dst_fps: float):
     i1 = np.minimum(i0 + 1, T - 1)
     w = np.clip(pos - i0, 0.0, 1.0)
     return pos / src_fps, i0, i1, w
+
+
+def geodesic_median(R: np.ndarray, iters: int = 50, tol_rad: float = 1e-9) -> np.ndarray:
+    """The rotation minimising the summed geodesic angle to ``R (N, ..., 3, 3)`` (Weiszfeld iterations in the
+    tangent space, from the chordal mean) -> ``(..., 3, 3)``; robust to a minority of outliers, unlike a mean."""
+    M = project_to_rotation(R.mean(0))
+    for _ in range(iters):
+        v = matrix_to_axis_angle(np.swapaxes(M, -1, -2)[None] @ R)  # (N, ..., 3)
+        w = 1.0 / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-6)
+        step = (w * v).sum(0) / w.sum(0)
+        M = M @ axis_angle_to_matrix(step)
+        if np.max(np.linalg.norm(step, axis=-1)) < tol_rad:
+            break
+    return M
