@@ -34,7 +34,7 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "OVERALL" in r.stdout and "JPE_cm" in r.stdout
     res = json.loads(j.read_text())
-    keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"}
+    keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "seg_ori_deg", "frames"}
     assert keys <= set(res["overall"]) and "08_01.bvh.xz" in res["clips"]
     assert res["overall"]["frames"] == 139
     assert res["settings"]["guidance_noise"] == "uip" and res["settings"]["prior_std"] == 0.05

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from udp_edge.metrics import combine, pose_metrics, translation_error, uwb_residual_cm
+from udp_edge.metrics import combine, pose_metrics, segment_orientation_deg, translation_error, uwb_residual_cm
 from udp_edge.procedural import generate
 from udp_edge.rotations import axis_angle_to_matrix
 
@@ -46,3 +46,20 @@ def test_uwb_residual_and_combine():
     assert uwb_residual_cm(p, d + 0.01, mask) == pytest.approx(1.0)
     out = combine({"a": {"JPE_cm": 1.0, "frames": 10}, "b": {"JPE_cm": 4.0, "frames": 30}})
     assert out == {"JPE_cm": 3.25, "frames": 40}
+
+
+def test_segment_orientation_error_against_the_tags():
+    """0 for the pose the clean tags came from; a 12° twist of the left forearm is 12° on one of six tags;
+    a missing tag (NaN) is skipped, not counted as 0."""
+    from udp_edge.synthesis import synthesize
+
+    m = generate("walk", seconds=2, seed=3)
+    s = synthesize(m, noise=None)
+    assert segment_orientation_deg(m.local_rot, s.ori) == pytest.approx(0, abs=1e-6)
+    R = m.local_rot.copy()
+    R[:, 18] = R[:, 18] @ axis_angle_to_matrix(np.array([np.deg2rad(12), 0, 0]))
+    assert segment_orientation_deg(R, s.ori) == pytest.approx(12 / 6, abs=1e-6)
+    ori = s.ori.copy()
+    ori[:, 1:] = np.nan  # only the left forearm's tag left
+    assert segment_orientation_deg(R, ori) == pytest.approx(12, abs=1e-6)
+    assert np.isnan(segment_orientation_deg(R, np.full_like(ori, np.nan)))

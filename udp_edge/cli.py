@@ -67,7 +67,7 @@ def _cmd_demo(args) -> int:
 def _cmd_evaluate(args) -> int:
     from tqdm import tqdm
 
-    from .metrics import combine, pose_metrics, uwb_residual_cm
+    from .metrics import combine, pose_metrics, segment_orientation_deg, uwb_residual_cm
     from .poser import Poser
     from .synthesis import synthesize
 
@@ -93,12 +93,13 @@ def _cmd_evaluate(args) -> int:
         for (path, m), s, out in zip(group, sens, outs):
             r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
+            r["seg_ori_deg"] = segment_orientation_deg(out.local_rot, s.ori)
             r["ms_per_frame"] = float(np.mean(out.compute_ms))
             clips[Path(path).name] = r
         bar.update(len(group))
     bar.close()
     overall = combine(clips)
-    cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "frames"]
+    cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "seg_ori_deg", "frames"]
     print(f"{'clip':28s} " + " ".join(f"{c:>14s}" for c in cols))
     for name, r in list(clips.items()) + [("OVERALL", overall)]:
         print(f"{name[:28]:28s} " + " ".join(f"{r[c]:14.3f}" if c != "frames" else f"{r[c]:14d}" for c in cols))

@@ -66,6 +66,21 @@ def uwb_residual_cm(pred_sensors: np.ndarray, dist: np.ndarray, mask: np.ndarray
     return float(np.abs(dh - np.where(m, dist, 0.0))[m].mean() * 100) if m.any() else float("nan")
 
 
+def segment_orientation_deg(pred_rot: np.ndarray, ori: np.ndarray, placement=None) -> float:
+    """Mean angle (deg) between the predicted orientation of each tag's segment and the tag's measured
+    orientation: ``pred_rot (T, 24, 3, 3)`` local rotations, ``ori (T, 6, 3, 3)`` world-from-sensor (NaN where a
+    tag is missing, skipped). With clean synthesized tags the measurement *is* the segment's rotation, so this
+    is how far the pose strays from the six orientations it was given."""
+    from .placement import DEFAULT_PLACEMENT
+
+    G, _ = forward_kinematics(np.asarray(pred_rot, np.float64))
+    pred = (placement or DEFAULT_PLACEMENT).sensor_orientations(G)
+    ok = np.all(np.isfinite(ori), (-1, -2))
+    if not ok.any():
+        return float("nan")
+    return float(np.degrees(angle_between_rotations(pred[ok], np.asarray(ori)[ok])).mean())
+
+
 def combine(clips: dict) -> dict:
     """Frame-weighted mean of per-clip metrics (NaN-aware for TE)."""
     keys = [k for k in next(iter(clips.values())) if k != "frames"]
