@@ -131,3 +131,110 @@ def test_guidance_damping_is_the_noise_variance_over_the_prior():
     want = GN_DAMPING + (UIP_UWB_STD[PAIRS[:, 0], PAIRS[:, 1]] / 0.05) ** 2
     np.testing.assert_allclose(got, want)
     assert got.max() == pytest.approx(GN_DAMPING + (0.09 / 0.05) ** 2)  # the wrist-wrist pair, 9 cm
+
+
+def test_schedule_posterior_and_manifest_round_trip():
+    """The posterior mean is exact where it must be: with x_t = √ᾱ_t x₀ (no noise) it is √ᾱ_{t−1} x₀, and
+    c1, c2 are DDPM's closed forms; T defaults to the paper's 50; the manifest dict carries T, kind, shift and
+    ᾱ, a non-default shift round-trips, and bad manifests are named."""
+    s = Schedule.linear_alpha_bar()
+    assert s.T == 50 and s.alpha_bar.dtype == np.float64 and len(s.alpha_bar) == 50
+    abp = np.concatenate([[1.0], s.alpha_bar[:-1]])
+    np.testing.assert_allclose(s.c1 + s.c2 * np.sqrt(s.alpha_bar), np.sqrt(abp), rtol=1e-12)
+    np.testing.assert_allclose(s.c1, s.beta * np.sqrt(abp) / (1 - s.alpha_bar), rtol=1e-12)
+    np.testing.assert_allclose(s.c2, (1 - abp) * np.sqrt(1 - s.beta) / (1 - s.alpha_bar), rtol=1e-12)
+    d = s.to_dict()
+    assert set(d) == {"T", "kind", "shift", "alpha_bar"} and d["kind"] == "linear_alpha_bar"
+    np.testing.assert_array_equal(d["alpha_bar"], s.alpha_bar)
+    s2 = Schedule.linear_alpha_bar(20, 0.5)
+    back = Schedule.from_dict({"T": 20, "kind": "linear_alpha_bar", "shift": 0.5})
+    np.testing.assert_array_equal(back.alpha_bar, s2.alpha_bar)
+    with pytest.raises(ValueError, match="schedule kind 'cosine': only 'linear_alpha_bar'"):
+        Schedule.from_dict({"T": 50, "kind": "cosine"})
+    with pytest.raises(ValueError, match="^schedule: manifest alpha_bar does not match the formula$"):
+        Schedule.from_dict(dict(d, alpha_bar=list(s.alpha_bar * 1.01)))
+
+
+def test_sampling_steps_exact_values():
+    """q_sample, DDIM and DDPM steps against their formulas, batched over t; one DDIM step is allowed;
+    DDIM to t_prev = 0 lands on ᾱ₀ (not on x̂₀); DDPM adds the mean shift as given and noise only for t > 0."""
+    s = Schedule.linear_alpha_bar(50)
+    rng = np.random.default_rng(5)
+    x0, n = rng.normal(size=(4, 7)), rng.normal(size=(4, 7))
+    t = np.array([0, 3, 17, 49])
+    ab = s.alpha_bar[t][:, None]
+    np.testing.assert_allclose(q_sample(s, x0, t, n), np.sqrt(ab) * x0 + np.sqrt(1 - ab) * n, rtol=1e-12)
+    np.testing.assert_allclose(q_sample(s, x0[0], 17, n[0]), np.sqrt(s.alpha_bar[17]) * x0[0]
+                               + np.sqrt(1 - s.alpha_bar[17]) * n[0], rtol=1e-12)
+    assert ddim_timesteps(50, 1).tolist() == [0]
+    xt = q_sample(s, x0, np.full(4, 10), n)
+    to0 = ddim_step(s, xt, x0, 10, 0)
+    np.testing.assert_allclose(to0, np.sqrt(s.alpha_bar[0]) * x0 + np.sqrt(1 - s.alpha_bar[0]) * n, rtol=1e-9)
+    assert not np.allclose(to0, x0)
+    np.testing.assert_array_equal(ddim_step(s, xt, x0, 10, -1), x0)
+    z = rng.normal(size=(4, 7))
+    shift = rng.normal(size=(4, 7))
+    mu = s.c1[10] * x0 + s.c2[10] * xt
+    np.testing.assert_allclose(ddpm_step(s, xt, x0, 10, z, shift), mu + shift + np.sqrt(s.posterior_var[10]) * z, rtol=1e-12)
+    mu1 = s.c1[1] * x0 + s.c2[1] * xt
+    np.testing.assert_allclose(ddpm_step(s, xt, x0, 1, z), mu1 + np.sqrt(s.posterior_var[1]) * z, rtol=1e-12)
+    np.testing.assert_array_equal(ddpm_step(s, xt, x0, 0, z), s.c1[0] * x0 + s.c2[0] * xt)
+
+
+def _gn_reference(p, d, mask, jac, damping):
+    """The damped Gauss–Newton step written out pair by pair over the valid pairs only (one batch item)."""
+    J = jac.reshape(6, 3, 144).copy()
+    J[..., :6] = 0.0
+    rows, r, lam = [], [], []
+    for k, (i, j) in enumerate(zip(*np.triu_indices(6, 1))):
+        if not (mask[i, j] and np.isfinite(d[i, j])):
+            continue
+        u = (p[i] - p[j]) / np.linalg.norm(p[i] - p[j])
+        rows.append(u @ (J[i] - J[j]))
+        r.append(np.linalg.norm(p[i] - p[j]) - d[i, j])
+        lam.append(np.broadcast_to(damping, (15,))[k])
+    Jv, r = np.array(rows), np.array(r)
+    step = -Jv.T @ np.linalg.solve(Jv @ Jv.T + np.diag(lam), r)
+    return np.concatenate([step, np.zeros(3)])
+
+
+def test_gauss_newton_step_equals_the_written_out_solve_batched():
+    """Batched ``(2, 3, ...)`` inputs with masked and NaN pairs and per-pair damping: each item equals the
+    written-out solve; root orientation (0:6) and translation (144:147) are never moved."""
+    rng = np.random.default_rng(11)
+    B = (2, 3)
+    p = rng.normal(size=B + (6, 3))
+    d = np.linalg.norm(p[..., :, None, :] - p[..., None, :, :], axis=-1) + rng.normal(0, 0.05, B + (6, 6))
+    d = 0.5 * (d + np.swapaxes(d, -1, -2))
+    mask = np.ones(B + (6, 6), bool)
+    mask[0, 1, 0, 3] = mask[0, 1, 3, 0] = False
+    d[1, 2, 2, 5] = d[1, 2, 5, 2] = np.nan
+    jac = rng.normal(size=B + (18, 144))
+    damping = rng.uniform(0.01, 0.2, B + (15,))
+    out = gauss_newton_step(p, d, mask, jac, 147, damping)
+    assert out.shape == B + (147,)
+    for a in range(2):
+        for b in range(3):
+            ref = _gn_reference(p[a, b], d[a, b], mask[a, b], jac[a, b], damping[a, b])
+            np.testing.assert_allclose(out[a, b], ref, rtol=1e-9, atol=1e-12)
+    assert np.all(out[..., :6] == 0) and np.all(out[..., 144:] == 0) and np.abs(out[..., 6:144]).min() > 0
+
+
+def test_distance_loss_and_guidance_gradient_batched():
+    """Per-item loss over (B, S) batches equals each item alone, and the x₀ gradient keeps the batch shape."""
+    rng = np.random.default_rng(12)
+    p = rng.normal(size=(2, 3, 6, 3))
+    d = np.abs(rng.normal(1, 0.2, (2, 3, 6, 6)))
+    d = 0.5 * (d + np.swapaxes(d, -1, -2))
+    mask = np.ones((2, 3, 6, 6), bool)
+    eps, gp = distance_loss_grad(p, d, mask)
+    assert eps.shape == (2, 3) and gp.shape == (2, 3, 6, 3)
+    for a in range(2):
+        for b in range(3):
+            e1, g1 = distance_loss_grad(p[a, b], d[a, b], mask[a, b])
+            assert eps[a, b] == pytest.approx(float(e1), rel=1e-12)
+            np.testing.assert_allclose(gp[a, b], g1, rtol=1e-12)
+    jac = rng.normal(size=(2, 3, 18, 144))
+    g = guidance_gradient(jac, gp, 147)
+    assert g.shape == (2, 3, 147)
+    np.testing.assert_allclose(g[1, 2], guidance_gradient(jac[1, 2], gp[1, 2], 147), rtol=1e-12)

@@ -73,3 +73,16 @@ def test_stream_reads_tags_that_report_enu(tmp_path):
     assert out["enu"].shape == out["ref"].shape
     assert np.abs(rel(out["enu"]) - rel(out["ref"])).max() < 0.02
     assert np.linalg.norm(rel(out["wrong"]) - rel(out["ref"]), axis=-1).mean() > 0.05
+
+
+def test_converters_always_return_float64():
+    """float32 fusion-chip output and integer axes come back as float64 (the SDK's dtype), values intact."""
+    from udp_edge.frames import rotations_from_sdk, rotations_to_sdk, vectors_from_sdk, vectors_to_sdk
+
+    v32 = np.array([[0.25, -1.5, 2.0]], np.float32)
+    R32 = np.eye(3, dtype=np.float32)[None]
+    for frame in ("enu", "ned"):
+        for f, x in ((vectors_to_sdk, v32), (vectors_from_sdk, v32), (rotations_to_sdk, R32), (rotations_from_sdk, R32)):
+            out = f(x, frame)
+            assert out.dtype == np.float64, (f.__name__, frame)
+        np.testing.assert_array_equal(vectors_from_sdk(vectors_to_sdk(np.array([[1, 0, 0]]), frame), frame), [[1.0, 0, 0]])

@@ -96,3 +96,94 @@ def test_noisy_distances_give_nearby_layout(seq):
     r = spatial_layout(noisy.dist, noisy.mask)
     assert np.all(np.isfinite(r.resolved))
     assert np.median(layout_error_up_to_rigid(r.resolved, seq.positions)) < 0.25
+
+
+def test_canonical_layouts_threads_equal_one_thread(seq):
+    """Split over threads (long inputs only) gives exactly the single-thread layouts and validity."""
+    from udp_edge.layout import canonical_layouts
+
+    D = np.concatenate([seq.dist] * 4)[:2100]
+    a, va = canonical_layouts(D, threads=1)
+    b, vb = canonical_layouts(D, threads=2)
+    c, vc = normalize_layout(classical_mds(D))
+    np.testing.assert_array_equal(a, b), np.testing.assert_array_equal(va, vb)
+    np.testing.assert_array_equal(a, c), np.testing.assert_array_equal(va, vc)
+
+
+def test_layout_state_and_forward_fill_start_from_what_they_are_given():
+    from udp_edge.layout import default_rest_distances, forward_fill
+
+    rest = default_rest_distances() * 1.1
+    st = LayoutState.initial(rest)
+    np.testing.assert_array_equal(st.last_dist, rest)
+    assert st.parity == 0 and st.started is False
+    np.testing.assert_allclose(st.last_layout, normalize_layout(classical_mds(rest))[0])
+    # a value missing at the first frame takes the initial, later ones the last valid (per column)
+    v = np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    ok = np.array([[False, True], [True, False], [False, False]])
+    np.testing.assert_array_equal(forward_fill(v, ok, np.array([9.0, 8.0])), [[9.0, 2.0], [3.0, 2.0], [3.0, 2.0]])
+
+
+def test_reflections_are_tracked_causally_and_across_calls(seq):
+    """Over a 10 s sequence eigh's sign makes some frames mirror images of their neighbours: every resolved
+    frame is the one of itself and its mirror nearer the previous resolved frame, which the unresolved
+    sequence is not; the first
+    frame of a fresh stream is MDS's own (no flip); chunks of 7 frames carrying the state give exactly the
+    whole sequence's result."""
+    r = spatial_layout(seq.dist, seq.mask)
+    norm, _ = normalize_layout(classical_mds(seq.dist))
+    np.testing.assert_array_equal(r.resolved[0], norm[0])
+    np.testing.assert_array_equal(r.mirrored, r.resolved * [1.0, 1.0, -1.0])
+    flipped = np.abs(r.resolved - norm).max((-1, -2)) > 1e-9
+    assert 0 < flipped.sum() < len(flipped)  # both parities occur
+    # each frame is the one of {itself, its mirror} nearer its resolved predecessor
+    M = np.array([1.0, 1.0, -1.0])
+    same = np.linalg.norm(r.resolved[1:] - r.resolved[:-1], axis=-1).sum(-1)
+    mirror = np.linalg.norm(r.resolved[1:] - r.resolved[:-1] * M, axis=-1).sum(-1)
+    assert np.all(same <= mirror + 1e-12)
+    assert np.any(np.linalg.norm(norm[1:] - norm[:-1], axis=-1).sum(-1) > np.linalg.norm(norm[1:] - norm[:-1] * M, axis=-1).sum(-1))
+    st, parts = None, []
+    for i in range(0, len(seq.dist), 7):
+        part = spatial_layout(seq.dist[i : i + 7], seq.mask[i : i + 7], st)
+        st = part.state
+        parts.append(part.resolved)
+    np.testing.assert_array_equal(np.concatenate(parts), r.resolved)
+
+
+def test_pairs_are_symmetric_and_impossible_ones_are_missing():
+    """A pair counts only when both directions are valid; the two directions are averaged; a negative
+    distance is missing like NaN (the previous value holds, the frame is marked completed)."""
+    from udp_edge.layout import default_rest_distances
+
+    rest = default_rest_distances()
+    d = np.repeat(rest[None], 4, 0).copy()
+    d[1, 0, 1], d[1, 1, 0] = rest[0, 1] + 0.02, rest[0, 1] + 0.04  # asymmetric: the mean
+    mask = np.ones((4, 6, 6), bool)
+    mask[2, 0, 2] = False  # one direction masked: the pair is unusable
+    d[3, 1, 3] = d[3, 3, 1] = -0.5  # impossible
+    r = spatial_layout(d, mask)
+    assert r.dist[1, 0, 1] == pytest.approx(rest[0, 1] + 0.03) and r.dist[1, 1, 0] == pytest.approx(rest[0, 1] + 0.03)
+    assert r.dist[2, 0, 2] == pytest.approx(rest[0, 2]) and r.dist[2, 2, 0] == pytest.approx(rest[0, 2])
+    assert r.dist[3, 1, 3] == pytest.approx(rest[1, 3])
+    assert r.completed.tolist() == [False, False, True, True]
+    # an empty chunk leaves the state as it was
+    st = r.state
+    empty = spatial_layout(np.zeros((0, 6, 6)), np.zeros((0, 6, 6), bool), st)
+    assert empty.state is st and empty.resolved.shape == (0, 6, 3)
+
+
+def test_normalize_and_rigid_error_per_frame_in_a_batch(seq):
+    """One bad frame (NaN, or the head on the root) is invalid alone and comes out as zeros, not NaN;
+    the rigid-motion error is per frame."""
+    X = classical_mds(seq.dist[:5]).copy()
+    X[2, 0] = np.nan
+    X[3, 4] = X[3, 5]  # head on the root
+    out, valid = normalize_layout(X)
+    assert valid.tolist() == [True, True, False, False, True]
+    assert np.isfinite(out).all() and np.all(out[2][~np.isfinite(X[2])] == 0)
+    A = seq.positions[:5]
+    B = A.copy()
+    B[1, 2] += [0.0, 0.03, 0.0]
+    err = layout_error_up_to_rigid(A, B)
+    assert err.shape == (5,) and err[0] == pytest.approx(0, abs=1e-9) and 0.01 < err[1] < 0.03
+    np.testing.assert_allclose(err, [float(layout_error_up_to_rigid(A[i], B[i])) for i in range(5)])
