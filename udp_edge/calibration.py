@@ -140,3 +140,92 @@ def calibrate(acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarr
     if not 0.6 < scale < 1.4:
         raise CalibrationError(f"calibration distances imply a body scale of {scale:.2f}; is the pose really a {pose}?")
     return Calibration(H, M, x[1:], scale, pose, resid)
+
+
+def _still_mean(ori: np.ndarray) -> np.ndarray:
+    """Chordal mean ``(6, 3, 3)`` of ``(T, 6, 3, 3)`` tag orientations over the frames each tag is finite in."""
+    out = np.empty((NUM_SENSORS, 3, 3))
+    for s in range(NUM_SENSORS):
+        ok = np.all(np.isfinite(ori[:, s]), (-1, -2))
+        if not ok.any():
+            raise CalibrationError(f"reset: tag {DEFAULT_PLACEMENT.names[s]} sent no orientation in the last frames")
+        out[s] = project_to_rotation(ori[ok, s].mean(0))
+    return out
+
+
+class LiveCalibration:
+    """One person's calibration during a session, and the resets SlimeVR users know, without restarting.
+
+    Applies the current :class:`Calibration` (None: identity mounting and heading, no biases, scale 1) to each
+    frame of raw readings, and keeps the last ``keep_s`` seconds of them so a reset can re-estimate from what
+    the person just did:
+
+    * :meth:`reset_heading`: the person faces forward (any pose): the heading ``H`` becomes the pelvis
+      segment's current yaw; mounting, biases and scale stay.
+    * :meth:`reset_mounting`: the person stands in the calibration ``pose``: each tag's mounting ``M_s`` is
+      re-estimated under the current heading; heading, biases and scale stay.
+    * :meth:`reset_full`: the person stands still in ``pose``: everything (:func:`calibrate`) is re-estimated.
+
+    Each reset returns the new calibration and, with ``path``, saves it there (the file ``--calibration``
+    reads). Not thread-safe: call the resets from the thread that feeds the stream (``udp-edge stream`` queues
+    the page's and the control port's requests and runs them between frames).
+    """
+
+    def __init__(self, calibration: Calibration | None = None, pose: str = "tpose", keep_s: float = 3.0,
+                 fps: float = 60.0, path=None):
+        pose_rotations(pose)  # checks the name
+        self.pose, self.path = pose, path
+        self.calibration = calibration or Calibration(np.eye(3), np.broadcast_to(np.eye(3), (6, 3, 3)).copy(),
+                                                      np.zeros(NUM_SENSORS), 1.0, pose, 0.0)
+        from collections import deque
+
+        self._raw: deque = deque(maxlen=max(1, int(round(keep_s * fps))))
+        self.fps = float(fps)
+        self.resets: list[str] = []  # what was reset, in order
+
+    def apply(self, acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask=None):
+        """One frame's raw ``acc (6, 3)``, ``ori (6, 3, 3)``, ``dist (6, 6)`` -> calibrated, remembered for resets."""
+        self._raw.append((np.array(acc, float), np.array(ori, float), np.array(dist, float),
+                          None if mask is None else np.array(mask, bool)))
+        return self.calibration.apply(acc, ori, dist)
+
+    def _recent(self, seconds: float):
+        n = min(len(self._raw), max(1, int(round(seconds * self.fps))))
+        if n < 1 or not self._raw:
+            raise CalibrationError("reset: no frames yet")
+        rows = list(self._raw)[-n:]
+        acc, ori, dist = (np.stack([r[k] for r in rows]) for k in range(3))
+        mask = None if any(r[3] is None for r in rows) else np.stack([r[3] for r in rows])
+        return acc, ori, dist, mask
+
+    def _done(self, what: str, cal: Calibration) -> Calibration:
+        self.calibration = cal
+        self.resets.append(what)
+        if self.path is not None:
+            cal.save(self.path)
+        return cal
+
+    def reset_heading(self, seconds: float = 0.25) -> Calibration:
+        """Facing forward now: the pelvis segment's yaw over the last ``seconds`` becomes the heading."""
+        from dataclasses import replace
+
+        _, ori, _, _ = self._recent(seconds)
+        R = _still_mean(ori)[ROOT] @ self.calibration.mounting[ROOT].T  # world-from-pelvis segment
+        return self._done("heading", replace(self.calibration, heading=_yaw(R)))
+
+    def reset_mounting(self, pose: str | None = None, seconds: float = 1.0) -> Calibration:
+        """Standing in ``pose`` (the calibration pose by default) for the last ``seconds``: new mountings."""
+        from dataclasses import replace
+
+        pose = pose or self.pose
+        _, ori, _, _ = self._recent(seconds)
+        G, _ = forward_kinematics(pose_rotations(pose), np.zeros(3), REST_OFFSETS)
+        G_s = DEFAULT_PLACEMENT.sensor_orientations(G)
+        M = np.swapaxes(G_s, -1, -2) @ self.calibration.heading.T @ _still_mean(ori)
+        return self._done("mounting", replace(self.calibration, mounting=M, pose=pose))
+
+    def reset_full(self, pose: str | None = None, seconds: float = 1.0) -> Calibration:
+        """Standing still in ``pose`` for the last ``seconds`` (at least 0.5 s): heading, mountings, UWB biases
+        and body scale re-estimated (:func:`calibrate`)."""
+        acc, ori, dist, mask = self._recent(seconds)
+        return self._done("full", calibrate(acc, ori, dist, mask, pose=pose or self.pose))

@@ -344,7 +344,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
-    s.add_argument("--calibration", default=None, help='calibration JSON from udp-edge calibrate (mounting, heading, UWB biases, body scale)')
+    s.add_argument("--calibration", default=None, help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
+                   'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
+                   'uncalibrated, the first reset creates it)')
+    s.add_argument("--reset-pose", choices=["tpose", "npose"], default="tpose",
+                   help="the pose held for a mounting or full reset")
+    s.add_argument("--control", nargs="?", const="127.0.0.1:9451", default=None, metavar="HOST:PORT",
+                   help="OSC control port for resets: /udp_edge/reset/heading, /udp_edge/reset/mounting, "
+                   "/udp_edge/reset/full (default 127.0.0.1:9451 when given without a value)")
     s.add_argument("--tag-frame", choices=("sdk", "enu", "ned"), default="sdk",
                    help="world frame of the tags' orientations and accelerations: sdk (y up, the protocol's), or "
                    "enu / ned (z up / down) from a hub that passes its IMU fusion's output on unconverted")

@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 
+from .calibration import LiveCalibration
 from .pose import Pose
 from .poser import Poser, SensorFrame, _prepare_streams, _sample_streams
 
@@ -41,6 +42,8 @@ class PoseModel:
         """A new person's stream (its own state, the model's sessions); ``scale``: this body's size."""
         s = copy.copy(self._template)
         s.seed, s._worker = int(seed), None
+        # a person's own calibration and the frames its resets use, not the template's
+        s.calibration = LiveCalibration(copy.deepcopy(self._template.calibration.calibration), fps=s.fps)
         if scale is not None:
             s._set_scale(scale)
         s.reset()

@@ -94,7 +94,7 @@ class Poser:
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
-                 prior_std: float | None = None, prefetch: bool = True):
+                 prior_std: float | None = None, prefetch: bool = True, calibration=None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -132,6 +132,9 @@ class Poser:
         # returned the segment's last pose, in the time before the next frame arrives (live use only).
         self.prefetch = bool(prefetch)
         self._worker = None
+        self.calibration = _live_calibration(calibration, fps)
+        if calibration is not None and scale == 1.0:
+            self._set_scale(self.calibration.calibration.scale)
         self.reset()
 
     def _set_scale(self, scale: float) -> None:
@@ -151,7 +154,7 @@ class Poser:
              guidance_start: int | None = None, uwb_noise=None, prior_std: float | None = None, seed: int = 0,
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
-             frame_threads: int = 1) -> "Poser":
+             frame_threads: int = 1, calibration=None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -175,11 +178,16 @@ class Poser:
         ``'int8'`` runs the 8-bit per-frame graphs (fastest streaming), ``'fp32'`` the float32 sequence
         graphs (fastest :meth:`estimate_batch`); their poses differ by the quantization (~2 mm), while
         ``push`` and ``estimate`` of one Poser always agree.
+
+        ``calibration``: this person's :class:`~udp_edge.calibration.Calibration` (or a path to its JSON, or a
+        :class:`~udp_edge.calibration.LiveCalibration`), applied to every frame before the model; its body
+        scale is used unless ``scale`` is given. The resets (:meth:`reset_heading`, :meth:`reset_mounting`,
+        :meth:`reset_full`) work with or without one.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
-                   prior_std=prior_std, prefetch=prefetch)
+                   prior_std=prior_std, prefetch=prefetch, calibration=calibration)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -205,6 +213,22 @@ class Poser:
 
     # ------------------------------------------------------------------------------------ public API
 
+    def reset_heading(self, seconds: float = 0.25):
+        """Heading (yaw) reset: the person faces forward now. Returns the new calibration (saved to its file
+        when the stream has one); mounting, UWB biases and body scale stay."""
+        return self.calibration.reset_heading(seconds)
+
+    def reset_mounting(self, pose: str | None = None, seconds: float = 1.0):
+        """Mounting reset: the person has stood in the calibration ``pose`` for the last ``seconds``."""
+        return self.calibration.reset_mounting(pose, seconds)
+
+    def reset_full(self, pose: str | None = None, seconds: float = 1.0):
+        """Full reset: the person has stood still in ``pose`` for the last ``seconds``: heading, mountings, UWB
+        biases and body scale re-estimated; the stream goes on with the new body scale."""
+        cal = self.calibration.reset_full(pose, seconds)
+        self._set_scale(cal.scale)
+        return cal
+
     def push(self, frame: SensorFrame) -> Pose | None:
         """Feed one frame; returns its pose (never raises on missing or NaN readings).
 
@@ -223,6 +247,8 @@ class Poser:
         """A pushed frame checked, its timestamp, and the stream re-primed after a gap."""
         st = self._st
         frame = _check_frame(frame, st.last_t)
+        acc, ori, dist = self.calibration.apply(frame.acc, frame.ori, frame.dist, frame.mask)
+        frame = SensorFrame(acc, ori, dist, frame.mask, frame.t)
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
             drained = self._reprime()
@@ -257,6 +283,7 @@ class Poser:
         Continues the current stream (call :meth:`reset` first for a new recording).
         """
         acc, ori, dist = _check_recording(acc, ori, dist, "estimate")
+        acc, ori, dist = self.calibration.calibration.apply(acc, ori, dist)
         T = acc.shape[0]
         if T == 0:
             raise ValueError("estimate: the recording holds no frames (T = 0)")
@@ -322,6 +349,7 @@ class Poser:
             streams.append(p)
         if self._fused is None:  # no batched sampler: one recording after another
             return [p.estimate(*r) for p, r in zip(streams, recs)]
+        recs = [(*self.calibration.calibration.apply(a, o, d), m) for a, o, d, m in recs]  # as estimate does
         lengths = np.array([len(r[0]) for r in recs])
         parts: list[list[PoseSequence]] = [[] for _ in recs]
         pos = 0
@@ -614,6 +642,17 @@ def _prepare_streams(posers: list, inputs: list, ts) -> list:
         out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts_of[j],
                           pm, dp, rejected))
     return out
+
+
+def _live_calibration(calibration, fps: float):
+    """A stream's :class:`~udp_edge.calibration.LiveCalibration` from None, a Calibration, a path or one."""
+    from .calibration import Calibration, LiveCalibration
+
+    if isinstance(calibration, LiveCalibration):
+        return calibration
+    if calibration is None or isinstance(calibration, Calibration):
+        return LiveCalibration(calibration, fps=fps)
+    return LiveCalibration(Calibration.load(calibration), fps=fps, path=calibration)
 
 
 def _uwb_sigma(noise) -> np.ndarray | None:

@@ -13,6 +13,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import numpy as np
 
@@ -79,6 +80,66 @@ class Status:
         if self.rejected:
             parts.append(f"impossible readings {self.rejected}")
         return " | ".join(parts)
+
+
+class ResetQueue:
+    """Reset requests from other threads (the web page, the OSC control port), run by the stream's own
+    thread between frames: a stream is used by one thread at a time."""
+
+    KINDS = ("heading", "mounting", "full")
+
+    def __init__(self, poser):
+        import queue
+
+        self.poser, self._q = poser, queue.SimpleQueue()
+        self.done: list[str] = []
+
+    def request(self, kind: str) -> None:
+        if kind not in self.KINDS:
+            raise ValueError(f"reset {kind!r}: expected one of {', '.join(self.KINDS)}")
+        self._q.put(kind)
+
+    def run(self) -> list[str]:
+        """Run what was requested; one line per reset for the status output."""
+        from .calibration import CalibrationError
+
+        out = []
+        while not self._q.empty():
+            kind = self._q.get()
+            try:
+                cal = getattr(self.poser, f"reset_{kind}")()
+            except CalibrationError as e:
+                out.append(f"{kind} reset failed: {e}")
+                continue
+            self.done.append(kind)
+            where = f", saved to {self.poser.calibration.path}" if self.poser.calibration.path else ""
+            out.append(f"{kind} reset: heading {np.degrees(np.arctan2(cal.heading[0, 2], cal.heading[0, 0])):+.1f}°, "
+                       f"body scale {cal.scale:.3f}{where}")
+        return out
+
+
+class ControlServer:
+    """OSC control port (python-osc, loopback by default): ``/udp_edge/reset/heading``, ``…/mounting``,
+    ``…/full`` (no arguments) queue a reset."""
+
+    ADDRESSES = tuple(f"/udp_edge/reset/{k}" for k in ResetQueue.KINDS)
+
+    def __init__(self, host: str, port: int, resets: ResetQueue):
+        from pythonosc.dispatcher import Dispatcher
+        from pythonosc.osc_server import BlockingOSCUDPServer
+
+        d = Dispatcher()
+        for kind in ResetQueue.KINDS:
+            d.map(f"/udp_edge/reset/{kind}", lambda _addr, *_a, k=kind: resets.request(k))
+        self.server = BlockingOSCUDPServer((host, port), d)
+        self.address = self.server.server_address[:2]
+        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
+                                        name="udp-edge-control")
+        self._thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
 
 
 class _Sink:
@@ -182,7 +243,8 @@ class StreamConfig(TagInput):
     ``npz`` (AMASS, checkpointed every ``npz_checkpoint_s``), ``bvh`` (``bvh_units`` ``m``/``cm``, ``bvh_names``
     ``smpl``/``mixamo``), ``vmc`` and ``vrchat`` (``HOST:PORT``), ``record`` (raw capture; an existing file
     needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
-    ``uwb_noise``, ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``). Ending: ``seconds`` or
+    ``uwb_noise``, ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
+    Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT``. Ending: ``seconds`` or
     ``frames`` of input, ``exit_on_idle`` seconds without packets; ``quiet``: no live status line."""
 
     jsonl: str | None = None
@@ -202,6 +264,8 @@ class StreamConfig(TagInput):
     uwb_noise: str | None = None
     smoothing: str | None = None
     calibration: str | None = None
+    reset_pose: str = "tpose"
+    control: str | None = None
     seconds: float | None = None
     frames: int | None = None
     exit_on_idle: float | None = None
@@ -313,13 +377,16 @@ def run_stream(args: StreamConfig) -> int:
         _positive(args, name)
     _positive(args, "frames", integer=True)
     _check_outputs(args)
-    cal = None
-    if args.calibration:
-        from .calibration import Calibration
+    from .calibration import Calibration, LiveCalibration
 
-        cal = Calibration.load(args.calibration)
+    cal_path = Path(args.calibration) if args.calibration else None
+    # An existing calibration file is read and every reset writes it back; a missing one is created by the
+    # first reset (the session starts uncalibrated).
+    cal = Calibration.load(cal_path) if cal_path is not None and cal_path.exists() else None
+    live_cal = LiveCalibration(cal, pose=args.reset_pose, path=cal_path)
     poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
-                       scale=cal.scale if cal else 1.0, uwb_noise=args.uwb_noise)
+                       uwb_noise=args.uwb_noise, calibration=live_cal)
+    resets = ResetQueue(poser)
     live = []
     if args.vmc:
         live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
@@ -343,6 +410,10 @@ def run_stream(args: StreamConfig) -> int:
     sinks += [_Sink(flag, sender, status) for flag, sender in live]
     if not sinks and not args.record:
         status.say("no output given (--jsonl, --npz, --bvh, --vmc, --vrchat or --record): poses are computed and dropped")
+    control = None
+    if args.control:
+        control = ControlServer(*parse_hostport(args.control, "--control"), resets)
+        status.say(f"resets on OSC {control.address[0]}:{control.address[1]} ({', '.join(ControlServer.ADDRESSES)})")
     if isinstance(source, UdpSource) and not args.quiet:
         host, port = source.address
         status.say(f"waiting for tag packets on UDP {host}:{port}")
@@ -368,8 +439,9 @@ def run_stream(args: StreamConfig) -> int:
         nonlocal n
         for f in frames:
             acc, ori = (f.acc, f.ori) if C is None else (f.acc @ C.T, C @ f.ori)
-            acc, ori, dist = cal.apply(acc, ori, f.dist) if cal else (acc, ori, f.dist)
-            pose = poser.push(SensorFrame(acc, ori, dist, f.mask, f.t))
+            pose = poser.push(SensorFrame(acc, ori, f.dist, f.mask, f.t))
+            for msg in resets.run():  # requests from the page or the control port, between frames
+                status.say(msg)
             n += 1
             if pose is not None:
                 emit(pose)
@@ -403,6 +475,8 @@ def run_stream(args: StreamConfig) -> int:
             finally:
                 ok = [o.close() for o in sinks]
                 ing.close()
+                if control is not None:
+                    control.close()
                 if status.enabled:
                     sys.stderr.write("\n")
     if code:
@@ -420,4 +494,4 @@ def run_stream(args: StreamConfig) -> int:
 
 
 __all__ = ["StreamConfig", "CalibrateConfig", "TagInput", "run_stream", "run_calibrate", "open_source", "replay_speed",
-           "parse_hostport", "Status"]
+           "parse_hostport", "Status", "ResetQueue", "ControlServer"]
