@@ -6,7 +6,7 @@ frame: right-handed, y up (:mod:`udp_edge.frames`); tags in the order lw, rw, lk
 """
 from . import frames
 from .bvh import write_bvh
-from .calibration import Calibration, calibrate
+from .calibration import Calibration, LiveCalibration, calibrate
 from .demo import SAMPLE_MOTION
 from .ingest import Ingest, ReplaySource, SerialSource, Source, UdpSource
 from .metrics import pose_metrics
@@ -32,7 +32,7 @@ __all__ = [
     "Placement", "DEFAULT_PLACEMENT", "frames",
     # tags: live input, recordings, simulation, calibration
     "Ingest", "Source", "SerialSource", "UdpSource", "ReplaySource", "CaptureReader", "write_simulated_capture",
-    "SimConfig", "simulate_bytes", "synthesize", "SensorSequence", "generate", "SAMPLE_MOTION", "Calibration",
+    "SimConfig", "simulate_bytes", "synthesize", "SensorSequence", "generate", "SAMPLE_MOTION", "Calibration", "LiveCalibration",
     "calibrate",
     # outputs and streaming
     "JsonlWriter", "NpzWriter", "BvhWriter", "VmcSender", "VrchatSender", "StreamConfig", "run_stream",

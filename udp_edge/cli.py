@@ -229,7 +229,7 @@ class _Fmt(argparse.RawDescriptionHelpFormatter):
 _EXAMPLES = {'info': 'udp-edge info\n  udp-edge info --json --model my_model',
     'demo': 'udp-edge demo --out demo_out\n  udp-edge demo --out d --uwb-noise clean --no-render',
     'evaluate': 'udp-edge evaluate ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz\n  udp-edge evaluate clips/*.bvh.xz --uwb-noise uip --json eval.json',
-    'stream': 'udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539\n  udp-edge stream --udp 127.0.0.1:9450 --record take.udpcap --jsonl poses.jsonl --exit-on-idle 5\n  udp-edge stream --replay take.udpcap --bvh take.bvh --npz take.npz',
+    'stream': 'udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539\n  udp-edge stream --port /dev/ttyUSB0 --web --control --calibration calib.json   # live page, resets\n  udp-edge stream --udp 127.0.0.1:9450 --record take.udpcap --jsonl poses.jsonl --exit-on-idle 5\n  udp-edge stream --replay take.udpcap --bvh take.bvh --npz take.npz',
     'calibrate': 'udp-edge calibrate --port /dev/ttyUSB0 --pose tpose --seconds 3 --out calib.json',
     'bench': 'udp-edge bench --frames 300\n  udp-edge bench --targets-only --json bench.json',
     'render': 'udp-edge render ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz --out walk.gif --seconds 3',
@@ -352,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--control", nargs="?", const="127.0.0.1:9451", default=None, metavar="HOST:PORT",
                    help="OSC control port for resets: /udp_edge/reset/heading, /udp_edge/reset/mounting, "
                    "/udp_edge/reset/full (default 127.0.0.1:9451 when given without a value)")
+    s.add_argument("--web", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
+                   help="serve the live view (skeleton, tags' figures, reset buttons; /status.json) on HOST:PORT "
+                   "(default 127.0.0.1:8765 when given without a value); needs the web extra")
     s.add_argument("--tag-frame", choices=("sdk", "enu", "ned"), default="sdk",
                    help="world frame of the tags' orientations and accelerations: sdk (y up, the protocol's), or "
                    "enu / ned (z up / down) from a hub that passes its IMU fusion's output on unconverted")

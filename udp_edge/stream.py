@@ -41,9 +41,60 @@ class Status:
         self.frames = 0
         self.ms: deque[float] = deque(maxlen=300)  # bounded: a long session must not grow
         self.rejected = 0
+        self.pose_times: deque[float] = deque(maxlen=240)  # when the last poses came out (rate)
+        self.masks: deque[np.ndarray] = deque(maxlen=120)  # the last 2 s of valid pairs (pair quality)
+        self.tag_age = np.full(6, np.inf)  # of the newest frame
+        self._rx: deque[tuple[float, dict]] = deque(maxlen=64)  # (time, packets per tag id): packet rates
+        self.resets: list[str] = []
+
+    def observe(self, frame) -> None:
+        """An assembled input frame: its pair mask and tags' ages feed the figures."""
+        self.masks.append(np.asarray(frame.mask, bool))
+        self.tag_age = np.asarray(frame.tag_age, float)
+
+    def figures(self) -> dict:
+        """The live figures (the web page and ``/status.json``): pose rate and compute time, per tag packets,
+        packet rate, loss, last seen and battery, per UWB pair the share of valid frames in the last 2 s."""
+        from .placement import DEFAULT_PLACEMENT
+
+        ing, now = self.ing, time.monotonic()
+        st, ast = ing.decoder.stats, ing.assembler.stats
+        counts = {t: c.received for t, c in list(st.tags.items())}
+        self._rx.append((now, counts))
+        t_old, old = next(((t, c) for t, c in self._rx if now - t <= 2.0), self._rx[0])
+        roles = dict(ing.assembler.roles)  # tag id -> sensor index
+        ms = np.array(self.ms) if self.ms else None
+        pt = list(self.pose_times)
+        rate = (len(pt) - 1) / (pt[-1] - pt[0]) if len(pt) > 1 and pt[-1] > pt[0] else None
+        names = DEFAULT_PLACEMENT.names
+        tags = []
+        for k in range(6):
+            tid = next((t for t, v in roles.items() if v == k), None)
+            c = st.tags.get(tid) if tid is not None else None
+            got, lost = (c.received, c.lost) if c is not None else (0, 0)
+            dt = now - t_old
+            tags.append({"tag": names[k], "id": tid, "packets": got, "lost": lost,
+                         "loss_pct": round(100.0 * lost / (got + lost), 2) if got + lost else None,
+                         "rate_hz": round((got - old.get(tid, 0)) / dt, 2) if dt > 0.2 and tid is not None else None,
+                         "last_seen_s": round(float(self.tag_age[k]), 3) if np.isfinite(self.tag_age[k]) else None,
+                         "battery_pct": ast.battery_pct.get(k)})
+        pairs = []
+        if self.masks:
+            valid = np.mean(np.stack(self.masks), 0)
+            for a in range(6):
+                for b in range(a + 1, 6):
+                    pairs.append({"a": names[a], "b": names[b], "valid_pct": round(100.0 * float(valid[a, b]), 1)})
+        p50 = None if ms is None else round(float(np.percentile(ms, 50)), 3)
+        return {"frames": self.frames, "pose_rate_hz": None if rate is None else round(rate, 2),
+                "compute_ms_p50": p50, "compute_ms_p99": None if ms is None else round(float(np.percentile(ms, 99)), 3),
+                # a frame waits for its packets for the assembler's latency, then the Poser computes it
+                "latency_ms": None if p50 is None else round(1e3 * ing.assembler.latency_s + p50, 1),
+                "tags": tags, "pairs": pairs, "bad_crc": st.bad_crc, "bad_frames": st.bad_frames,
+                "stale_pair_frames": ast.stale_pair_frames, "rejected_readings": self.rejected, "resets": list(self.resets)}
 
     def update(self, pose) -> None:
         self.frames += 1
+        self.pose_times.append(time.monotonic())
         self.ms.append(pose.compute_ms)
         self.rejected += int(pose.quality.rejected_readings)
         now = time.monotonic()
@@ -244,7 +295,8 @@ class StreamConfig(TagInput):
     ``smpl``/``mixamo``), ``vmc`` and ``vrchat`` (``HOST:PORT``), ``record`` (raw capture; an existing file
     needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
     ``uwb_noise``, ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
-    Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT``. Ending: ``seconds`` or
+    Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT`` and from the
+    live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). Ending: ``seconds`` or
     ``frames`` of input, ``exit_on_idle`` seconds without packets; ``quiet``: no live status line."""
 
     jsonl: str | None = None
@@ -266,6 +318,7 @@ class StreamConfig(TagInput):
     calibration: str | None = None
     reset_pose: str = "tpose"
     control: str | None = None
+    web: str | None = None
     seconds: float | None = None
     frames: int | None = None
     exit_on_idle: float | None = None
@@ -410,6 +463,12 @@ def run_stream(args: StreamConfig) -> int:
     sinks += [_Sink(flag, sender, status) for flag, sender in live]
     if not sinks and not args.record:
         status.say("no output given (--jsonl, --npz, --bvh, --vmc, --vrchat or --record): poses are computed and dropped")
+    web = None
+    if args.web:
+        from .web import WebView
+
+        web = WebView(*parse_hostport(args.web, "--web"), on_reset=resets.request)
+        status.say(f"live view on http://{web.address[0]}:{web.address[1]}/ (figures: /status.json)")
     control = None
     if args.control:
         control = ControlServer(*parse_hostport(args.control, "--control"), resets)
@@ -424,6 +483,8 @@ def run_stream(args: StreamConfig) -> int:
     code = 0
     sig = _Signals()
 
+    last_pub = [0.0]
+
     def emit(pose):
         sig.hold()
         try:
@@ -432,6 +493,10 @@ def run_stream(args: StreamConfig) -> int:
         finally:
             sig.release()
         status.update(pose)
+        now = time.monotonic()
+        if web is not None and now - last_pub[0] >= 1.0 / 30:  # the page draws at up to 30 Hz
+            last_pub[0] = now
+            web.publish(pose.joints, status.figures())
 
     C = tag_frame_matrix(args.tag_frame)
 
@@ -440,8 +505,10 @@ def run_stream(args: StreamConfig) -> int:
         for f in frames:
             acc, ori = (f.acc, f.ori) if C is None else (f.acc @ C.T, C @ f.ori)
             pose = poser.push(SensorFrame(acc, ori, f.dist, f.mask, f.t))
+            status.observe(f)
             for msg in resets.run():  # requests from the page or the control port, between frames
                 status.say(msg)
+                status.resets = list(resets.done)
             n += 1
             if pose is not None:
                 emit(pose)
@@ -477,6 +544,8 @@ def run_stream(args: StreamConfig) -> int:
                 ing.close()
                 if control is not None:
                     control.close()
+                if web is not None:
+                    web.close()
                 if status.enabled:
                     sys.stderr.write("\n")
     if code:

@@ -1,0 +1,145 @@
+"""The live web view (``udp-edge stream --web``) in a real browser: headless Chromium (Debian's package;
+``.ci/run`` installs it) loads the page during a real-time replay, its screenshot shows the skeleton, the
+figures the page shows equal ``/status.json`` for the snapshot it drew, and a reset sent the way the page's
+buttons send it reaches the stream."""
+import html
+import json
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from conftest import ROOT
+
+SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """A ``stream --web 127.0.0.1:0`` process replaying 12 s in real time; yields (base URL, process, folder)."""
+    tmp = tmp_path_factory.mktemp("web")
+    cap = tmp / "s.udpcap"
+    r = subprocess.run([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", f"file:{cap}",
+                        "--seconds", "12"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--replay-speed", "1",
+                             "--web", "127.0.0.1:0", "--jsonl", str(tmp / "p.jsonl")],
+                            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    try:
+        line = ""
+        while "live view on" not in line:
+            line = proc.stderr.readline()
+            assert line, "the stream ended before serving its page"
+        url = re.search(r"(http://127\.0\.0\.1:\d+/)", line).group(1)
+        time.sleep(2.0)  # poses flowing
+        yield url, proc, tmp
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def _chromium(*args, timeout=60):
+    assert CHROMIUM, "headless Chromium is needed for the web view tests (Debian: apt-get install chromium)"
+    r = subprocess.run([CHROMIUM, *FLAGS, *args], capture_output=True, text=True, timeout=timeout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+def _get(url):
+    with urllib.request.urlopen(url, timeout=10) as f:
+        return f.status, f.headers.get("Content-Type"), f.read()
+
+
+def _fmt(v, d):
+    return "-" if v is None else f"{v:.{d}f}"
+
+
+def test_page_in_chromium_shows_the_figures_of_status_json(live, tmp_path):
+    url, proc, _ = live
+    dom = _chromium(f"--user-data-dir={tmp_path / 'ud'}", "--virtual-time-budget=3000", "--dump-dom", url)
+    seq = int(re.search(r'<body data-seq="(\d+)"', dom).group(1))
+    code, ctype, body = _get(f"{url}status.json?seq={seq}")
+    assert code == 200 and ctype == "application/json"
+    st = json.loads(body)
+    assert st["seq"] == seq and st["frames"] > 60 and 40 < st["pose_rate_hz"] < 80
+
+    def cell(id_):
+        return html.unescape(re.search(rf'id="{id_}">([^<]*)<', dom).group(1))
+
+    assert cell("frames") == str(st["frames"])
+    assert cell("pose_rate_hz") == _fmt(st["pose_rate_hz"], 1)
+    assert cell("compute_ms_p50") == _fmt(st["compute_ms_p50"], 2)
+    assert cell("latency_ms") == _fmt(st["latency_ms"], 1)
+    rows = re.findall(r'<tr data-tag="(\w+)">(.*?)</tr>', dom)
+    assert [r[0] for r in rows] == ["lw", "rw", "lk", "rk", "head", "root"]
+    for (name, cells), t in zip(rows, st["tags"]):
+        got = re.findall(r"<td[^>]*>([^<]*)</td>", cells)
+        want = [t["tag"], str(t["packets"]), _fmt(t["rate_hz"], 1), _fmt(t["loss_pct"], 1), _fmt(t["last_seen_s"], 2),
+                "-" if t["battery_pct"] is None else str(t["battery_pct"])]
+        assert got == want, (name, got, want)
+        assert t["packets"] > 0 and t["rate_hz"] > 10 and t["battery_pct"] is not None
+    pairs = dict(re.findall(r'data-pair="(\w+-\w+)">([^<]*)<', dom))
+    assert len(pairs) == 30
+    for p in st["pairs"]:
+        assert pairs[f"{p['a']}-{p['b']}"] == pairs[f"{p['b']}-{p['a']}"] == _fmt(p["valid_pct"], 0)
+    # the latest snapshot is there too, newer or the same; an unknown one is a 404
+    assert json.loads(_get(f"{url}status.json")[2])["seq"] >= seq
+    with pytest.raises(urllib.error.HTTPError) as e:
+        _get(f"{url}status.json?seq=999999")
+    assert e.value.code == 404
+
+
+def test_screenshot_shows_the_skeleton(live, tmp_path):
+    """Bones are drawn in two colours (left orange, right cyan): both appear in the canvas, in a body-sized
+    region, and not outside it."""
+    import matplotlib.image as mpimg
+
+    url, _, _ = live
+    shot = tmp_path / "shot.png"
+    _chromium(f"--user-data-dir={tmp_path / 'ud'}", "--window-size=1100,700", "--virtual-time-budget=3000",
+              f"--screenshot={shot}", url)
+    img = (mpimg.imread(shot)[..., :3] * 255).astype(int)
+    left = np.all(np.abs(img - [255, 154, 46]) < 40, -1)
+    right = np.all(np.abs(img - [0, 200, 255]) < 40, -1)
+    assert left.sum() > 300 and right.sum() > 300, (left.sum(), right.sum())
+    ys, xs = np.nonzero(left | right)
+    assert xs.max() < 600 and 150 < ys.max() - ys.min() < 560  # in the canvas, a body's height of bones
+
+
+def test_reset_from_the_page_reaches_the_stream_and_sigterm_ends_it(live):
+    """The page's buttons send {"reset": kind} over its WebSocket: the stream runs it and says so; the
+    figures list it; SIGTERM then ends the process cleanly (143) with its JSONL complete."""
+    import asyncio
+
+    import websockets
+
+    url, proc, tmp = live
+
+    async def press(kind):
+        async with websockets.connect(url.replace("http", "ws") + "ws") as ws:
+            first = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            assert len(first["joints"]) == 24 and first["seq"] > 0
+            await ws.send(json.dumps({"reset": kind}))
+            await asyncio.sleep(0.5)
+
+    asyncio.run(press("heading"))
+    deadline = time.monotonic() + 5
+    while "heading" not in json.loads(_get(f"{url}status.json")[2])["resets"]:
+        assert time.monotonic() < deadline, "the heading reset never showed in the figures"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    err = proc.communicate(timeout=30)[1]
+    assert proc.returncode == 143, err
+    assert "heading reset:" in err
+    lines = (tmp / "p.jsonl").read_text().splitlines()
+    assert len(lines) > 100 and all(json.loads(x)["frame"] >= 0 for x in lines)
