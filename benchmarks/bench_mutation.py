@@ -35,7 +35,7 @@ MODULES = {
     "assembler": ("udp_edge/assembler.py", ["tests/test_assembler.py", "tests/test_ingest.py"]),
     "layout": ("udp_edge/layout.py", ["tests/test_layout.py", "tests/test_properties.py"]),
     "diffusion": ("udp_edge/diffusion.py", ["tests/test_diffusion.py"]),
-    "outputs": ("udp_edge/outputs.py", ["tests/test_app_outputs.py", "tests/test_stream.py"]),
+    "outputs": ("udp_edge/outputs.py", ["tests/test_outputs_inprocess.py", "tests/test_app_outputs.py", "tests/test_stream.py"]),
     "frames": ("udp_edge/frames.py", ["tests/test_frames.py"]),
     "rotations": ("udp_edge/rotations.py", ["tests/test_rotations.py", "tests/test_properties.py"]),
     "poser": ("udp_edge/poser.py", ["tests/test_poser.py"]),

@@ -39,12 +39,12 @@ class OscRecorder:
 
     def __init__(self):
         from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import ThreadingOSCUDPServer
+        from pythonosc.osc_server import BlockingOSCUDPServer
 
         self.msgs: list[tuple[float, str, tuple]] = []
         d = Dispatcher()
         d.set_default_handler(lambda addr, *args: self.msgs.append((time.monotonic(), addr, args)))
-        self.server = ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+        self.server = BlockingOSCUDPServer(("127.0.0.1", 0), d)  # one datagram after another: arrival order kept
         # A 4 MB receive buffer, as a real receiver on a busy PC should have: with the default ~200 kB a
         # loaded machine (2 cores, the sender and this thread sharing them) drops whole VMC bundles.
         self.server.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
