@@ -46,3 +46,20 @@ def test_custom_placement(tmp_path):
     r = _run([str(ROOT / "examples/custom_placement.py"), "--out", str(tmp_path / "m.json")], tmp_path)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "m.json").is_file() and "(yours)" in r.stdout
+
+
+def test_two_suits(tiny_run, tmp_path):
+    r = _run([str(ROOT / "examples/two_suits.py"), "--seconds", "1", "--model", str(tiny_run["model_dir"])], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "60 ticks for 2 people" in r.stdout and r.stdout.count("person 1: head y") == 2
+
+
+def test_vr_headset_anchoring(tmp_path):
+    """The packaged model: the pelvis stays within a few cm of the truth, through a second without tracking."""
+    import re
+
+    r = _run([str(ROOT / "examples/vr_headset_anchoring.py"), "--seconds", "3", "--lose", "1,2"], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "LOST" in r.stdout and "anchored 120 frames" in r.stdout
+    med = float(re.search(r"pelvis error median ([\d.]+) cm", r.stdout).group(1))
+    assert med < 15.0, r.stdout

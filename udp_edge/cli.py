@@ -64,9 +64,34 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _headset_noise(spec):
+    """``--headset CM,DEG`` -> (position std m, rotation std rad), or None."""
+    if spec is None:
+        return None
+    try:
+        cm, deg = (float(x) for x in str(spec).split(","))
+    except ValueError:
+        raise CliError(f"--headset {spec!r}: expected CM,DEG (noise of the headset's position and rotation)") from None
+    if not (cm >= 0 and deg >= 0 and np.isfinite(cm) and np.isfinite(deg)):
+        raise CliError(f"--headset {spec!r}: expected noise >= 0")
+    return cm / 100.0, np.deg2rad(deg)
+
+
+def _synthetic_headset(m, noise, seed: int):
+    """A VR headset on ``m``: its head joint positions ``(T, 3)`` and head rotations ``(T, 3, 3)`` plus noise."""
+    from .rotations import axis_angle_to_matrix
+
+    g, j = m.fk()
+    rng = np.random.default_rng((seed, 7))
+    pos = j[:, 15] + rng.normal(0.0, noise[0], j[:, 15].shape)
+    rot = g[:, 15] @ axis_angle_to_matrix(rng.normal(0.0, noise[1] / np.sqrt(3), (len(g), 3)))
+    return pos, rot
+
+
 def _cmd_evaluate(args) -> int:
     from tqdm import tqdm
 
+    from .anchoring import HeadsetAnchor
     from .metrics import combine, pose_metrics, segment_orientation_deg, uwb_residual_cm
     from .poser import Poser
     from .synthesis import synthesize
@@ -78,6 +103,7 @@ def _cmd_evaluate(args) -> int:
     if args.workers < 1:
         raise CliError(f"--workers: expected a positive number of threads, got {args.workers}")
     noise = None if args.uwb_noise == "clean" else args.uwb_noise
+    hs = _headset_noise(args.headset)
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
@@ -89,8 +115,18 @@ def _cmd_evaluate(args) -> int:
         # at a time, several times faster.
         group = [(path, _load_motion(args, path)) for path in args.motion[g : g + args.batch]]
         sens = [synthesize(m, noise=noise, seed=args.seed) for _, m in group]
-        outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=args.workers)
-        for (path, m), s, out in zip(group, sens, outs):
+        hmds = [_synthetic_headset(m, hs, args.seed) for _, m in group] if hs is not None else [None] * len(group)
+        ins = []
+        for s, h in zip(sens, hmds):
+            ori = s.ori
+            if h is not None:  # the headset's orientation is the head tag's
+                ori = ori.copy()
+                ori[:, 4] = h[1]
+            ins.append((s.acc, ori, s.dist, s.mask))
+        outs = poser.estimate_batch(ins, workers=args.workers)
+        for (path, m), s, out, h in zip(group, sens, outs, hmds):
+            if h is not None:
+                out = HeadsetAnchor(fps=m.fps).shift_sequence(out, h[0])
             r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
             r["seg_ori_deg"] = segment_orientation_deg(out.local_rot, s.ori)
@@ -107,7 +143,7 @@ def _cmd_evaluate(args) -> int:
         Path(args.json).write_text(dumps_json({"overall": overall, "clips": clips, "settings": {
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
-            "seed": args.seed, "precision": poser.model.precision,
+            "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -309,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
+    s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
+                   help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
+                   "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")
     _motion_args(s)
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", formatter_class=_Fmt, epilog=_epilog("stream"), help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")

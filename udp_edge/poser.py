@@ -37,7 +37,8 @@ from .model import OrtModel
 from .pose import Pose, PoseSequence, Quality, pose_sequence
 from .skeleton import Skeleton
 from .smoothing import Smoother
-from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, Placement
+from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
+from .anchoring import HeadsetAnchor, check_head_pose
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -53,13 +54,16 @@ MAX_ORTHO_ERR = 0.05  # max |RᵀR − I| entry of an orientation that is a rota
 @dataclass
 class SensorFrame:
     """One frame of tag readings: ``acc (6, 3)`` m/s² world frame, ``ori (6, 3, 3)``, ``dist (6, 6)`` m,
-    ``mask (6, 6)`` valid pairs (None: every finite pair), ``t`` timestamp in s (None: frame count / fps)."""
+    ``mask (6, 6)`` valid pairs (None: every finite pair), ``t`` timestamp in s (None: frame count / fps);
+    ``head_pose``: a VR headset's ``(position (3,), rotation (3, 3))`` this frame, None when there is none
+    or it lost tracking (:mod:`udp_edge.anchoring`)."""
 
     acc: np.ndarray
     ori: np.ndarray
     dist: np.ndarray
     mask: np.ndarray | None = None
     t: float | None = None
+    head_pose: tuple | None = None  # VR headset: (head joint position (3,), head rotation (3, 3)), SDK world
 
 
 class _Stream:
@@ -195,6 +199,8 @@ class Poser:
         self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps,
                                                                         placement=self.placement)
         self._held: deque[Pose] = deque()  # poses drained from the smoother at a gap, handed out by push
+        self.anchor = HeadsetAnchor(fps=self.fps)
+        self._hmd: dict[int, np.ndarray] = {}  # frame -> headset position, until that frame's pose is out
 
     @property
     def delay_frames(self) -> int:
@@ -248,7 +254,11 @@ class Poser:
         st = self._st
         frame = _check_frame(frame, st.last_t)
         acc, ori, dist = self.calibration.apply(frame.acc, frame.ori, frame.dist, frame.mask)
-        frame = SensorFrame(acc, ori, dist, frame.mask, frame.t)
+        if frame.head_pose is not None:  # a tracked headset: its orientation is the head's
+            ori = ori.copy()
+            ori[HEAD] = frame.head_pose[1]
+            self._hmd[st.frame] = frame.head_pose[0]
+        frame = SensorFrame(acc, ori, dist, frame.mask, frame.t, frame.head_pose)
         ts = frame.t if frame.t is not None else st.frame / self.fps
         if st.last_t is not None and ts - st.last_t > self.gap_s:
             drained = self._reprime()
@@ -262,6 +272,10 @@ class Poser:
         seq = self._smooth(raw)
         if seq is not None:
             p = seq[0]
+            if self._hmd or self.anchor.offset is not None:  # headset anchoring (this pose's own frame's)
+                p = self.anchor.shift(p, self._hmd.pop(int(p.frame), None))
+                for k in [k for k in self._hmd if k < p.frame]:
+                    del self._hmd[k]
             p.compute_ms = (time.perf_counter() - t0) * 1e3 / share
             if not self._held:
                 return p
@@ -700,7 +714,7 @@ def _check_frame(frame, last_t: float | None) -> SensorFrame:
             raise ValueError(f"SensorFrame.t: expected a finite timestamp, got {t}")
         if last_t is not None and t <= last_t:
             raise ValueError(f"SensorFrame.t: {t:.6f} s is not after the previous frame's {last_t:.6f} s")
-    return SensorFrame(arrs["acc"], arrs["ori"], arrs["dist"], arrs["mask"], t)
+    return SensorFrame(arrs["acc"], arrs["ori"], arrs["dist"], arrs["mask"], t, check_head_pose(frame.head_pose))
 
 
 def _check_recording(acc, ori, dist, what: str):

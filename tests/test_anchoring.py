@@ -1,0 +1,93 @@
+"""Headset anchoring: a VR headset's pose pins the body's translation and gives the head's orientation;
+when it is lost the body neither jumps nor stops; evaluate measures what it buys (TE)."""
+import json
+
+import numpy as np
+import pytest
+
+from conftest import MOCAP, cli
+from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion, synthesize
+from udp_edge.anchoring import HeadsetAnchor
+from udp_edge.rotations import axis_angle_to_matrix
+
+
+@pytest.fixture(scope="module")
+def walk():
+    m = load_motion(SAMPLE_MOTION).slice(0, 360)
+    g, j = m.fk()
+    return m, synthesize(m, noise=None), j[:, 15], g[:, 15]
+
+
+def _run(s, head=None, lost=(), ori_head=None):
+    p = Poser.load()
+    out, p.offsets = [], []
+    for i in range(len(s.acc)):
+        ori = s.ori[i] if ori_head is None else np.concatenate([s.ori[i][:4], ori_head[None], s.ori[i][5:]])
+        hp = None if head is None or i in lost else (head[0][i], head[1][i])
+        out.append(p.push(SensorFrame(s.acc[i], ori, s.dist[i], s.mask[i], i / 60, hp)))
+        p.offsets.append(np.zeros(3) if p.anchor.offset is None else p.anchor.offset.copy())
+    return p, out
+
+
+def test_headset_pins_the_head_and_keeps_the_pose(walk):
+    """With the headset the head joint is on it every frame, the body's shape (joints relative to the pelvis)
+    is the unanchored one exactly, and the head tag's orientation is not used."""
+    m, s, head_pos, head_rot = walk
+    _, free = _run(s)
+    p, held = _run(s, (head_pos, head_rot))
+    err = np.array([np.linalg.norm(q.joints[15] - head_pos[i]) for i, q in enumerate(held)])
+    assert err.max() < 1e-9 and p.anchor.anchored_frames == len(held)
+    for a, b in zip(free, held):
+        np.testing.assert_allclose(b.joints - b.translation, a.joints - a.translation, atol=1e-9)
+        np.testing.assert_allclose(b.sensors - b.joints[:1], a.sensors - a.joints[:1], atol=1e-9)
+    # a head tag 90° off changes nothing while the headset gives the head's orientation
+    wrong = s.ori[0][4] @ axis_angle_to_matrix(np.array([0.0, np.pi / 2, 0.0]))
+    _, held_wrong = _run(s, (head_pos, head_rot), ori_head=wrong)
+    for a, b in zip(held, held_wrong):
+        np.testing.assert_allclose(a.local_rot, b.local_rot, atol=1e-12)
+
+
+def test_losing_the_headset_keeps_the_offset_and_recovers(walk):
+    """Lost for 2 s (frames 130-249): when it goes the body moves on as the model moves it (its step between
+    frames is the unanchored model's, within 1 cm: no jump), the offset is held and counted; when it returns
+    the body glides back (its offset moves ≤ 1 m/s) and is on the headset again within 1 s."""
+    m, s, head_pos, head_rot = walk
+    lost = set(range(130, 250))
+    _, free = _run(s)
+    p, out = _run(s, (head_pos, head_rot), lost=lost)
+    step = lambda seq: np.linalg.norm(np.diff(np.array([q.translation for q in seq]), axis=0), axis=-1)  # noqa: E731
+    s_held, s_free = step(out), step(free)
+    assert np.all(s_held[129:249] <= s_free[129:249] + 1e-9)  # lost: the body moves exactly as the model's
+    d_off = np.linalg.norm(np.diff(np.array(p.offsets), axis=0), axis=-1)
+    assert np.all(d_off[129:249] == 0)  # lost: the offset is held
+    assert d_off[249] > 0 and d_off[249:249 + 20].max() <= 1.0 / 60 + 1e-9  # gliding back at ≤ 1 m/s
+    err = np.array([np.linalg.norm(q.joints[15] - head_pos[i]) for i, q in enumerate(out)])
+    assert err[310:].max() < 1e-9 and err[249] > 0.01 and p.anchor.lost_frames == 0 and p.anchor.anchored_frames == 360 - 120
+    a = HeadsetAnchor()
+    a.update(np.zeros(3), np.array([1.0, 2.0, 3.0]))
+    np.testing.assert_array_equal(a.update(np.zeros(3), None), [1.0, 2.0, 3.0])
+    assert a.lost_frames == 1
+    np.testing.assert_array_equal(a.update(np.zeros(3), np.full(3, np.nan)), [1.0, 2.0, 3.0])  # NaN: lost too
+
+
+def test_bad_head_pose_is_named(walk):
+    _, s, head_pos, head_rot = walk
+    p = Poser.load()
+    with pytest.raises(ValueError, match="SensorFrame.head_pose: expected"):
+        p.push(SensorFrame(s.acc[0], s.ori[0], s.dist[0], None, 0.0, (head_pos[0][:2], head_rot[0])))
+    with pytest.raises(ValueError, match="not a rotation"):
+        p.push(SensorFrame(s.acc[0], s.ori[0], s.dist[0], None, 0.0, (head_pos[0], 2 * head_rot[0])))
+
+
+def test_evaluate_with_a_headset_cuts_the_drift(tmp_path):
+    """``evaluate --headset`` (0.5 cm, 1° noise) on a Daz take: TE@2m far below the tags-only run, the pose
+    (root-aligned JPE) unchanged within 0.1 cm."""
+    clip = MOCAP / "atelier_cmu_daz/08/08_02.bvh.xz"
+    res = {}
+    for name, extra in (("tags", []), ("headset", ["--headset"])):
+        j = tmp_path / f"{name}.json"
+        r = cli("evaluate", str(clip), "--index-csv", str(MOCAP / "index.csv"), "--json", str(j), *extra, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        res[name] = json.loads(j.read_text())["overall"]
+    assert res["headset"]["TE2_m"] < 0.5 * res["tags"]["TE2_m"], res
+    assert abs(res["headset"]["JPE_cm"] - res["tags"]["JPE_cm"]) < 0.1
