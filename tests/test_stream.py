@@ -117,8 +117,8 @@ def test_stream_errors(tiny_run, capture, tmp_path):
     r = cli("stream", "--replay", str(cut), "--model", str(tiny_run["model_dir"]), "--jsonl", str(j))
     assert r.returncode == 2 and "capture is truncated after" in r.stderr and "replayed up to the cut" in r.stderr
     assert len(j.read_text().splitlines()) > 100  # everything before the cut was still processed
-    r = cli("stream", "--replay", str(capture), "--udp", "127.0.0.1:1")
-    assert r.returncode == 2 and "exactly one input" in r.stderr
+    r = cli("stream", "--jsonl", str(tmp_path / "none.jsonl"))  # no input at all (several are allowed: suits)
+    assert r.returncode == 2 and "give exactly one input" in r.stderr
     r = cli("stream", "--replay", str(capture), "--model", str(tiny_run["model_dir"]), "--uwb-noise", "loud")
     assert r.returncode == 2 and "noise preset 'loud'" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
@@ -163,3 +163,34 @@ def test_ctrl_c_flushes_every_output(tiny_run, capture, tmp_path):
     d = np.load(out["npz"])
     assert d["poses"].shape == (n, 156)  # ... and every output holds all frames seen
     assert len(load_motion(out["bvh"], fps=None)) == n
+
+
+def test_two_suits_in_one_process_equal_two_processes(tiny_run, tmp_path):
+    """Two --replay inputs with their own --jsonl (paired by order): each file holds the poses a one-input
+    run of that capture gives (≤ 1e-4 m; the streams run batched through push_many); outputs given a wrong
+    number of times are refused with one line."""
+    import json
+
+    caps = []
+    for k, secs in enumerate(("2", "3")):
+        c = tmp_path / f"s{k}.udpcap"
+        r = cli("simulate", str(SAMPLE), "--to", f"file:{c}", "--seconds", secs, "--seed", str(k))
+        assert r.returncode == 0, r.stderr
+        caps.append(c)
+    both = [tmp_path / "a.jsonl", tmp_path / "b.jsonl"]
+    r = cli("stream", "--replay", caps[0], "--jsonl", both[0], "--replay", caps[1], "--jsonl", both[1],
+            "--model", tiny_run["model_dir"], "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert "suit 1: " in r.stderr and "suit 2: " in r.stderr
+    for cap, out in zip(caps, both):
+        alone = tmp_path / f"alone_{cap.stem}.jsonl"
+        r = cli("stream", "--replay", cap, "--jsonl", alone, "--model", tiny_run["model_dir"], "--quiet")
+        assert r.returncode == 0, r.stderr
+        a = [json.loads(x) for x in out.read_text().splitlines()]
+        b = [json.loads(x) for x in alone.read_text().splitlines()]
+        assert len(a) == len(b) > 100
+        assert np.abs(np.array([x["joints"] for x in a]) - np.array([x["joints"] for x in b])).max() <= 1e-4
+        assert [x["frame"] for x in a] == [x["frame"] for x in b]
+    r = cli("stream", "--replay", caps[0], "--replay", caps[1], "--jsonl", both[0], "--model", tiny_run["model_dir"])
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "--jsonl: given 1 time(s) for 2 input(s)" in r.stderr

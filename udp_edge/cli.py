@@ -239,10 +239,48 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _cmd_stream(args) -> int:
-    from .stream import StreamConfig, run_stream
+class _InputAction(argparse.Action):
+    """``--port`` / ``--udp`` / ``--replay``, each repeatable: the inputs in the order given."""
 
-    return run_stream(StreamConfig.from_namespace(args))
+    def __call__(self, parser, ns, value, option_string=None):
+        inputs = list(getattr(ns, "inputs", None) or [])
+        inputs.append((self.dest, value))
+        ns.inputs = inputs
+        setattr(ns, self.dest, value)
+
+
+PER_INPUT = ("jsonl", "npz", "bvh", "vmc", "vrchat", "record", "calibration")  # given once per input, in order
+
+
+def stream_configs(ns) -> list:
+    """``udp-edge stream``'s options -> one :class:`~udp_edge.stream.StreamConfig` per input (several
+    ``--port`` / ``--udp`` / ``--replay``: one suit each, its outputs paired with it by order)."""
+    from .stream import StreamConfig
+
+    inputs = getattr(ns, "inputs", None) or []
+    n = max(len(inputs), 1)
+    for k in PER_INPUT:
+        given = getattr(ns, k) or []
+        if given and len(given) != n:
+            raise CliError(f"--{k.replace('_', '-')}: given {len(given)} time(s) for {n} input(s): give it once per "
+                           f"input, in the inputs' order, or not at all")
+    out = []
+    for i in range(n):
+        d = dict(vars(ns))
+        d["port"] = d["udp"] = d["replay"] = None
+        if inputs:
+            d[inputs[i][0]] = inputs[i][1]
+        for k in PER_INPUT:
+            given = getattr(ns, k) or []
+            d[k] = given[i] if given else None
+        out.append(StreamConfig.from_namespace(argparse.Namespace(**d)))
+    return out
+
+
+def _cmd_stream(args) -> int:
+    from .stream import run_streams
+
+    return run_streams(stream_configs(args))
 
 
 def _cmd_calibrate(args) -> int:
@@ -265,7 +303,7 @@ class _Fmt(argparse.RawDescriptionHelpFormatter):
 _EXAMPLES = {'info': 'udp-edge info\n  udp-edge info --json --model my_model',
     'demo': 'udp-edge demo --out demo_out\n  udp-edge demo --out d --uwb-noise clean --no-render',
     'evaluate': 'udp-edge evaluate ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz\n  udp-edge evaluate clips/*.bvh.xz --uwb-noise uip --json eval.json',
-    'stream': 'udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539\n  udp-edge stream --port /dev/ttyUSB0 --web --control --calibration calib.json   # live page, resets\n  udp-edge stream --udp 127.0.0.1:9450 --record take.udpcap --jsonl poses.jsonl --exit-on-idle 5\n  udp-edge stream --replay take.udpcap --bvh take.bvh --npz take.npz',
+    'stream': 'udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539\n  udp-edge stream --port /dev/ttyUSB0 --vmc 127.0.0.1:39539 --port /dev/ttyUSB1 --vmc 127.0.0.1:39540   # two suits\n  udp-edge stream --port /dev/ttyUSB0 --web --control --calibration calib.json   # live page, resets\n  udp-edge stream --udp 127.0.0.1:9450 --record take.udpcap --jsonl poses.jsonl --exit-on-idle 5\n  udp-edge stream --replay take.udpcap --bvh take.bvh --npz take.npz',
     'calibrate': 'udp-edge calibrate --port /dev/ttyUSB0 --pose tpose --seconds 3 --out calib.json',
     'bench': 'udp-edge bench --frames 300\n  udp-edge bench --targets-only --json bench.json',
     'render': 'udp-edge render ../shared/data/mocap/atelier_cmu_daz/08/08_01.bvh.xz --out walk.gif --seconds 3',
@@ -351,26 +389,26 @@ def build_parser() -> argparse.ArgumentParser:
     _motion_args(s)
     s.set_defaults(func=_cmd_evaluate)
     s = sub.add_parser("stream", formatter_class=_Fmt, epilog=_epilog("stream"), help="live tags (serial, UDP or a capture) -> poses -> VMC / JSONL / npz / BVH")
-    s.add_argument("--port", help="serial device of the tag hub, e.g. /dev/ttyUSB0")
+    s.add_argument("--port", action=_InputAction, help="serial device of the tag hub, e.g. /dev/ttyUSB0")
     s.add_argument("--baud", type=int, default=921600, help='serial baud rate of the tag hub')
-    s.add_argument("--udp", help="listen for tag packets on HOST:PORT (default host 127.0.0.1)")
-    s.add_argument("--replay", help="a capture file (udp-edge stream --record / simulate --to file:)")
+    s.add_argument("--udp", action=_InputAction, help="listen for tag packets on HOST:PORT (default host 127.0.0.1)")
+    s.add_argument("--replay", action=_InputAction, help="a capture file (udp-edge stream --record / simulate --to file:)")
     s.add_argument("--replay-speed", default=None, metavar="FACTOR|max",
                    help="replay at FACTOR x the recorded timing, or max (as fast as possible); default: 1 (real "
                    "time) with --vmc / --vrchat, max otherwise")
-    s.add_argument("--vmc", help="send VMC/OSC to HOST:PORT as a VMC Performer (VSeeFace, EVMC4U, VNyan listen on 127.0.0.1:39539)")
-    s.add_argument("--vrchat", nargs="?", const="127.0.0.1:9000", default=None, metavar="HOST:PORT",
+    s.add_argument("--vmc", action="append", help="send VMC/OSC to HOST:PORT as a VMC Performer (VSeeFace, EVMC4U, VNyan listen on 127.0.0.1:39539)")
+    s.add_argument("--vrchat", nargs="?", const="127.0.0.1:9000", default=None, metavar="HOST:PORT", action="append",
                    help="send VRChat OSC trackers (hip, chest, feet, knees, elbows, head) to HOST:PORT (given alone: 127.0.0.1:9000)")
-    s.add_argument("--jsonl", help="JSON lines per frame to PATH, or - for stdout")
-    s.add_argument("--npz", help="SMPL npz (AMASS keys); complete on exit, checkpointed while streaming")
+    s.add_argument("--jsonl", action="append", help="JSON lines per frame to PATH, or - for stdout")
+    s.add_argument("--npz", action="append", help="SMPL npz (AMASS keys); complete on exit, checkpointed while streaming")
     s.add_argument("--npz-checkpoint-s", type=float, default=10.0, metavar="SECONDS",
                    help="rewrite the npz every SECONDS (or 5%% of the session once longer; default 10), so a killed "
                    "process leaves the poses up to the last checkpoint")
-    s.add_argument("--bvh", help="BVH, streamed (its frame count patched every second)")
+    s.add_argument("--bvh", action="append", help="BVH, streamed (its frame count patched every second)")
     s.add_argument("--bvh-units", choices=("m", "cm"), default="m", help="BVH lengths in metres or centimetres")
     s.add_argument("--bvh-names", choices=("smpl", "mixamo"), default="smpl",
                    help="BVH joint names: SMPL (pelvis, left_hip, ...) or Mixamo (mixamorig:Hips, ...)")
-    s.add_argument("--record", help="raw capture of the incoming bytes (refuses an existing file unless "
+    s.add_argument("--record", action="append", help="raw capture of the incoming bytes (refuses an existing file unless "
                    "--overwrite or --append)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--overwrite", action="store_true", help="--record: replace an existing capture")
@@ -383,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
-    s.add_argument("--calibration", default=None, help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
+    s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')
     s.add_argument("--reset-pose", choices=["tpose", "npose"], default="tpose",

@@ -1,4 +1,5 @@
-"""``udp-edge stream``: tags (serial, UDP or a capture) -> Poser -> any combination of outputs.
+"""``udp-edge stream``: tags (serial, UDP or a capture) -> Poser -> any combination of outputs; several
+inputs (suits) in one process share one loaded model (:func:`run_streams`).
 
 Ends cleanly, with every output complete (outputs.py), on the end of a replay, ``--frames`` /
 ``--seconds``, ``--exit-on-idle``, Ctrl-C (exit 130), SIGTERM (143) and SIGHUP (129). Each output is a
@@ -35,8 +36,9 @@ def parse_hostport(s: str, what: str) -> tuple[str, int]:
 class Status:
     """A one-line live status on stderr (frame rate, latency, per-tag loss and battery, stale pairs, drops)."""
 
-    def __init__(self, ing: Ingest, enabled: bool, every_s: float = 0.5):
+    def __init__(self, ing: Ingest, enabled: bool, every_s: float = 0.5, label: str = ""):
         self.ing, self.enabled, self.every = ing, enabled and sys.stderr.isatty(), every_s
+        self.label = label  # "suit 2: " with several inputs
         self.t0 = self.last = time.monotonic()
         self.frames = 0
         self.ms: deque[float] = deque(maxlen=300)  # bounded: a long session must not grow
@@ -105,7 +107,7 @@ class Status:
 
     def say(self, msg: str) -> None:
         """One event line, on its own line even while the status line is live."""
-        sys.stderr.write(("\n" if self.enabled else "") + f"udp-edge stream: {msg}\n")
+        sys.stderr.write(("\n" if self.enabled else "") + f"udp-edge stream: {self.label}{msg}\n")
         sys.stderr.flush()
 
     def line(self) -> str:
@@ -423,144 +425,227 @@ def _check_outputs(args) -> None:
         check_new_output(args.record, "--record", overwrite=args.overwrite, append=args.append)
 
 
+class _Person:
+    """One input of ``stream``: its source and ingest, its stream of the model, its outputs and status."""
+
+    def __init__(self, args: StreamConfig, poser, label: str):
+        self.args, self.poser, self.label = args, poser, label
+        self.resets = ResetQueue(poser)
+        live = []
+        if args.vmc:
+            live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
+        if args.vrchat:
+            live.append(("--vrchat", VrchatSender(*parse_hostport(args.vrchat, "--vrchat"))))
+        self.source = open_source(args.port, args.udp, args.replay, baud=args.baud,
+                                  replay_speed=replay_speed(args.replay_speed, bool(live)))
+        self.replay = self.source.recorded
+        try:
+            self.ing = Ingest(self.source, FrameAssembler(t0=0.0), record=args.record,
+                              record_mode=capture_mode(args.overwrite, args.append))
+        except BaseException:
+            self.source.close()
+            raise
+        # several inputs: no live status lines overwriting each other, one summary line each at the end
+        self.status = Status(self.ing, not args.quiet and not label, label=label)
+        ckpt = args.npz_checkpoint_s
+        writers = [("--jsonl", JsonlWriter, args.jsonl), ("--npz", lambda p: NpzWriter(p, checkpoint_s=ckpt), args.npz),
+                   ("--bvh", lambda p: BvhWriter(p, offsets=poser.skeleton.offsets, units=args.bvh_units,
+                                                  names=args.bvh_names), args.bvh)]
+        self.sinks = [_Sink(flag, make(path), self.status) for flag, make, path in writers if path]
+        self.sinks += [_Sink(flag, sender, self.status) for flag, sender in live]
+        self.C = tag_frame_matrix(args.tag_frame)
+        self.queue: deque = deque()
+        self.n = 0
+        self.max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
+        self.finished = False
+        self.ok: list[bool] = []
+
+    def frame(self, f) -> SensorFrame:
+        self.status.observe(f)
+        acc, ori = (f.acc, f.ori) if self.C is None else (f.acc @ self.C.T, self.C @ f.ori)
+        return SensorFrame(acc, ori, f.dist, f.mask, f.t)
+
+
+def _load_people(configs: list) -> list:
+    """Each input's stream: the one-person Poser, or with several inputs one PoseModel and a stream each."""
+    from .calibration import Calibration, LiveCalibration
+    from .pose_model import PoseModel
+
+    c0 = configs[0]
+    shared = ("model", "steps", "guidance", "smoothing", "uwb_noise")
+    for c in configs[1:]:
+        for k in shared:
+            if getattr(c, k) != getattr(c0, k):
+                raise ValueError(f"stream: every input runs the same model: {k} differs ({getattr(c0, k)!r} vs {getattr(c, k)!r})")
+    model = None
+    streams = []
+    for c in configs:
+        path = Path(c.calibration) if c.calibration else None
+        # An existing calibration file is read and every reset writes it back; a missing one is created by
+        # the first reset (the session starts uncalibrated).
+        cal = Calibration.load(path) if path is not None and path.exists() else None
+        live_cal = LiveCalibration(cal, pose=c.reset_pose, path=path)
+        if len(configs) == 1:
+            streams.append(Poser.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing,
+                                      uwb_noise=c.uwb_noise, calibration=live_cal))
+            continue
+        if model is None:
+            model = PoseModel.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing, uwb_noise=c.uwb_noise)
+        s = model.create_stream(seed=0, scale=cal.scale if cal else None)
+        s.calibration = live_cal
+        streams.append(s)
+    return streams, model
+
+
 def run_stream(args: StreamConfig) -> int:
     """Stream tags to poses and outputs until the input ends, a limit is reached or a signal comes; the exit
     code: 0, 130 (SIGINT), 143 (SIGTERM), 129 (SIGHUP), 1 (an output failed), 2 (a truncated capture)."""
-    for name in ("seconds", "exit_on_idle", "npz_checkpoint_s"):
-        _positive(args, name)
-    _positive(args, "frames", integer=True)
-    _check_outputs(args)
-    from .calibration import Calibration, LiveCalibration
+    return run_streams([args])
 
-    cal_path = Path(args.calibration) if args.calibration else None
-    # An existing calibration file is read and every reset writes it back; a missing one is created by the
-    # first reset (the session starts uncalibrated).
-    cal = Calibration.load(cal_path) if cal_path is not None and cal_path.exists() else None
-    live_cal = LiveCalibration(cal, pose=args.reset_pose, path=cal_path)
-    poser = Poser.load(args.model, steps=args.steps, guidance=args.guidance, smoothing=args.smoothing,
-                       uwb_noise=args.uwb_noise, calibration=live_cal)
-    resets = ResetQueue(poser)
-    live = []
-    if args.vmc:
-        live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
-    if args.vrchat:
-        live.append(("--vrchat", VrchatSender(*parse_hostport(args.vrchat, "--vrchat"))))
-    source = open_source(args.port, args.udp, args.replay, baud=args.baud,
-                         replay_speed=replay_speed(args.replay_speed, bool(live)))
-    replay = source.recorded
+
+def run_streams(configs: list) -> int:
+    """Several inputs (suits) in one process, each with its own stream and outputs (:class:`StreamConfig`
+    each; the model settings must agree): one loaded model, and the frames the inputs have ready at the same
+    time advanced together (:meth:`PoseModel.push_many`). Ends when every input has ended (or on a signal,
+    for all); the exit code as :func:`run_stream`'s, the worst of the inputs'."""
+    configs = list(configs)
+    if not configs:
+        raise ValueError("stream: give at least one input")
+    several = len(configs) > 1
+    for args in configs:
+        for name in ("seconds", "exit_on_idle", "npz_checkpoint_s"):
+            _positive(args, name)
+        _positive(args, "frames", integer=True)
+        _check_outputs(args)
+    if several and any(c.web or c.control for c in configs):
+        raise ValueError("--web and --control: one input per process for now (run one stream per suit)")
+    streams, model = _load_people(configs)
+    people: list[_Person] = []
     try:
-        ing = Ingest(source, FrameAssembler(t0=0.0), record=args.record,
-                     record_mode=capture_mode(args.overwrite, args.append))
+        for k, (c, s) in enumerate(zip(configs, streams)):
+            people.append(_Person(c, s, f"suit {k + 1}: " if several else ""))
     except BaseException:
-        source.close()
+        for p in people:
+            p.ing.close()
         raise
-    status = Status(ing, not args.quiet)
-    ckpt = args.npz_checkpoint_s
-    writers = [("--jsonl", JsonlWriter, args.jsonl), ("--npz", lambda p: NpzWriter(p, checkpoint_s=ckpt), args.npz),
-               ("--bvh", lambda p: BvhWriter(p, offsets=poser.skeleton.offsets, units=args.bvh_units,
-                                              names=args.bvh_names), args.bvh)]
-    sinks = [_Sink(flag, make(path), status) for flag, make, path in writers if path]
-    sinks += [_Sink(flag, sender, status) for flag, sender in live]
-    if not sinks and not args.record:
-        status.say("no output given (--jsonl, --npz, --bvh, --vmc, --vrchat or --record): poses are computed and dropped")
-    web = None
-    if args.web:
+    args0 = configs[0]
+    for p in people:
+        if not p.sinks and not p.args.record:
+            p.status.say("no output given (--jsonl, --npz, --bvh, --vmc, --vrchat or --record): poses are computed and dropped")
+    web = control = None
+    p0 = people[0]
+    if args0.web:
         from .web import WebView
 
-        web = WebView(*parse_hostport(args.web, "--web"), on_reset=resets.request)
-        status.say(f"live view on http://{web.address[0]}:{web.address[1]}/ (figures: /status.json)")
-    control = None
-    if args.control:
-        control = ControlServer(*parse_hostport(args.control, "--control"), resets)
-        status.say(f"resets on OSC {control.address[0]}:{control.address[1]} ({', '.join(ControlServer.ADDRESSES)})")
-    if isinstance(source, UdpSource) and not args.quiet:
-        host, port = source.address
-        status.say(f"waiting for tag packets on UDP {host}:{port}")
-    if replay and len(source.sessions) > 1:
-        status.say(f"{source.path} holds {len(source.sessions)} sessions: replaying each in turn (re-primed between)")
-    max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
-    n = 0
+        web = WebView(*parse_hostport(args0.web, "--web"), on_reset=p0.resets.request)
+        p0.status.say(f"live view on http://{web.address[0]}:{web.address[1]}/ (figures: /status.json)")
+    if args0.control:
+        control = ControlServer(*parse_hostport(args0.control, "--control"), p0.resets)
+        p0.status.say(f"resets on OSC {control.address[0]}:{control.address[1]} ({', '.join(ControlServer.ADDRESSES)})")
+    for p in people:
+        if isinstance(p.source, UdpSource) and not p.args.quiet:
+            host, port = p.source.address
+            p.status.say(f"waiting for tag packets on UDP {host}:{port}")
+        if p.replay and len(p.source.sessions) > 1:
+            p.status.say(f"{p.source.path} holds {len(p.source.sessions)} sessions: replaying each in turn (re-primed between)")
     code = 0
     sig = _Signals()
-
     last_pub = [0.0]
 
-    def emit(pose):
+    def emit(p: _Person, pose):
         sig.hold()
         try:
-            for o in sinks:
+            for o in p.sinks:
                 o.write(pose)
         finally:
             sig.release()
-        status.update(pose)
+        p.status.update(pose)
         now = time.monotonic()
-        if web is not None and now - last_pub[0] >= 1.0 / 30:  # the page draws at up to 30 Hz
+        if web is not None and p is p0 and now - last_pub[0] >= 1.0 / 30:  # the page draws at up to 30 Hz
             last_pub[0] = now
-            web.publish(pose.joints, status.figures())
+            web.publish(pose.joints, p.status.figures())
 
-    C = tag_frame_matrix(args.tag_frame)
+    def after(p: _Person, pose) -> None:
+        for msg in p.resets.run():  # requests from the page or the control port, between frames
+            p.status.say(msg)
+            p.status.resets = list(p.resets.done)
+        p.n += 1
+        if pose is not None:
+            emit(p, pose)
+        if p.max_frames is not None and p.n >= p.max_frames:
+            p.finished = True
+            p.queue.clear()
 
-    def push(frames) -> bool:
-        nonlocal n
-        for f in frames:
-            acc, ori = (f.acc, f.ori) if C is None else (f.acc @ C.T, C @ f.ori)
-            pose = poser.push(SensorFrame(acc, ori, f.dist, f.mask, f.t))
-            status.observe(f)
-            for msg in resets.run():  # requests from the page or the control port, between frames
-                status.say(msg)
-                status.resets = list(resets.done)
-            n += 1
-            if pose is not None:
-                emit(pose)
-            if max_frames is not None and n >= max_frames:
-                return False
-        return True
+    def run_queues() -> None:
+        """Every queued frame: one frame of each input that has one at a time, those pushed together."""
+        while True:
+            batch = [p for p in people if p.queue and not p.finished]
+            if not batch:
+                return
+            frames = [p.frame(p.queue.popleft()) for p in batch]
+            if model is None or len(batch) == 1:
+                poses = [p.poser.push(f) for p, f in zip(batch, frames)]
+            else:
+                poses = model.push_many([p.poser for p in batch], frames)
+            for p, pose in zip(batch, poses):
+                after(p, pose)
 
     with sig:
         try:
-            while True:
-                going = push(ing.poll())
-                while ing.events:
-                    status.say(ing.events.popleft())
-                if not going:
-                    break
-                if replay and source.done:
-                    push(ing.assembler.flush())
-                    break
-                if args.exit_on_idle and not replay and ing.idle_for() > args.exit_on_idle:
-                    status.say(f"no packets for {args.exit_on_idle:g} s: ending the stream (--exit-on-idle)")
-                    break
+            while not all(p.finished for p in people):
+                for p in people:
+                    if not p.finished:
+                        p.queue.extend(p.ing.poll())
+                run_queues()
+                for p in people:
+                    while p.ing.events:
+                        p.status.say(p.ing.events.popleft())
+                    if p.finished:
+                        continue
+                    if p.replay and p.source.done:
+                        p.queue.extend(p.ing.assembler.flush())
+                        run_queues()
+                        p.finished = True
+                    elif p.args.exit_on_idle and not p.replay and p.ing.idle_for() > p.args.exit_on_idle:
+                        p.status.say(f"no packets for {p.args.exit_on_idle:g} s: ending the stream (--exit-on-idle)")
+                        p.finished = True
         except KeyboardInterrupt:
             code = 130
         except _Stop as e:
             code = 128 + e.signum
         finally:
             sig.closing = True
-            try:
-                for pose in poser.flush():
-                    emit(pose)
-            finally:
-                ok = [o.close() for o in sinks]
-                ing.close()
-                if control is not None:
-                    control.close()
-                if web is not None:
-                    web.close()
-                if status.enabled:
-                    sys.stderr.write("\n")
-    if code:
-        name = {130: "interrupted (SIGINT)", 143: "stopped (SIGTERM)", 129: "stopped (SIGHUP)"}.get(code, f"signal {code - 128}")
-        status.say(f"{name}: {n} frames, every output closed")
-    ing.update_drops(refresh=True)
-    print(status.line(), file=sys.stderr)
-    if replay and not source.complete:
-        print(f"udp-edge stream: error: {source.path}: capture is truncated after {source.n_records} records "
-              f"(replayed up to the cut)", file=sys.stderr)
+            for p in people:
+                try:
+                    for pose in p.poser.flush():
+                        emit(p, pose)
+                finally:
+                    p.ok = [o.close() for o in p.sinks]
+                    p.ing.close()
+            if control is not None:
+                control.close()
+            if web is not None:
+                web.close()
+            if any(p.status.enabled for p in people):
+                sys.stderr.write("\n")
+    truncated = failed = False
+    for p in people:
+        if code:
+            name = {130: "interrupted (SIGINT)", 143: "stopped (SIGTERM)", 129: "stopped (SIGHUP)"}.get(code, f"signal {code - 128}")
+            p.status.say(f"{name}: {p.n} frames, every output closed")
+        p.ing.update_drops(refresh=True)
+        print(p.label + p.status.line(), file=sys.stderr)
+        if p.replay and not p.source.complete:
+            print(f"udp-edge stream: error: {p.source.path}: capture is truncated after {p.source.n_records} records "
+                  f"(replayed up to the cut)", file=sys.stderr)
+            truncated = True
+        failed |= not all(p.ok)
+    if truncated:
         return 2
-    if not all(ok):
+    if failed:
         return code or 1
     return code
 
 
-__all__ = ["StreamConfig", "CalibrateConfig", "TagInput", "run_stream", "run_calibrate", "open_source", "replay_speed",
+__all__ = ["StreamConfig", "CalibrateConfig", "TagInput", "run_stream", "run_streams", "run_calibrate", "open_source", "replay_speed",
            "parse_hostport", "Status", "ResetQueue", "ControlServer"]
