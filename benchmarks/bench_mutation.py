@@ -4,6 +4,7 @@
     python benchmarks/bench_mutation.py                      # every module below
     python benchmarks/bench_mutation.py codec assembler      # some of them
     python benchmarks/bench_mutation.py --json mutation.json --survivors survivors.txt
+    python benchmarks/bench_mutation.py poser --sample poser=60      # a random sample: an estimate
 
 Each module runs in its own copy of the checkout (under a temporary folder: nothing is written here) with
 mutmut 3 mutating only that module and running only the tests listed for it (mutmut then runs, per mutant,
@@ -52,7 +53,18 @@ def build_tiny_run(folder: Path) -> Path:
     return folder
 
 
-def run_module(name: str, children: int, keep: Path | None, tiny: Path) -> dict:
+def _status(mutmut, work, env) -> dict[str, list[str]]:
+    res = subprocess.run([*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True)
+    status: dict[str, list[str]] = {}
+    for line in res.stdout.splitlines():
+        m = re.match(r"\s*(\S+): (.+)$", line)
+        if m:
+            status.setdefault(m.group(2).strip(), []).append(m.group(1))
+    return status
+
+
+def run_module(name: str, children: int, keep: Path | None, tiny: Path, sample: int | None = None,
+               seed: int = 0) -> dict:
     path, tests = MODULES[name]
     work = Path(tempfile.mkdtemp(prefix=f"udpe-mut-{name}-"))
     for d in ("udp_edge", "firmware_protocol", "export", "tests"):
@@ -72,15 +84,25 @@ def run_module(name: str, children: int, keep: Path | None, tiny: Path) -> dict:
     # A mutant that loops while allocating (a grid that never advances) must fail, not take the machine down:
     # address space capped per process, so it dies with MemoryError, a caught mutant.
     cap = lambda: resource.setrlimit(resource.RLIMIT_AS, (MEMORY_CAP, MEMORY_CAP))  # noqa: E731
-    r = subprocess.run([*mutmut, "run", "--max-children", str(children)], cwd=work, env=env, capture_output=True,
-                       text=True, preexec_fn=cap)
+    names: list[str] = []
+    if sample:
+        # Too many mutants to judge every one (the Poser's: each runs the model's tests): generate them all
+        # (a run that selects none), then judge a uniform random sample; the rate is an estimate (its 95 %
+        # interval in the result).
+        subprocess.run([*mutmut, "run", "--max-children", str(children), "__none__"], cwd=work, env=env,
+                       capture_output=True, text=True, preexec_fn=cap)
+        every = sorted(n for v in _status(mutmut, work, env).values() for n in v)
+        import random
+
+        names = random.Random(seed).sample(every, min(sample, len(every)))
+    r = subprocess.run([*mutmut, "run", "--max-children", str(children), *names], cwd=work, env=env,
+                       capture_output=True, text=True, preexec_fn=cap)
     took = time.monotonic() - t0
-    res = subprocess.run([*mutmut, "results", "--all", "true"], cwd=work, env=env, capture_output=True, text=True)
-    status: dict[str, list[str]] = {}
-    for line in res.stdout.splitlines():
-        m = re.match(r"\s*(\S+): (.+)$", line)
-        if m:
-            status.setdefault(m.group(2).strip(), []).append(m.group(1))
+    status = _status(mutmut, work, env)
+    if sample:
+        chosen = set(names)
+        status = {k: [n for n in v if n in chosen] for k, v in status.items()}
+        status = {k: v for k, v in status.items() if v}
     # caught: a test failed (killed) or hung (timeout, as mutmut's own score counts it); judged: every mutant
     # that ran (not the ones mutmut skipped or could not check)
     killed = len(status.get("killed", [])) + len(status.get("timeout", []))
@@ -89,8 +111,11 @@ def run_module(name: str, children: int, keep: Path | None, tiny: Path) -> dict:
     for mid in status.get("survived", []) + status.get("no tests", []):
         diff = subprocess.run([*mutmut, "show", mid], cwd=work, env=env, capture_output=True, text=True).stdout
         survivors.append({"id": mid, "diff": diff.strip()})
+    rate = killed / total if total else float("nan")
+    half = 1.96 * (rate * (1 - rate) / total) ** 0.5 if total else float("nan")
     out = {"module": name, "file": path, "tests": tests, "mutants": total, "killed": killed,
-           "kill_rate": killed / total if total else float("nan"), "by_status": {k: len(v) for k, v in status.items()},
+           "sampled_from": len(every) if sample else None, "ci95": [rate - half, rate + half] if sample else None,
+           "kill_rate": rate, "by_status": {k: len(v) for k, v in status.items()},
            "seconds": round(took, 1), "survivors": survivors, "mutmut_rc": r.returncode,
            "mutmut_tail": r.stdout[-800:] + r.stderr[-800:] if r.returncode else ""}
     if keep:
@@ -106,17 +131,22 @@ def main() -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     ap.add_argument("--survivors", default=None, help="write every surviving mutant's diff here")
     ap.add_argument("--keep", default=None, help="keep each module's mutmut folder under this folder")
+    ap.add_argument("--sample", default=None, metavar="MODULE=N,...",
+                    help="judge a random sample of N mutants of these modules (e.g. poser=60): an estimate")
+    ap.add_argument("--seed", type=int, default=0, help="of the sample")
     a = ap.parse_args()
     unknown = [m for m in a.modules if m not in MODULES]
     if unknown:
         ap.error(f"unknown modules {unknown}; expected some of {', '.join(MODULES)}")
     rows = []
     tiny = build_tiny_run(Path(tempfile.gettempdir()) / "udpe-mutation-tiny-run")
+    samples = {k: int(v) for k, v in (x.split("=") for x in a.sample.split(","))} if a.sample else {}
     for m in a.modules:
-        r = run_module(m, a.max_children, Path(a.keep) if a.keep else None, tiny)
+        r = run_module(m, a.max_children, Path(a.keep) if a.keep else None, tiny, samples.get(m), a.seed)
         rows.append(r)
+        est = f" sample of {r['sampled_from']}, 95 % {100 * r['ci95'][0]:.0f}-{100 * r['ci95'][1]:.0f} %" if r["sampled_from"] else ""
         print(f"{m:10s} {r['file']:32s} mutants {r['mutants']:4d} killed {r['killed']:4d} "
-              f"({100 * r['kill_rate']:.0f} %) {r['by_status']} {r['seconds']:.0f} s", flush=True)
+              f"({100 * r['kill_rate']:.0f} %{est}) {r['by_status']} {r['seconds']:.0f} s", flush=True)
         if r["mutmut_rc"]:
             print(r["mutmut_tail"], file=sys.stderr)
         # written after every module: a long run that is stopped keeps what it finished
