@@ -91,3 +91,51 @@ def test_evaluate_with_a_headset_cuts_the_drift(tmp_path):
         res[name] = json.loads(j.read_text())["overall"]
     assert res["headset"]["TE2_m"] < 0.5 * res["tags"]["TE2_m"], res
     assert abs(res["headset"]["JPE_cm"] - res["tags"]["JPE_cm"]) < 0.1
+
+
+def test_stream_takes_the_headset_pose_over_vmc(tmp_path):
+    """``stream --hmd-vmc``: a VMC sender (python-osc) sends /VMC/Ext/Hmd/Pos in Unity's frame at 60 Hz; every
+    pose the stream writes while it does has its head joint at that position in the SDK frame (x mirrored),
+    moved by --hmd-offset in the head frame."""
+    import re
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from pythonosc.udp_client import SimpleUDPClient
+
+    from conftest import ROOT
+
+    cap = tmp_path / "s.udpcap"
+    r = cli("simulate", str(SAMPLE_MOTION), "--to", f"file:{cap}", "--seconds", "3")
+    assert r.returncode == 0, r.stderr
+    j = tmp_path / "p.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--replay-speed", "1",
+                             "--hmd-vmc", "127.0.0.1:0", "--hmd-offset", "0,-0.1,0", "--jsonl", str(j)],
+                            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    stop = threading.Event()
+    try:
+        line = ""
+        while "/VMC/Ext/Hmd/Pos on" not in line:
+            line = proc.stderr.readline()
+            assert line, "the stream ended before listening for the headset"
+        port = int(re.search(r"on 127\.0\.0\.1:(\d+)", line).group(1))
+        osc = SimpleUDPClient("127.0.0.1", port)
+
+        def send():
+            while not stop.is_set():  # Unity frame: x mirrored; rotation identity (x, y, z, w)
+                osc.send_message("/VMC/Ext/Hmd/Pos", ["hmd", -0.3, 1.7, 2.0, 0.0, 0.0, 0.0, 1.0])
+                time.sleep(1 / 60)
+
+        threading.Thread(target=send, daemon=True).start()
+        err = proc.communicate(timeout=60)[1]
+    finally:
+        stop.set()
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    heads = np.array([json.loads(x)["joints"][15] for x in j.read_text().splitlines()])
+    assert len(heads) > 150
+    pinned = np.linalg.norm(heads - [0.3, 1.6, 2.0], axis=-1) < 2e-5  # JSONL rounds to 10 µm
+    assert pinned[60:].all(), np.nonzero(~pinned)[0][:10]

@@ -429,6 +429,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--control", nargs="?", const="127.0.0.1:9451", default=None, metavar="HOST:PORT",
                    help="OSC control port for resets: /udp_edge/reset/heading, /udp_edge/reset/mounting, "
                    "/udp_edge/reset/full (default 127.0.0.1:9451 when given without a value)")
+    s.add_argument("--hmd-vmc", nargs="?", const="127.0.0.1:39541", default=None, metavar="HOST:PORT",
+                   help="VR headset anchoring: listen for the headset's pose as VMC /VMC/Ext/Hmd/Pos (Unity frame) on "
+                   "HOST:PORT (default 127.0.0.1:39541 when given without a value)")
+    s.add_argument("--hmd-offset", default=None, metavar="X,Y,Z",
+                   help="from the headset's origin to the head joint, metres in the head frame (default 0,0,0)")
     s.add_argument("--web", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
                    help="serve the live view (skeleton, tags' figures, reset buttons; /status.json) on HOST:PORT "
                    "(default 127.0.0.1:8765 when given without a value); needs the web extra")

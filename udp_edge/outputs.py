@@ -45,6 +45,14 @@ def to_unity(pos: np.ndarray, quat_wxyz: np.ndarray):
     return p, np.stack([x, -y, -z, w], -1)
 
 
+def from_unity(pos: np.ndarray, quat_wxyz_unity: np.ndarray):
+    """Inverse of :func:`to_unity`: Unity's left-handed y-up position and ``(w, x, y, z)`` quaternion (of
+    Unity's ``(x, y, z, w)`` reordered) -> the SDK's right-handed y-up position and ``(w, x, y, z)``."""
+    p = np.asarray(pos, float) * np.array([-1.0, 1.0, 1.0])
+    w, x, y, z = np.moveaxis(np.asarray(quat_wxyz_unity, float), -1, 0)
+    return p, np.stack([w, x, -y, -z], -1)
+
+
 class JsonlWriter:
     """One JSON object per pose and line (``path`` or ``-`` for stdout): ``t``, ``frame``, ``translation``,
     ``local_rot_quat_wxyz (24, 4)``, ``joints (24, 3)``, ``compute_ms``, ``quality``; NaN written as null."""

@@ -195,6 +195,51 @@ class ControlServer:
         self.server.server_close()
 
 
+class HmdReceiver:
+    """A VR headset's pose over VMC/OSC (``/VMC/Ext/Hmd/Pos (serial)(p.xyz)(q.xyzw)``, Unity's frame, as
+    VMC-protocol overlays and SlimeVR send it) for headset anchoring: the newest pose, converted to the SDK
+    frame and moved by ``offset (3,)`` (head frame, m: from the headset's origin to the head joint); None
+    when none came for ``stale_s`` (the headset is lost)."""
+
+    def __init__(self, host: str, port: int, offset=(0.0, 0.0, 0.0), stale_s: float = 0.2):
+        from pythonosc.dispatcher import Dispatcher
+        from pythonosc.osc_server import BlockingOSCUDPServer
+
+        self.offset, self.stale_s = np.asarray(offset, float), stale_s
+        self._latest: tuple | None = None
+        self.received = 0
+        d = Dispatcher()
+        d.map("/VMC/Ext/Hmd/Pos", self._on_pose)
+        self.server = BlockingOSCUDPServer((host, port), d)
+        self.address = self.server.server_address[:2]
+        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
+                                        name="udp-edge-hmd")
+        self._thread.start()
+
+    def _on_pose(self, _addr, *args) -> None:
+        from .outputs import from_unity
+
+        if len(args) < 8:
+            return
+        pos, q = from_unity(np.array(args[1:4], float), np.array([args[7], *args[4:7]], float))
+        from .rotations import quaternion_to_matrix
+
+        rot = quaternion_to_matrix(q)
+        self._latest = (pos + rot @ self.offset, rot, time.monotonic())
+        self.received += 1
+
+    def pose(self):
+        """``(head joint position (3,), head rotation (3, 3))`` or None (none yet, or stale)."""
+        x = self._latest
+        if x is None or time.monotonic() - x[2] > self.stale_s:
+            return None
+        return x[0], x[1]
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+
+
 class _Sink:
     """One output; a failure is reported once and ends only this output."""
 
@@ -298,7 +343,9 @@ class StreamConfig(TagInput):
     needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
     ``uwb_noise``, ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
     Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT`` and from the
-    live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). Ending: ``seconds`` or
+    live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). VR headset anchoring from a VMC
+    ``/VMC/Ext/Hmd/Pos`` sender on ``hmd_vmc`` (``hmd_offset``: ``X,Y,Z`` m from the headset to the head joint,
+    head frame). Ending: ``seconds`` or
     ``frames`` of input, ``exit_on_idle`` seconds without packets; ``quiet``: no live status line."""
 
     jsonl: str | None = None
@@ -321,6 +368,8 @@ class StreamConfig(TagInput):
     reset_pose: str = "tpose"
     control: str | None = None
     web: str | None = None
+    hmd_vmc: str | None = None
+    hmd_offset: str | None = None
     seconds: float | None = None
     frames: int | None = None
     exit_on_idle: float | None = None
@@ -459,11 +508,18 @@ class _Person:
         self.max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
         self.finished = False
         self.ok: list[bool] = []
+        self.hmd = None
+        if args.hmd_vmc:
+            off = [float(x) for x in args.hmd_offset.split(",")] if args.hmd_offset else [0.0, 0.0, 0.0]
+            if len(off) != 3:
+                raise ValueError(f"--hmd-offset {args.hmd_offset!r}: expected X,Y,Z in metres (head frame)")
+            self.hmd = HmdReceiver(*parse_hostport(args.hmd_vmc, "--hmd-vmc"), offset=off)
+            self.status.say(f"headset pose from VMC /VMC/Ext/Hmd/Pos on {self.hmd.address[0]}:{self.hmd.address[1]}")
 
     def frame(self, f) -> SensorFrame:
         self.status.observe(f)
         acc, ori = (f.acc, f.ori) if self.C is None else (f.acc @ self.C.T, self.C @ f.ori)
-        return SensorFrame(acc, ori, f.dist, f.mask, f.t)
+        return SensorFrame(acc, ori, f.dist, f.mask, f.t, None if self.hmd is None else self.hmd.pose())
 
 
 def _load_people(configs: list) -> list:
@@ -622,6 +678,8 @@ def run_streams(configs: list) -> int:
                 finally:
                     p.ok = [o.close() for o in p.sinks]
                     p.ing.close()
+                    if p.hmd is not None:
+                        p.hmd.close()
             if control is not None:
                 control.close()
             if web is not None:
@@ -648,4 +706,4 @@ def run_streams(configs: list) -> int:
 
 
 __all__ = ["StreamConfig", "CalibrateConfig", "TagInput", "run_stream", "run_streams", "run_calibrate", "open_source", "replay_speed",
-           "parse_hostport", "Status", "ResetQueue", "ControlServer"]
+           "parse_hostport", "Status", "ResetQueue", "ControlServer", "HmdReceiver"]
