@@ -187,3 +187,29 @@ def test_normalize_and_rigid_error_per_frame_in_a_batch(seq):
     err = layout_error_up_to_rigid(A, B)
     assert err.shape == (5,) and err[0] == pytest.approx(0, abs=1e-9) and 0.01 < err[1] < 0.03
     np.testing.assert_allclose(err, [float(layout_error_up_to_rigid(A[i], B[i])) for i in range(5)])
+
+
+def test_one_frame_of_many_streams_equals_each_stream_alone(seq):
+    """spatial_layout_frames (push_many's batched layout) = spatial_layout per stream, bit for bit, over
+    frames with missing pairs, a fresh and carried states, and both parities."""
+    from udp_edge.layout import spatial_layout_frames
+
+    rng = np.random.default_rng(21)
+    B = 5
+    offs = [0, 37, 120, 250, 400]
+    states = [None] * B
+    for t in range(60):
+        d = np.stack([seq.dist[o + t] for o in offs])
+        m = np.stack([seq.mask[o + t] for o in offs])
+        if t % 7 == 3:
+            k = rng.integers(B)
+            m[k, 1, 4] = m[k, 4, 1] = False
+            d[(k + 1) % B, 0, 2] = np.nan
+        many = spatial_layout_frames(d, m, states)
+        for b in range(B):
+            one = spatial_layout(d[b : b + 1], m[b : b + 1], states[b])
+            for f in ("resolved", "mirrored", "valid", "completed", "dist"):
+                np.testing.assert_array_equal(getattr(many[b], f), getattr(one, f), err_msg=f)
+            np.testing.assert_array_equal(many[b].state.last_layout, one.state.last_layout)
+            assert many[b].state.parity == one.state.parity and many[b].state.started
+        states = [r.state for r in many]

@@ -158,3 +158,34 @@ def layout_error_up_to_rigid(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(H)
     R = U @ Vt  # orthogonal; reflections allowed
     return np.linalg.norm(A @ R - B, axis=-1).max(-1)
+
+
+def spatial_layout_frames(dist: np.ndarray, mask: np.ndarray, states: list) -> list:
+    """One frame of each of ``B`` independent streams at once: ``dist (B, 6, 6)``, ``mask (B, 6, 6)`` and each
+    stream's :class:`LayoutState` -> each stream's :class:`LayoutResult` (``T = 1``), equal to
+    ``spatial_layout(dist[b:b+1], mask[b:b+1], states[b])``; the per-frame math runs batched over the
+    streams (``PoseModel.push_many``: several people's frames in one call of each numpy routine)."""
+    dist = np.asarray(dist, dtype=np.float64)
+    B = dist.shape[0]
+    st = [s or LayoutState.initial() for s in states]
+    last_dist = np.stack([s.last_dist for s in st])
+    last_layout = np.stack([s.last_layout for s in st])
+    ok = np.isfinite(dist) & (dist >= 0) & np.asarray(mask, dtype=bool)
+    ok |= np.eye(NUM_SENSORS, dtype=bool)
+    ok &= np.swapaxes(ok, 1, 2)
+    clean = np.where(ok, dist, 0.0)
+    clean = 0.5 * (clean + np.swapaxes(clean, 1, 2))
+    filled = np.where(ok, clean, last_dist)  # forward fill of one frame
+    filled[:, range(6), range(6)] = 0.0
+    completed = ~ok.all(axis=(1, 2))
+    norm, valid = normalize_layout(classical_mds(filled))
+    norm = np.where(valid[:, None, None], norm, last_layout)
+    e_same = np.linalg.norm(norm - last_layout, axis=-1).sum(-1)
+    e_flip = np.linalg.norm(norm - last_layout * _MIRROR, axis=-1).sum(-1)
+    started = np.array([s.started for s in st])
+    flips = ((e_flip < e_same) & started).astype(np.int64)
+    parity = (np.array([s.parity for s in st]) + flips) % 2
+    resolved = np.where((parity == 1)[:, None, None], norm * _MIRROR, norm)
+    return [LayoutResult(resolved[b : b + 1], resolved[b : b + 1] * _MIRROR, valid[b : b + 1], completed[b : b + 1],
+                         filled[b : b + 1], LayoutState(filled[b].copy(), norm[b].copy(), int(parity[b]), True))
+            for b in range(B)]

@@ -18,7 +18,7 @@ import numpy as np
 
 from .calibration import LiveCalibration
 from .pose import Pose
-from .poser import Poser, SensorFrame, _prepare_streams, _sample_streams
+from .poser import Poser, SensorFrame, _finish_streams, _prepare_streams, _sample_streams
 
 
 class PoseModel:
@@ -77,7 +77,7 @@ class PoseModel:
                 xs = _sample_streams(group, chunks)
             else:
                 xs = [p._sample_steps(c.noise, c.cond, c.lay.dist, c.m) for p, c in zip(group, chunks)]
-            raws = [p._finish(c, x) for p, c, x in zip(group, chunks, xs)]
+            raws = _finish_streams(group, chunks, xs)
             if group[0].prefetch and group[0]._st.n == 0:
                 group[0]._prefetch(group)
             for i, p, raw in zip(idx, group, raws):

@@ -32,7 +32,7 @@ import numpy as np
 from .diffusion import (ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_damping,
                         guidance_gradient)
 from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
-from .layout import LayoutState, forward_fill, spatial_layout
+from .layout import LayoutState, forward_fill, spatial_layout, spatial_layout_frames
 from .model import OrtModel
 from .pose import Pose, PoseSequence, Quality, pose_sequence
 from .skeleton import Skeleton
@@ -496,35 +496,48 @@ class Poser:
         return self._finish(c, x)
 
     def _finish(self, c: "_Chunk", x: np.ndarray) -> PoseSequence:
-        st, lay, m = self._st, c.lay, c.m
-        S = x.shape[0]
-        local, trans = vector_to_motion(x)
-        trans = trans + st.origin
-        out_vec = np.concatenate([x[:, :144], trans], -1)
-        out = pose_sequence(local, trans, self.skeleton.offsets, self.placement)
-        sensors = out.sensors
-        dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
-        n_valid = m.sum((1, 2))
-        resid_sum = np.where(m, np.abs(dh - lay.dist), 0.0).sum((1, 2))
-        resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
+        return _finish_streams([self], [c], [x])[0]
+
+
+def _finish_streams(posers: list, chunks: list, xs: list) -> list:
+    """:meth:`Poser._finish` for streams of one group (same body, same place in their segment): sampled x̂₀
+    ``(S, 147)`` each -> each stream's poses; the pose math (FK, tag points, UWB residual) batched over them."""
+    p0 = posers[0]
+    S = xs[0].shape[0]
+    X = np.concatenate(xs)  # (B·S, 147)
+    local, trans = vector_to_motion(X)
+    trans = trans + np.repeat(np.stack([p._st.origin for p in posers]), S, 0)
+    seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
+    sensors = seq.sensors
+    dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
+    m = np.concatenate([c.m for c in chunks])
+    n_valid = m.sum((1, 2))
+    resid_sum = np.where(m, np.abs(dh - np.concatenate([c.lay.dist for c in chunks])), 0.0).sum((1, 2))
+    resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
+    out = []
+    for b, (p, c) in enumerate(zip(posers, chunks)):
+        sl = slice(b * S, (b + 1) * S)
+        st, lay = p._st, c.lay
         # bookkeeping
-        st.hist_out.extend(out_vec)
+        st.hist_out.extend(np.concatenate([X[sl, :144], trans[sl]], -1))
         st.hist_in.extend(zip(c.feat, lay.resolved, lay.mirrored))
-        del st.hist_out[: -self.H], st.hist_in[: -self.H]
-        st.world = trans[-1].copy()
+        del st.hist_out[: -p.H], st.hist_in[: -p.H]
+        st.world = trans[sl][-1].copy()
         st.frame += S
-        st.n = (st.n + S) % self.N
+        st.n = (st.n + S) % p.N
         reprimed = np.zeros(S, bool)
         reprimed[0] = st.reprimed
         st.reprimed = False
         dt_ms = (time.perf_counter() - c.t0) * 1e3 / S
-        out.quality = Quality(layout_valid=lay.valid, layout_completed=lay.completed,
-                              pairs_valid=(m.sum((1, 2)) // 2).astype(int), tags_valid=c.tag_ok.sum(1).astype(int),
-                              segment_start=c.seg_start, reprimed=reprimed, uwb_residual_m=resid_m,
-                              rejected_readings=c.rejected.astype(int))
-        out.timestamp, out.compute_ms, out.fps = np.asarray(c.ts, float), np.full(S, dt_ms), self.fps
-        out.frame = np.arange(st.frame - S, st.frame)
-        return out
+        q = Quality(layout_valid=lay.valid, layout_completed=lay.completed,
+                    pairs_valid=(m[sl].sum((1, 2)) // 2).astype(int), tags_valid=c.tag_ok.sum(1).astype(int),
+                    segment_start=c.seg_start, reprimed=reprimed, uwb_residual_m=resid_m[sl],
+                    rejected_readings=c.rejected.astype(int))
+        o = PoseSequence(local[sl], trans[sl], seq.joints[sl], sensors[sl], np.asarray(c.ts, float), np.full(S, dt_ms),
+                         q, p.fps)
+        o.frame = np.arange(st.frame - S, st.frame)
+        out.append(o)
+    return out
 
 
 def _join(states: list, axis: int) -> np.ndarray:
@@ -623,6 +636,40 @@ def _advance_warm(posers: list, feat: list, pre: list) -> None:
         x.warm_h, x.warm_c = hj, cj
 
 
+def _inputs_frames(posers: list, inputs: list) -> list:
+    """:meth:`Poser._inputs` for one frame of each stream, the per-frame math batched over the streams (each
+    stream's result is the one its own ``_inputs`` gives, bit for bit: the same operations, rows apart)."""
+    sts = [p._st for p in posers]
+    acc = np.stack([x[0][0] for x in inputs]).astype(np.float64)
+    ori = np.stack([x[1][0] for x in inputs]).astype(np.float64)
+    dist = np.stack([x[2][0] for x in inputs]).astype(np.float64)
+    a_ok = np.all(np.isfinite(acc), -1)
+    o_fin = np.isfinite(ori)
+    o0 = np.where(o_fin, ori, 0.0)
+    o_fin = np.all(o_fin, (-1, -2))
+    ortho = np.abs(np.swapaxes(o0, -1, -2) @ o0 - np.eye(3)).max((-1, -2))
+    o_ok = o_fin & (ortho < MAX_ORTHO_ERR) & (np.linalg.det(o0) > 0)
+    a_bad = a_ok & (np.linalg.norm(np.where(a_ok[..., None], acc, 0.0), axis=-1) > MAX_ACC_M_S2)
+    rejected = (a_bad | (o_fin & ~o_ok)).sum(-1)
+    tag_ok = a_ok & ~a_bad & o_ok
+    # one frame's forward fill: the stream's last valid sample where this one is not
+    acc = np.where(tag_ok[..., None], acc, np.stack([st.last_acc for st in sts]))
+    ori = np.where(tag_ok[..., None, None], ori, np.stack([st.last_ori for st in sts]))
+    for b, st in enumerate(sts):
+        st.last_acc, st.last_ori = acc[b].copy(), ori[b].copy()
+    fin = np.isfinite(dist)
+    m = np.stack([fin[b] if x[3] is None else (np.asarray(x[3][0], bool) & fin[b]) for b, x in enumerate(inputs)])
+    off = ~np.eye(NUM_SENSORS, dtype=bool)
+    d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
+    rejected = rejected + d_bad.sum((-1, -2)) // 2
+    m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
+    lays = spatial_layout_frames(np.where(d_bad, np.nan, dist), m, [st.layout for st in sts])
+    for st, lay in zip(sts, lays):
+        st.layout = lay.state
+    x_imu = imu_features(acc, ori, np.concatenate([lay.dist for lay in lays]))
+    return [(x_imu[b : b + 1], lays[b], m[b : b + 1], tag_ok[b : b + 1], rejected[b : b + 1]) for b in range(len(posers))]
+
+
 def _prepare_streams(posers: list, inputs: list, ts) -> list:
     """:meth:`Poser._prepare` for streams at the same place in their segment, given ``(acc, ori, dist, mask)``
     each and the frames' timestamps ``ts`` (one ``(S,)`` array for all, or a list of one per stream): layouts
@@ -637,7 +684,10 @@ def _prepare_streams(posers: list, inputs: list, ts) -> list:
         if todo:
             _start_segments(posers[0], todo)
         seg_start[0] = True
-    pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
+    if S == 1 and len(posers) > 1:
+        pre = _inputs_frames(posers, inputs)
+    else:
+        pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
     scale = np.float64(posers[0].scale)
     feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, *_ in pre]
     st = [p._st for p in posers]
