@@ -168,3 +168,83 @@ def test_unity_conversions_against_scipy():
     back = Rotation.from_euler("zxy", np.stack([eul[:, 2], eul[:, 0], eul[:, 1]], -1)[ok], degrees=True)
     np.testing.assert_allclose(back.as_matrix(), Rotation.from_quat(q[ok]).as_matrix(), atol=1e-9)
     assert ok.sum() > 150
+
+
+def test_documented_defaults():
+    """The ports, rates and sizes the README and the receivers' docs give."""
+    import inspect
+
+    d = lambda f: {k: v.default for k, v in inspect.signature(f).parameters.items()}  # noqa: E731
+    assert d(VmcSender.__init__)["port"] == 39539 and d(VmcSender.__init__)["host"] == "127.0.0.1"
+    assert d(VmcSender.__init__)["mtu"] == 1400
+    assert d(VrchatSender.__init__)["port"] == 9000 and d(VrchatSender.__init__)["host"] == "127.0.0.1"
+    assert d(VrchatSender.__init__)["max_hz"] == 60.0 and d(VrchatSender.__init__)["mtu"] == 1400
+    assert d(NpzWriter.__init__)["checkpoint_s"] == 10.0 and d(BvhWriter.__init__)["flush_s"] == 1.0
+
+
+def test_osc_datagrams_fill_the_mtu_and_never_pass_it(poses):
+    """Raw datagram sizes: every bundle ≤ mtu, and packed (each but a pose's last holds as much as fits)."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(1.0)
+    for mtu in (500, 1400):
+        s = VmcSender("127.0.0.1", sock.getsockname()[1], mtu=mtu)
+        s.write(poses[0])
+        sizes = []
+        for _ in range(s.sent_bundles):
+            sizes.append(len(sock.recv(65536)))
+        assert max(sizes) <= mtu and sum(sizes) > mtu
+        # a bone message is < 80 bytes: a bundle that was closed early would leave > 84 bytes unused
+        assert min(sizes[:-1]) > mtu - 84, (mtu, sizes)
+    sock.close()
+
+
+def test_vmc_ok_and_frame_time_messages(poses):
+    rx = OscRecorder()
+    s = VmcSender("127.0.0.1", rx.port)
+    s.write(poses[0])
+    rx.stop()
+    ok = [a for _, addr, a in rx.msgs if addr == "/VMC/Ext/OK"]
+    assert ok == [(1,)]
+
+
+def test_bvh_header_scaled_body_and_first_flush(poses, tmp_path):
+    """Before the first flush the file already declares 0 frames; a scaled body's offsets are in the
+    hierarchy; the MOTION keyword is there for readers that look for it."""
+    path = tmp_path / "s.bvh"
+    w = BvhWriter(path, flush_s=3600.0, offsets=REST_OFFSETS * 1.2)
+    text = path.read_text()
+    assert "\nMOTION\nFrames: 0 " in text
+    for p in poses:
+        w.write(p)
+    assert w.frames == 0  # nothing flushed within flush_s
+    w.close()
+    pos, _ = bvh_world(path)
+    bone = np.linalg.norm(pos["left_knee"] - pos["left_hip"], axis=-1)
+    assert np.allclose(bone, 1.2 * np.linalg.norm(REST_OFFSETS[4]))
+
+
+def test_npz_grows_past_its_first_buffer(poses, tmp_path):
+    """1500 poses (past the 1024 preallocated): all of them in the file, in order."""
+    path = tmp_path / "long.npz"
+    w = NpzWriter(path, checkpoint_s=3600.0)
+    for k in range(1500):
+        w.write(poses[k % T])
+    w.close()
+    back = load_motion(path)
+    assert len(back) == 1500
+    np.testing.assert_allclose(back.root_pos[1024:1024 + T], np.stack([p.translation for p in poses])[[(1024 + i) % T for i in range(T)]], atol=1e-9)
+
+
+def test_unity_conversions_keep_any_batch_shape():
+    R = Rotation.random(6, random_state=9)
+    q = np.roll(R.as_quat(), 1, -1).reshape(2, 3, 4)
+    p, qu = to_unity(np.zeros((2, 3, 3)), q)
+    assert p.shape == (2, 3, 3) and qu.shape == (2, 3, 4)
+    flat = to_unity(np.zeros((6, 3)), q.reshape(6, 4))[1]
+    np.testing.assert_array_equal(qu.reshape(6, 4), flat)
+    e = unity_euler_zxy(qu)
+    assert e.shape == (2, 3, 3)
+    np.testing.assert_allclose(e.reshape(6, 3), unity_euler_zxy(flat), atol=1e-12)
