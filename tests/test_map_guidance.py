@@ -1,0 +1,80 @@
+"""The orientation-aware MAP step (udp_edge.map_guidance, numpy reference): its Jacobian against finite
+differences, and a few steps bringing a perturbed pose onto the measured distances and orientations."""
+import numpy as np
+import pytest
+
+from udp_edge.features import motion_to_vector, vector_to_motion
+from udp_edge.map_guidance import inverse_right_jacobian, jacobian, map_step, residuals
+from udp_edge.procedural import generate
+from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from udp_edge.synthesis import synthesize
+
+
+@pytest.fixture(scope="module")
+def case():
+    m = generate("mix", seconds=2, seed=5)
+    s = synthesize(m, noise=None)
+    t = [10, 70, 100]
+    return m.local_rot[t], m.root_pos[t], s.dist[t], s.mask[t], s.ori[t]
+
+
+def test_inverse_right_jacobian():
+    rng = np.random.default_rng(0)
+    r = rng.normal(size=(20, 3)) * 0.8
+    psi = rng.normal(size=(20, 3)) * 1e-6
+    exact = matrix_to_axis_angle(axis_angle_to_matrix(r) @ axis_angle_to_matrix(psi))
+    np.testing.assert_allclose(exact - r, np.einsum("nij,nj->ni", inverse_right_jacobian(r), psi), atol=1e-11)
+    np.testing.assert_allclose(inverse_right_jacobian(np.zeros(3)), np.eye(3))
+
+
+def test_jacobian_matches_finite_differences(case):
+    """Every one of the 72 columns, with measurements off the pose (10° orientation errors, 3 cm distances)
+    and one masked pair and one missing tag (their rows are zero)."""
+    local, trans, dist, mask, ori = (x[0] for x in case)
+    rng = np.random.default_rng(1)
+    ori = ori @ axis_angle_to_matrix(rng.normal(0, np.deg2rad(10) / np.sqrt(3), (6, 3)))
+    dist = dist + 0.03 * rng.normal(size=(6, 6))
+    dist = 0.5 * (dist + dist.T)
+    mask = mask.copy()
+    mask[0, 3] = mask[3, 0] = False
+    ori[4] = np.nan
+    r, J = jacobian(local, trans, dist, mask, ori)
+    eps = 1e-6
+    for c in range(72):
+        k, b = divmod(c, 3)
+        d = np.zeros(3)
+        d[b] = eps
+        rows = []
+        for sgn in (1, -1):
+            L = local.copy()
+            L[k] = L[k] @ axis_angle_to_matrix(sgn * d)
+            rd, ro, _ = residuals(L, trans, dist, mask, ori)
+            rows.append(np.concatenate([rd, ro.reshape(18)]))
+        np.testing.assert_allclose((rows[0] - rows[1]) / (2 * eps), J[:, c], atol=2e-6, err_msg=f"column {c}")
+    assert np.all(J[2] == 0) and np.all(J[15 + 12 : 15 + 15] == 0)  # pair (0, 3) is row 2; tag 4's rows
+
+
+def test_steps_bring_a_perturbed_pose_onto_the_measurements(case):
+    """Clean measurements, the pose perturbed by 12° per joint: three steps with σ_o = 1°, σ_d = 1 cm leave
+    the six segment orientations within 2° of the tags' and the distances within 1 cm (batched over frames)."""
+    local, trans, dist, mask, ori = case
+    rng = np.random.default_rng(2)
+    noisy = local @ axis_angle_to_matrix(rng.normal(0, np.deg2rad(12) / np.sqrt(3), local.shape[:2] + (3,)))
+    x = motion_to_vector(noisy, trans)
+    _, ro0, _ = residuals(noisy, trans, dist, mask, ori)
+    assert np.degrees(np.linalg.norm(ro0, axis=-1)).mean() > 8
+    for _ in range(3):
+        x = map_step(x, dist, mask, ori, sigma_d=0.01, sigma_o=np.deg2rad(1.0), sigma_p=np.deg2rad(20))
+    L, tr = vector_to_motion(x)
+    np.testing.assert_array_equal(tr, trans)  # translation untouched
+    rd, ro, _ = residuals(L, tr, dist, mask, ori)
+    assert np.degrees(np.linalg.norm(ro, axis=-1)).max() < 2.0
+    assert np.abs(rd).max() < 0.01
+    # a missing tag constrains nothing: its segment keeps the perturbed orientation's error
+    ori_missing = ori.copy()
+    ori_missing[:, 0] = np.nan
+    x2 = motion_to_vector(noisy, trans)
+    for _ in range(3):
+        x2 = map_step(x2, dist, mask, ori_missing, 0.01, np.deg2rad(1.0), np.deg2rad(20))
+    _, ro2, _ = residuals(vector_to_motion(x2)[0], trans, dist, mask, ori)
+    assert np.degrees(np.linalg.norm(ro2[:, 0], axis=-1)).max() > np.degrees(np.linalg.norm(ro[:, 0], axis=-1)).max()

@@ -1,0 +1,108 @@
+"""Guidance that uses every measurement the tags give: a MAP Gauss–Newton step over the 15 UWB distances
+*and* the 6 measured segment orientations (numpy reference; issue: poses that agree with every measurement).
+
+Parameters are small rotation-vector corrections ``δ_k (3,)`` of the local rotations, ``R_k ← R_k exp([δ_k]×)``
+(all 24 joints; the root's too: the pelvis tag measures it), with a Gaussian prior ``δ ~ N(0, σ_p²)`` around
+the denoiser's x̂₀. A correction of joint k turns its subtree about joint k by the world vector
+``ω = G_k δ_k``, so
+
+* a tag point on joint ``j_s`` moves by ``ω × (p_s − J_k)`` for each ancestor-or-self k of ``j_s``:
+  ``∂p_s/∂δ_k = −[p_s − J_k]× G_k``; a distance residual ``|p_i − p_j| − d_ij`` changes by
+  ``u_ijᵀ (∂p_i − ∂p_j)``;
+* a segment's orientation ``G_j`` turns by ``[ω]× G_j``; its residual, the rotation vector
+  ``r_s = log(R_measᵀ G_j)``, changes by ``J_r⁻¹(r_s) G_jᵀ G_k δ_k`` (``J_r⁻¹``: SO(3)'s inverse right Jacobian).
+
+Weighted by the errors expected (``σ_d`` per pair in m, ``σ_o`` per tag in rad), the step is
+``δ = −σ_p² Jᵀ (σ_p² J Jᵀ + W⁻¹)⁻¹ r`` over the 15 + 18 residuals (masked pairs and missing tags get zero
+rows), and the corrected x̂₀ carries ``R_k exp([δ_k]×)`` in its 6D columns (translation untouched).
+
+Not yet in the sampler: the Poser's guidance is still distance-only (``diffusion.gauss_newton_step``, the
+fused graph); this is the reference the per-step loop and the fused graph's torch mirror are to follow.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .features import ROT_DIMS, vector_to_motion
+from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, Placement
+from .rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rotation_6d, skew
+from .skeleton import NUM_JOINTS, REST_OFFSETS, chain, forward_kinematics
+
+_IU = np.triu_indices(NUM_SENSORS, 1)
+# ANCESTORS[j, k]: joint k is joint j's ancestor or j itself
+ANCESTORS = np.zeros((NUM_JOINTS, NUM_JOINTS), bool)
+for _j in range(NUM_JOINTS):
+    ANCESTORS[_j, chain(_j)] = True
+
+
+def inverse_right_jacobian(r: np.ndarray) -> np.ndarray:
+    """SO(3)'s ``J_r⁻¹(r)`` for rotation vectors ``(..., 3) -> (..., 3, 3)``: ``log(exp(r) exp(ψ)) ≈ r + J_r⁻¹(r) ψ``."""
+    th = np.linalg.norm(r, axis=-1)[..., None, None]
+    K = skew(r)
+    safe = np.where(th < 1e-6, 1.0, th)
+    c = np.where(th < 1e-6, 1.0 / 12.0, 1.0 / safe**2 - (1.0 + np.cos(safe)) / (2.0 * safe * np.sin(safe)))
+    return np.eye(3) + 0.5 * K + c * (K @ K)
+
+
+def residuals(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray,
+              offsets: np.ndarray = REST_OFFSETS, placement: Placement = DEFAULT_PLACEMENT):
+    """Distance residuals ``(..., 15)`` (m; 0 where masked) and orientation residuals ``(..., 6, 3)`` (rad;
+    0 where the tag is missing) of a pose against the measurements, and the FK it came from."""
+    G, J = forward_kinematics(local_rot, trans, offsets)
+    p = placement.sensor_positions(G, J)
+    diff = p[..., _IU[0], :] - p[..., _IU[1], :]
+    dh = np.linalg.norm(diff, axis=-1)
+    m = (np.asarray(mask, bool) & np.isfinite(dist))[..., _IU[0], _IU[1]]
+    rd = np.where(m, dh - np.where(m, dist[..., _IU[0], _IU[1]], 0.0), 0.0)
+    R = placement.sensor_orientations(G)
+    ok = np.all(np.isfinite(ori), (-1, -2))
+    meas = np.where(ok[..., None, None], ori, np.eye(3))
+    ro = np.where(ok[..., None], matrix_to_axis_angle(np.swapaxes(meas, -1, -2) @ R), 0.0)
+    return rd, ro, (G, J, p, diff, dh, m, ok)
+
+
+def jacobian(local_rot, trans, dist, mask, ori, offsets=REST_OFFSETS, placement=DEFAULT_PLACEMENT):
+    """Residuals and their Jacobian w.r.t. the 72 local corrections: ``r (..., 33)``, ``J (..., 33, 72)``
+    (rows: 15 distances, then 6 × 3 orientations; masked rows zero)."""
+    rd, ro, (G, Jt, p, diff, dh, m, ok) = residuals(local_rot, trans, dist, mask, ori, offsets, placement)
+    lead = p.shape[:-2]
+    joints = np.array(placement.joints)
+    anc = ANCESTORS[joints].astype(float)  # (6, 24)
+    # ∂p_s/∂δ_k = −[p_s − J_k]× G_k (ancestors of the tag's joint only)
+    rel = p[..., :, None, :] - Jt[..., None, :, :]  # (..., 6, 24, 3)
+    dp = -skew(rel) @ G[..., None, :, :, :] * anc[..., None, None]  # (..., 6, 24, 3, 3)
+    u = diff / np.maximum(dh, 1e-9)[..., None]  # (..., 15, 3)
+    Jd = np.einsum("...pa,...pkab->...pkb", u, dp[..., _IU[0], :, :, :] - dp[..., _IU[1], :, :, :])  # (..., 15, 24, 3)
+    Jd = Jd * m[..., None, None]
+    # ∂r_s/∂δ_k = J_r⁻¹(r_s) G_jsᵀ G_k
+    Gs = placement.sensor_orientations(G)  # (..., 6, 3, 3)
+    Jr = inverse_right_jacobian(ro)  # (..., 6, 3, 3)
+    Jo = Jr[..., :, None, :, :] @ np.swapaxes(Gs, -1, -2)[..., :, None, :, :] @ G[..., None, :, :, :]  # (..., 6, 24, 3, 3)
+    Jo = Jo * (anc[..., None, None] * ok[..., :, None, None, None])
+    Jo = np.swapaxes(Jo, -3, -2).reshape(lead + (NUM_SENSORS * 3, NUM_JOINTS * 3))
+    r = np.concatenate([rd, ro.reshape(lead + (NUM_SENSORS * 3,))], -1)
+    return r, np.concatenate([Jd.reshape(lead + (15, NUM_JOINTS * 3)), Jo], -2)
+
+
+def map_step(x0: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray, sigma_d, sigma_o, sigma_p: float,
+             offsets: np.ndarray = REST_OFFSETS, placement: Placement = DEFAULT_PLACEMENT, fraction: float = 1.0):
+    """The corrected x̂₀ ``(..., 147)`` after one MAP Gauss–Newton step toward the distances ``dist (..., 6, 6)``
+    (``mask``) and the segment orientations ``ori (..., 6, 3, 3)`` (NaN: missing), with expected errors
+    ``sigma_d`` (m, scalar or ``(15,)`` per pair) and ``sigma_o`` (rad, scalar or ``(6,)`` per tag) and the
+    prior ``sigma_p`` (rad); ``fraction`` of the step."""
+    x0 = np.asarray(x0, np.float64)
+    local, trans = vector_to_motion(x0)
+    r, J = jacobian(local, trans, dist, mask, ori, offsets, placement)
+    var = np.concatenate([np.broadcast_to(np.square(np.asarray(sigma_d, float)), (15,)),
+                          np.repeat(np.broadcast_to(np.square(np.asarray(sigma_o, float)), (NUM_SENSORS,)), 3)])
+    A = sigma_p**2 * J @ np.swapaxes(J, -1, -2) + np.diag(var)
+    y = np.linalg.solve(A, r[..., None])[..., 0]
+    delta = -fraction * sigma_p**2 * np.einsum("...ri,...r->...i", J, y)  # (..., 72)
+    lead = x0.shape[:-1]
+    R = local @ axis_angle_to_matrix(delta.reshape(lead + (NUM_JOINTS, 3)))
+    out = x0.copy()
+    out[..., ROT_DIMS] = matrix_to_rotation_6d(R).reshape(lead + (NUM_JOINTS * 6,))
+    return out
+
+
+__all__ = ["map_step", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]
