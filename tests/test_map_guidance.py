@@ -78,3 +78,24 @@ def test_steps_bring_a_perturbed_pose_onto_the_measurements(case):
         x2 = map_step(x2, dist, mask, ori_missing, 0.01, np.deg2rad(1.0), np.deg2rad(20))
     _, ro2, _ = residuals(vector_to_motion(x2)[0], trans, dist, mask, ori)
     assert np.degrees(np.linalg.norm(ro2[:, 0], axis=-1)).max() > np.degrees(np.linalg.norm(ro[:, 0], axis=-1)).max()
+
+
+def test_poser_with_orientation_guidance_agrees_with_the_tags():
+    """The packaged model on the sample clip, clean tags: told to trust the orientations to 2°, the six
+    segments end within a few degrees of the tags (without: ~20°), push and estimate still agree."""
+    from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion
+    from udp_edge.metrics import segment_orientation_deg
+
+    m = load_motion(SAMPLE_MOTION).slice(0, 240)
+    s = synthesize(m, noise=None)
+    plain = Poser.load(uwb_noise="clean").estimate(s.acc, s.ori, s.dist, s.mask)
+    p = Poser.load(uwb_noise="clean", ori_noise=2.0)
+    assert p._fused is None  # orientation guidance runs the per-step loop
+    guided = p.estimate(s.acc, s.ori, s.dist, s.mask)
+    e0, e1 = segment_orientation_deg(plain.local_rot, s.ori), segment_orientation_deg(guided.local_rot, s.ori)
+    assert e1 < 5.0 and e1 < 0.4 * e0, (e0, e1)
+    q = Poser.load(uwb_noise="clean", ori_noise=2.0)
+    pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(60)]
+    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), guided.joints[:60], atol=1e-6)
+    with pytest.raises(ValueError, match="ori_noise"):
+        Poser.load(ori_noise=[1.0, 2.0])

@@ -107,7 +107,8 @@ def _cmd_evaluate(args) -> int:
     poser = Poser.load(args.model, steps=args.steps, guidance=0.0 if args.no_guidance else args.guidance,
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
-                       prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision)
+                       prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
+                       ori_noise=args.ori_noise)
     clips = {}
     bar = tqdm(total=len(args.motion), desc="clips", disable=True if len(args.motion) < 2 else None)  # terminals only
     for g in range(0, len(args.motion), args.batch):
@@ -144,6 +145,7 @@ def _cmd_evaluate(args) -> int:
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
+            "ori_noise": args.ori_noise,
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -383,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
+    s.add_argument("--ori-noise", type=float, default=None, metavar="DEG",
+                   help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (default: "
+                   "distances only); runs the per-step loop")
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")

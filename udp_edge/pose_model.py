@@ -76,7 +76,7 @@ class PoseModel:
             if group[0]._fused is not None:
                 xs = _sample_streams(group, chunks)
             else:
-                xs = [p._sample_steps(c.noise, c.cond, c.lay.dist, c.m) for p, c in zip(group, chunks)]
+                xs = [p._sample_steps(c.noise, c.cond, c.lay.dist, c.m, c.ori) for p, c in zip(group, chunks)]
             raws = _finish_streams(group, chunks, xs)
             if group[0].prefetch and group[0]._st.n == 0:
                 group[0]._prefetch(group)

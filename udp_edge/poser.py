@@ -39,6 +39,7 @@ from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
+from .map_guidance import map_step
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -90,6 +91,7 @@ class _Stream:
         self.noise_block: tuple[int, np.ndarray] | None = None  # (block index, (NOISE_BLOCK, 1 or K + 1, 147))
         self.warm_h = self.warm_c = None  # estimator re-warm for the next segment, advanced over its history frames
         self.pending = None  # Future of this stream's next segment start, computed in the idle time after a push
+        self.meas_ori = None  # (S, 6, 3, 3) the current chunk's measured orientations (NaN: invalid tag)
 
 
 class Poser:
@@ -98,7 +100,8 @@ class Poser:
     def __init__(self, model: OrtModel, steps: int = 5, sampler: str = "ddim", guidance: float | None = None,
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
-                 prior_std: float | None = None, prefetch: bool = True, calibration=None):
+                 prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
+                 ori_prior_deg: float = 10.0):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -123,8 +126,17 @@ class Poser:
         if not self.prior_std > 0:
             raise ValueError(f"prior_std: expected > 0, got {self.prior_std}")
         self.damping = guidance_damping(_uwb_sigma(self.uwb_noise), self.prior_std)
+        # Orientation-aware guidance (map_guidance): the tags' orientations are trusted to ``ori_noise``
+        # degrees (scalar or per tag); it runs in the per-step loop (the fused graphs carry distances only).
+        self.ori_noise = None if ori_noise is None else _ori_sigma(ori_noise)
+        self.ori_prior = float(np.deg2rad(ori_prior_deg))
+        sig = _uwb_sigma(self.uwb_noise)
+        iu = np.triu_indices(NUM_SENSORS, 1)
+        # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
+        self._pair_sigma = np.full(15, 0.005) if sig is None else np.maximum(sig[iu], 0.005)
         # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
-        self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if fused and sampler == "ddim" else None
+        use_fused = fused and sampler == "ddim" and self.ori_noise is None
+        self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if use_fused else None
         self.seed = int(seed)
         self._set_scale(scale)
         self.H = int(cfg["history"])
@@ -158,7 +170,7 @@ class Poser:
              guidance_start: int | None = None, uwb_noise=None, prior_std: float | None = None, seed: int = 0,
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
-             frame_threads: int = 1, calibration=None) -> "Poser":
+             frame_threads: int = 1, calibration=None, ori_noise=None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -187,11 +199,15 @@ class Poser:
         :class:`~udp_edge.calibration.LiveCalibration`), applied to every frame before the model; its body
         scale is used unless ``scale`` is given. The resets (:meth:`reset_heading`, :meth:`reset_mounting`,
         :meth:`reset_full`) work with or without one.
+
+        ``ori_noise``: degrees (one, or one per tag) of orientation error to expect; given, the DDIM guidance
+        pulls each pose toward the six measured segment orientations as well as the distances
+        (:mod:`udp_edge.map_guidance`), through the per-step loop. None: distances only (the fused graph).
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
-                   prior_std=prior_std, prefetch=prefetch, calibration=calibration)
+                   prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -428,6 +444,7 @@ class Poser:
         ori = forward_fill(np.where(tag_ok[..., None, None], ori, 0.0),
                            np.broadcast_to(tag_ok[..., None, None], ori.shape), st.last_ori)
         st.last_acc, st.last_ori = acc[-1].copy(), ori[-1].copy()
+        st.meas_ori = np.where(tag_ok[..., None, None], ori, np.nan)  # what orientation guidance pulls toward
         m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
         off = ~np.eye(NUM_SENSORS, dtype=bool)
         d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
@@ -466,8 +483,9 @@ class Poser:
         _, gp = distance_loss_grad(ps, dist, mask)
         return guidance_gradient(jac, gp, MOTION_DIM)
 
-    def _sample_steps(self, noise, cond, dist, m):
-        """One onnxruntime call per diffusion step, guidance in numpy (any sampler and step count)."""
+    def _sample_steps(self, noise, cond, dist, m, ori=None):
+        """One onnxruntime call per diffusion step, guidance in numpy (any sampler and step count); with
+        ``ori_noise`` the DDIM guidance is the MAP step over distances and orientations (map_guidance)."""
         st, model, sch = self._st, self.model, self.model.schedule
         x = noise[:, 0]
         K = len(self.timesteps)
@@ -477,7 +495,10 @@ class Poser:
             guided = self.guidance > 0 and t <= self.guidance_start
             t_prev = int(self.timesteps[k + 1]) if k + 1 < K else -1
             if self.sampler == "ddim":
-                if guided:
+                if guided and self.ori_noise is not None:
+                    x0 = map_step(x0, dist, m, ori, self._pair_sigma, self.ori_noise, self.ori_prior,
+                                  self.skeleton.offsets, self.placement, fraction=self.guidance)
+                elif guided:
                     x0 = x0 + self.guidance * self._guidance(x0, dist, m)
                 x = ddim_step(sch, x, x0, int(t), t_prev)
             else:
@@ -492,7 +513,7 @@ class Poser:
     def _run(self, acc, ori, dist, mask, ts) -> PoseSequence:
         """Frames within one segment -> poses."""
         c = self._prepare(acc, ori, dist, mask, ts)
-        x = self._sample_steps(c.noise, c.cond, c.lay.dist, c.m) if self._fused is None else _sample_streams([self], [c])[0]
+        x = self._sample_steps(c.noise, c.cond, c.lay.dist, c.m, c.ori) if self._fused is None else _sample_streams([self], [c])[0]
         return self._finish(c, x)
 
     def _finish(self, c: "_Chunk", x: np.ndarray) -> PoseSequence:
@@ -655,8 +676,10 @@ def _inputs_frames(posers: list, inputs: list) -> list:
     # one frame's forward fill: the stream's last valid sample where this one is not
     acc = np.where(tag_ok[..., None], acc, np.stack([st.last_acc for st in sts]))
     ori = np.where(tag_ok[..., None, None], ori, np.stack([st.last_ori for st in sts]))
+    meas = np.where(tag_ok[..., None, None], ori, np.nan)
     for b, st in enumerate(sts):
         st.last_acc, st.last_ori = acc[b].copy(), ori[b].copy()
+        st.meas_ori = meas[b : b + 1]
     fin = np.isfinite(dist)
     m = np.stack([fin[b] if x[3] is None else (np.asarray(x[3][0], bool) & fin[b]) for b, x in enumerate(inputs)])
     off = ~np.eye(NUM_SENSORS, dtype=bool)
@@ -704,7 +727,7 @@ def _prepare_streams(posers: list, inputs: list, ts) -> list:
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
         dp = np.where(pm, lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)  # completed distances: finite
         out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts_of[j],
-                          pm, dp, rejected))
+                          pm, dp, rejected, st[j].meas_ori))
     return out
 
 
@@ -717,6 +740,14 @@ def _live_calibration(calibration, fps: float):
     if calibration is None or isinstance(calibration, Calibration):
         return LiveCalibration(calibration, fps=fps)
     return LiveCalibration(Calibration.load(calibration), fps=fps, path=calibration)
+
+
+def _ori_sigma(ori_noise) -> np.ndarray:
+    """``ori_noise`` (degrees, scalar or 6 per tag) -> per-tag std in radians ``(6,)``."""
+    v = np.broadcast_to(np.asarray(ori_noise, float), (NUM_SENSORS,)) if np.ndim(ori_noise) == 0 else np.asarray(ori_noise, float)
+    if v.shape != (NUM_SENSORS,) or np.any(~np.isfinite(v)) or np.any(v <= 0):
+        raise ValueError(f"ori_noise: expected degrees > 0, one or one per tag (6), got {ori_noise!r}")
+    return np.deg2rad(v)
 
 
 def _uwb_sigma(noise) -> np.ndarray | None:
@@ -792,3 +823,4 @@ class _Chunk:
     pm: np.ndarray  # (S, 15) valid pairs
     dp: np.ndarray  # (S, 15) distances, 0 where invalid
     rejected: np.ndarray  # (S,) readings rejected as physically impossible
+    ori: np.ndarray | None = None  # (S, 6, 3, 3) measured segment orientations, NaN where a tag is invalid
