@@ -426,6 +426,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
+    s.add_argument("--ori-noise", type=float, default=None, metavar="DEG",
+                   help="orientation-aware guidance: trust the tags' orientations to DEG degrees (default: distances only)")
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')
