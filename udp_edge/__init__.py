@@ -20,7 +20,7 @@ from .procedural import generate
 from .recording import CaptureReader, write_simulated_capture
 from .simulator import SimConfig, simulate_bytes
 from .skeleton import JOINT_NAMES, Skeleton, forward_kinematics
-from .stream import StreamConfig, run_stream
+from .stream import StreamConfig, run_stream, run_streams
 from .synthesis import SensorSequence, synthesize
 
 __version__ = "0.2.0"
@@ -35,7 +35,7 @@ __all__ = [
     "SimConfig", "simulate_bytes", "synthesize", "SensorSequence", "generate", "SAMPLE_MOTION", "Calibration", "LiveCalibration",
     "calibrate",
     # outputs and streaming
-    "JsonlWriter", "NpzWriter", "BvhWriter", "VmcSender", "VrchatSender", "StreamConfig", "run_stream",
+    "JsonlWriter", "NpzWriter", "BvhWriter", "VmcSender", "VrchatSender", "StreamConfig", "run_stream", "run_streams",
     # evaluation
     "pose_metrics",
     "__version__",
