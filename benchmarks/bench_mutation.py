@@ -39,7 +39,7 @@ MODULES = {
     "outputs": ("udp_edge/outputs.py", ["tests/test_outputs_inprocess.py", "tests/test_app_outputs.py", "tests/test_stream.py"]),
     "frames": ("udp_edge/frames.py", ["tests/test_frames.py"]),
     "rotations": ("udp_edge/rotations.py", ["tests/test_rotations.py", "tests/test_properties.py"]),
-    "poser": ("udp_edge/poser.py", ["tests/test_poser.py"]),
+    "poser": ("udp_edge/poser.py", ["tests/test_poser.py", "tests/test_pose_model.py", "tests/test_map_guidance.py", "tests/test_anchoring.py"]),
 }
 
 
