@@ -431,3 +431,38 @@ def test_prefetched_segment_starts_give_the_same_poses(model, seq):
     on.reset()
     np.testing.assert_array_equal(on.push(SensorFrame(seq.acc[0], seq.ori[0], seq.dist[0], seq.mask[0])).local_rot,
                                   a.local_rot[0])
+
+
+def test_manifest_guidance_defaults_are_read(tmp_path):
+    """The DDIM fraction, prior std and t_start come from the model's manifest when not given."""
+    import json
+    import shutil
+
+    from conftest import ROOT
+
+    src = ROOT / "udp_edge" / "models" / "default"
+    dst = tmp_path / "m"
+    shutil.copytree(src, dst)
+    man = json.loads((dst / "manifest.json").read_text())
+    man["guidance"].update(ddim_fraction=0.7, prior_std=0.08, t_start=30, uwb_noise="clean")
+    (dst / "manifest.json").write_text(json.dumps(man))
+    p = Poser.load(dst)
+    assert (p.guidance, p.prior_std, p.guidance_start, p.uwb_noise) == (0.7, 0.08, 30, "clean")
+    q = Poser.load(dst, guidance=0.3, prior_std=0.02)
+    assert (q.guidance, q.prior_std) == (0.3, 0.02)
+
+
+def test_ddpm_guidance_pulls_toward_the_distances():
+    """The ancestral sampler's λ-guidance shifts each step's mean: the guided poses fit the measured distances
+    better than the unguided ones (same seed, same noise)."""
+    from udp_edge import SAMPLE_MOTION, load_motion
+    from udp_edge.metrics import uwb_residual_cm
+    from udp_edge.synthesis import synthesize
+
+    s = synthesize(load_motion(SAMPLE_MOTION).slice(0, 30), noise=None)
+    res = {}
+    for g in (None, 0.0):
+        p = Poser.load(sampler="ddpm", steps=50, guidance=g, uwb_noise="clean")
+        out = p.estimate(s.acc, s.ori, s.dist, s.mask)
+        res[g] = uwb_residual_cm(out.sensors, s.dist, s.mask)
+    assert res[None] < 0.8 * res[0.0], res
