@@ -431,25 +431,14 @@ class Poser:
     def _inputs(self, acc, ori, dist, mask):
         """Hold invalid tag samples, build layout and x_imu for ``S`` frames."""
         st = self._st
-        a_ok = np.all(np.isfinite(acc), -1)
-        o_fin = np.isfinite(ori)
-        o0 = np.where(o_fin, ori, 0.0)
-        o_fin = np.all(o_fin, (-1, -2))
-        ortho = np.abs(np.swapaxes(o0, -1, -2) @ o0 - np.eye(3)).max((-1, -2))
-        o_ok = o_fin & (ortho < MAX_ORTHO_ERR) & (np.linalg.det(o0) > 0)
-        a_bad = a_ok & (np.linalg.norm(np.where(a_ok[..., None], acc, 0.0), axis=-1) > MAX_ACC_M_S2)
-        rejected = (a_bad | (o_fin & ~o_ok)).sum(-1)  # finite but impossible: counted, then held like missing
-        tag_ok = a_ok & ~a_bad & o_ok
+        tag_ok, rejected = _gate_tags(acc, ori)
         acc = forward_fill(np.where(tag_ok[..., None], acc, 0.0), tag_ok[..., None].repeat(3, -1), st.last_acc)
         ori = forward_fill(np.where(tag_ok[..., None, None], ori, 0.0),
                            np.broadcast_to(tag_ok[..., None, None], ori.shape), st.last_ori)
         st.last_acc, st.last_ori = acc[-1].copy(), ori[-1].copy()
         st.meas_ori = np.where(tag_ok[..., None, None], ori, np.nan)  # what orientation guidance pulls toward
         m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
-        off = ~np.eye(NUM_SENSORS, dtype=bool)
-        d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
-        rejected = rejected + d_bad.sum((-1, -2)) // 2
-        m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
+        m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
         lay = spatial_layout(np.where(d_bad, np.nan, dist), m, st.layout)
         st.layout = lay.state
         x_imu = imu_features(acc, ori, lay.dist)
@@ -657,13 +646,10 @@ def _advance_warm(posers: list, feat: list, pre: list) -> None:
         x.warm_h, x.warm_c = hj, cj
 
 
-def _inputs_frames(posers: list, inputs: list) -> list:
-    """:meth:`Poser._inputs` for one frame of each stream, the per-frame math batched over the streams (each
-    stream's result is the one its own ``_inputs`` gives, bit for bit: the same operations, rows apart)."""
-    sts = [p._st for p in posers]
-    acc = np.stack([x[0][0] for x in inputs]).astype(np.float64)
-    ori = np.stack([x[1][0] for x in inputs]).astype(np.float64)
-    dist = np.stack([x[2][0] for x in inputs]).astype(np.float64)
+def _gate_tags(acc: np.ndarray, ori: np.ndarray):
+    """Which tag readings ``acc (N, 6, 3)``, ``ori (N, 6, 3, 3)`` are usable -> ``(tag_ok (N, 6), rejected (N,))``:
+    missing (NaN) or impossible (|acc| past 100 g, an orientation that is no rotation); the impossible ones
+    are counted, then held like missing ones."""
     a_ok = np.all(np.isfinite(acc), -1)
     o_fin = np.isfinite(ori)
     o0 = np.where(o_fin, ori, 0.0)
@@ -671,8 +657,26 @@ def _inputs_frames(posers: list, inputs: list) -> list:
     ortho = np.abs(np.swapaxes(o0, -1, -2) @ o0 - np.eye(3)).max((-1, -2))
     o_ok = o_fin & (ortho < MAX_ORTHO_ERR) & (np.linalg.det(o0) > 0)
     a_bad = a_ok & (np.linalg.norm(np.where(a_ok[..., None], acc, 0.0), axis=-1) > MAX_ACC_M_S2)
-    rejected = (a_bad | (o_fin & ~o_ok)).sum(-1)
-    tag_ok = a_ok & ~a_bad & o_ok
+    return a_ok & ~a_bad & o_ok, (a_bad | (o_fin & ~o_ok)).sum(-1)
+
+
+def _gate_pairs(dist: np.ndarray, m: np.ndarray, tag_ok: np.ndarray, rejected: np.ndarray):
+    """Usable pairs of ``dist (N, 6, 6)`` given the finite/masked ones ``m`` and the usable tags: impossible
+    distances (< 0, > 3 m) counted into ``rejected`` -> ``(m, d_bad, rejected)``."""
+    off = ~np.eye(NUM_SENSORS, dtype=bool)
+    d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
+    m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
+    return m, d_bad, rejected + d_bad.sum((-1, -2)) // 2
+
+
+def _inputs_frames(posers: list, inputs: list) -> list:
+    """:meth:`Poser._inputs` for one frame of each stream, the per-frame math batched over the streams (each
+    stream's result is the one its own ``_inputs`` gives, bit for bit: the same operations, rows apart)."""
+    sts = [p._st for p in posers]
+    acc = np.stack([x[0][0] for x in inputs]).astype(np.float64)
+    ori = np.stack([x[1][0] for x in inputs]).astype(np.float64)
+    dist = np.stack([x[2][0] for x in inputs]).astype(np.float64)
+    tag_ok, rejected = _gate_tags(acc, ori)
     # one frame's forward fill: the stream's last valid sample where this one is not
     acc = np.where(tag_ok[..., None], acc, np.stack([st.last_acc for st in sts]))
     ori = np.where(tag_ok[..., None, None], ori, np.stack([st.last_ori for st in sts]))
@@ -682,10 +686,7 @@ def _inputs_frames(posers: list, inputs: list) -> list:
         st.meas_ori = meas[b : b + 1]
     fin = np.isfinite(dist)
     m = np.stack([fin[b] if x[3] is None else (np.asarray(x[3][0], bool) & fin[b]) for b, x in enumerate(inputs)])
-    off = ~np.eye(NUM_SENSORS, dtype=bool)
-    d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
-    rejected = rejected + d_bad.sum((-1, -2)) // 2
-    m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
+    m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
     lays = spatial_layout_frames(np.where(d_bad, np.nan, dist), m, [st.layout for st in sts])
     for st, lay in zip(sts, lays):
         st.layout = lay.state
