@@ -115,6 +115,26 @@ def forward_fill(values: np.ndarray, ok: np.ndarray, initial: np.ndarray) -> np.
     return np.take_along_axis(padded, idx + 1, axis=0)
 
 
+def _usable_pairs(dist: np.ndarray, mask: np.ndarray | None):
+    """``(ok, clean)`` of ``(N, 6, 6)`` distances: a pair is usable when finite, ≥ 0, in ``mask`` and so in
+    both directions (the diagonal always); usable values averaged over the two directions, 0 elsewhere."""
+    ok = np.isfinite(dist) & (dist >= 0)
+    if mask is not None:
+        ok &= np.asarray(mask, dtype=bool)
+    ok |= np.eye(NUM_SENSORS, dtype=bool)
+    ok &= np.swapaxes(ok, 1, 2)  # a pair is usable only if both directions are
+    clean = np.where(ok, dist, 0.0)
+    return ok, 0.5 * (clean + np.swapaxes(clean, 1, 2))
+
+
+def _flips(norm: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """Whether each ``(N, 6, 3)`` layout is nearer the z-mirror of its predecessor than the predecessor itself
+    (summed per-sensor distances)."""
+    e_same = np.linalg.norm(norm - prev, axis=-1).sum(-1)
+    e_flip = np.linalg.norm(norm - prev * _MIRROR, axis=-1).sum(-1)
+    return e_flip < e_same
+
+
 def spatial_layout(dist: np.ndarray, mask: np.ndarray | None = None, state: LayoutState | None = None) -> LayoutResult:
     """Causal layout of a ``(T, 6, 6)`` distance sequence (``mask (T, 6, 6)``: valid pairs).
 
@@ -123,13 +143,7 @@ def spatial_layout(dist: np.ndarray, mask: np.ndarray | None = None, state: Layo
     dist = np.asarray(dist, dtype=np.float64)
     T = dist.shape[0]
     state = state or LayoutState.initial()
-    ok = np.isfinite(dist) & (dist >= 0)
-    if mask is not None:
-        ok &= np.asarray(mask, dtype=bool)
-    ok |= np.eye(NUM_SENSORS, dtype=bool)
-    ok &= np.swapaxes(ok, 1, 2)  # a pair is usable only if both directions are
-    clean = np.where(ok, dist, 0.0)
-    clean = 0.5 * (clean + np.swapaxes(clean, 1, 2))
+    ok, clean = _usable_pairs(dist, mask)
     filled = forward_fill(clean, ok, state.last_dist)
     filled[:, range(6), range(6)] = 0.0
     completed = ~ok.all(axis=(1, 2))
@@ -139,9 +153,7 @@ def spatial_layout(dist: np.ndarray, mask: np.ndarray | None = None, state: Layo
 
     # Relative flips between consecutive frames, against the carried previous frame for t = 0.
     prev = np.concatenate([state.last_layout[None], norm[:-1]], 0)
-    e_same = np.linalg.norm(norm - prev, axis=-1).sum(-1)
-    e_flip = np.linalg.norm(norm - prev * _MIRROR, axis=-1).sum(-1)
-    flips = (e_flip < e_same).astype(np.int64)
+    flips = _flips(norm, prev).astype(np.int64)
     if not state.started:
         flips[0] = 0
     parity = (state.parity + np.cumsum(flips)) % 2
@@ -170,20 +182,14 @@ def spatial_layout_frames(dist: np.ndarray, mask: np.ndarray, states: list) -> l
     st = [s or LayoutState.initial() for s in states]
     last_dist = np.stack([s.last_dist for s in st])
     last_layout = np.stack([s.last_layout for s in st])
-    ok = np.isfinite(dist) & (dist >= 0) & np.asarray(mask, dtype=bool)
-    ok |= np.eye(NUM_SENSORS, dtype=bool)
-    ok &= np.swapaxes(ok, 1, 2)
-    clean = np.where(ok, dist, 0.0)
-    clean = 0.5 * (clean + np.swapaxes(clean, 1, 2))
+    ok, clean = _usable_pairs(dist, mask)
     filled = np.where(ok, clean, last_dist)  # forward fill of one frame
     filled[:, range(6), range(6)] = 0.0
     completed = ~ok.all(axis=(1, 2))
     norm, valid = normalize_layout(classical_mds(filled))
     norm = np.where(valid[:, None, None], norm, last_layout)
-    e_same = np.linalg.norm(norm - last_layout, axis=-1).sum(-1)
-    e_flip = np.linalg.norm(norm - last_layout * _MIRROR, axis=-1).sum(-1)
     started = np.array([s.started for s in st])
-    flips = ((e_flip < e_same) & started).astype(np.int64)
+    flips = (_flips(norm, last_layout) & started).astype(np.int64)
     parity = (np.array([s.parity for s in st]) + flips) % 2
     resolved = np.where((parity == 1)[:, None, None], norm * _MIRROR, norm)
     return [LayoutResult(resolved[b : b + 1], resolved[b : b + 1] * _MIRROR, valid[b : b + 1], completed[b : b + 1],
