@@ -171,23 +171,20 @@ class ResetQueue:
         return out
 
 
-class ControlServer:
-    """OSC control port (python-osc, loopback by default): ``/udp_edge/reset/heading``, ``…/mounting``,
-    ``…/full`` (no arguments) queue a reset."""
+class _OscListener:
+    """An OSC/UDP server (python-osc) on its own thread, handing each address to its handler."""
 
-    ADDRESSES = tuple(f"/udp_edge/reset/{k}" for k in ResetQueue.KINDS)
-
-    def __init__(self, host: str, port: int, resets: ResetQueue):
+    def __init__(self, host: str, port: int, handlers: dict, name: str):
         from pythonosc.dispatcher import Dispatcher
         from pythonosc.osc_server import BlockingOSCUDPServer
 
         d = Dispatcher()
-        for kind in ResetQueue.KINDS:
-            d.map(f"/udp_edge/reset/{kind}", lambda _addr, *_a, k=kind: resets.request(k))
+        for addr, fn in handlers.items():
+            d.map(addr, fn)
         self.server = BlockingOSCUDPServer((host, port), d)
         self.address = self.server.server_address[:2]
         self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
-                                        name="udp-edge-control")
+                                        name=name)
         self._thread.start()
 
     def close(self) -> None:
@@ -195,35 +192,36 @@ class ControlServer:
         self.server.server_close()
 
 
-class HmdReceiver:
+class ControlServer(_OscListener):
+    """OSC control port (python-osc, loopback by default): ``/udp_edge/reset/heading``, ``…/mounting``,
+    ``…/full`` (no arguments) queue a reset."""
+
+    ADDRESSES = tuple(f"/udp_edge/reset/{k}" for k in ResetQueue.KINDS)
+
+    def __init__(self, host: str, port: int, resets: ResetQueue):
+        handlers = {f"/udp_edge/reset/{k}": (lambda _addr, *_a, k=k: resets.request(k)) for k in ResetQueue.KINDS}
+        super().__init__(host, port, handlers, "udp-edge-control")
+
+
+class HmdReceiver(_OscListener):
     """A VR headset's pose over VMC/OSC (``/VMC/Ext/Hmd/Pos (serial)(p.xyz)(q.xyzw)``, Unity's frame, as
     VMC-protocol overlays and SlimeVR send it) for headset anchoring: the newest pose, converted to the SDK
     frame and moved by ``offset (3,)`` (head frame, m: from the headset's origin to the head joint); None
     when none came for ``stale_s`` (the headset is lost)."""
 
     def __init__(self, host: str, port: int, offset=(0.0, 0.0, 0.0), stale_s: float = 0.2):
-        from pythonosc.dispatcher import Dispatcher
-        from pythonosc.osc_server import BlockingOSCUDPServer
-
         self.offset, self.stale_s = np.asarray(offset, float), stale_s
         self._latest: tuple | None = None
         self.received = 0
-        d = Dispatcher()
-        d.map("/VMC/Ext/Hmd/Pos", self._on_pose)
-        self.server = BlockingOSCUDPServer((host, port), d)
-        self.address = self.server.server_address[:2]
-        self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
-                                        name="udp-edge-hmd")
-        self._thread.start()
+        super().__init__(host, port, {"/VMC/Ext/Hmd/Pos": self._on_pose}, "udp-edge-hmd")
 
     def _on_pose(self, _addr, *args) -> None:
         from .outputs import from_unity
+        from .rotations import quaternion_to_matrix
 
         if len(args) < 8:
             return
         pos, q = from_unity(np.array(args[1:4], float), np.array([args[7], *args[4:7]], float))
-        from .rotations import quaternion_to_matrix
-
         rot = quaternion_to_matrix(q)
         self._latest = (pos + rot @ self.offset, rot, time.monotonic())
         self.received += 1
@@ -234,10 +232,6 @@ class HmdReceiver:
         if x is None or time.monotonic() - x[2] > self.stale_s:
             return None
         return x[0], x[1]
-
-    def close(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
 
 
 class _Sink:
