@@ -153,6 +153,11 @@ def _still_mean(ori: np.ndarray) -> np.ndarray:
     return out
 
 
+def _is_identity(cal: Calibration) -> bool:
+    return bool(np.array_equal(cal.heading, np.eye(3)) and np.array_equal(cal.mounting, np.broadcast_to(np.eye(3), (6, 3, 3)))
+                and not np.any(cal.tag_bias_m))
+
+
 class LiveCalibration:
     """One person's calibration during a session, and the resets SlimeVR users know, without restarting.
 
@@ -187,6 +192,8 @@ class LiveCalibration:
         """One frame's raw ``acc (6, 3)``, ``ori (6, 3, 3)``, ``dist (6, 6)`` -> calibrated, remembered for resets."""
         self._raw.append((np.array(acc, float), np.array(ori, float), np.array(dist, float),
                           None if mask is None else np.array(mask, bool)))
+        if self._identity:  # uncalibrated: nothing to correct (spares the streamed frame the products)
+            return acc, ori, dist
         return self.calibration.apply(acc, ori, dist)
 
     def _recent(self, seconds: float):
@@ -197,6 +204,14 @@ class LiveCalibration:
         acc, ori, dist = (np.stack([r[k] for r in rows]) for k in range(3))
         mask = None if any(r[3] is None for r in rows) else np.stack([r[3] for r in rows])
         return acc, ori, dist, mask
+
+    @property
+    def calibration(self) -> Calibration:
+        return self._cal
+
+    @calibration.setter
+    def calibration(self, cal: Calibration) -> None:
+        self._cal, self._identity = cal, _is_identity(cal)
 
     def _done(self, what: str, cal: Calibration) -> Calibration:
         self.calibration = cal
