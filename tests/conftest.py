@@ -18,6 +18,21 @@ def cli(*args, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
                           cwd=ROOT, timeout=timeout, **kw)
 
 
+def start_stream(*args, until: str):
+    """A real ``udp-edge stream ARGS...`` process (stderr piped) and the first stderr line containing ``until``
+    (e.g. the address it opened: port 0 lets the OS pick); fails if the process ends first. The caller kills
+    it if it is still running when done."""
+    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", *map(str, args)], cwd=ROOT,
+                            stderr=subprocess.PIPE, text=True)
+    line = ""
+    while until not in line:
+        line = proc.stderr.readline()
+        if not line:
+            proc.wait(10)
+            raise AssertionError(f"udp-edge stream ended (rc {proc.returncode}) before saying {until!r}")
+    return proc, line
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -98,28 +98,21 @@ def test_stream_takes_the_headset_pose_over_vmc(tmp_path):
     pose the stream writes while it does has its head joint at that position in the SDK frame (x mirrored),
     moved by --hmd-offset in the head frame."""
     import re
-    import subprocess
-    import sys
     import threading
     import time
 
     from pythonosc.udp_client import SimpleUDPClient
 
-    from conftest import ROOT
+    from conftest import start_stream
 
     cap = tmp_path / "s.udpcap"
     r = cli("simulate", str(SAMPLE_MOTION), "--to", f"file:{cap}", "--seconds", "3")
     assert r.returncode == 0, r.stderr
     j = tmp_path / "p.jsonl"
-    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--replay-speed", "1",
-                             "--hmd-vmc", "127.0.0.1:0", "--hmd-offset", "0,-0.1,0", "--jsonl", str(j)],
-                            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc, line = start_stream("--replay", cap, "--replay-speed", "1", "--hmd-vmc", "127.0.0.1:0", "--hmd-offset",
+                              "0,-0.1,0", "--jsonl", j, until="/VMC/Ext/Hmd/Pos on")
     stop = threading.Event()
     try:
-        line = ""
-        while "/VMC/Ext/Hmd/Pos on" not in line:
-            line = proc.stderr.readline()
-            assert line, "the stream ended before listening for the headset"
         port = int(re.search(r"on 127\.0\.0\.1:(\d+)", line).group(1))
         osc = SimpleUDPClient("127.0.0.1", port)
 

@@ -2,14 +2,12 @@
 control port of a real ``udp-edge stream`` process; each changes what it should and nothing else, and the
 result is saved as the calibration file."""
 import re
-import subprocess
-import sys
 import time
 
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import start_stream
 from udp_edge.calibration import Calibration, LiveCalibration, pose_rotations
 from udp_edge.motion import Motion
 from udp_edge.placement import DEFAULT_PLACEMENT
@@ -133,15 +131,9 @@ def test_control_port_resets_a_running_stream_and_saves_the_file(tiny_run, tmp_p
         for t, b in simulate_bytes(still, SimConfig(mounting=mount, heading_deg=-50.0, seed=4)):
             w.write(b, int(t * 1e9))
     cal = tmp_path / "calib.json"
-    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--replay-speed", "1",
-                             "--model", str(tiny_run["model_dir"]), "--control", "127.0.0.1:0", "--calibration", str(cal),
-                             "--jsonl", str(tmp_path / "p.jsonl")],
-                            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc, line = start_stream("--replay", cap, "--replay-speed", "1", "--model", tiny_run["model_dir"], "--control",
+                              "127.0.0.1:0", "--calibration", cal, "--jsonl", tmp_path / "p.jsonl", until="resets on OSC")
     try:
-        line = ""
-        while "resets on OSC" not in line:
-            line = proc.stderr.readline()
-            assert line, "the stream ended before opening its control port"
         port = int(re.search(r"resets on OSC 127\.0\.0\.1:(\d+)", line).group(1))
         osc = SimpleUDPClient("127.0.0.1", port)
         time.sleep(2.0)  # 2 s of the T-pose in the stream's buffer

@@ -15,7 +15,7 @@ import urllib.request
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from conftest import ROOT, start_stream
 
 SAMPLE = ROOT / "udp_edge" / "data" / "sample_motion.npz"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -31,14 +31,9 @@ def live(tmp_path_factory):
     r = subprocess.run([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", f"file:{cap}",
                         "--seconds", "12"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    proc = subprocess.Popen([sys.executable, "-m", "udp_edge", "stream", "--replay", str(cap), "--replay-speed", "1",
-                             "--web", "127.0.0.1:0", "--jsonl", str(tmp / "p.jsonl")],
-                            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc, line = start_stream("--replay", cap, "--replay-speed", "1", "--web", "127.0.0.1:0", "--jsonl", tmp / "p.jsonl",
+                              until="live view on")
     try:
-        line = ""
-        while "live view on" not in line:
-            line = proc.stderr.readline()
-            assert line, "the stream ended before serving its page"
         url = re.search(r"(http://127\.0\.0\.1:\d+/)", line).group(1)
         time.sleep(2.0)  # poses flowing
         yield url, proc, tmp
