@@ -466,3 +466,94 @@ def test_ddpm_guidance_pulls_toward_the_distances():
         out = p.estimate(s.acc, s.ori, s.dist, s.mask)
         res[g] = uwb_residual_cm(out.sensors, s.dist, s.mask)
     assert res[None] < 0.8 * res[0.0], res
+
+
+@pytest.fixture(scope="module")
+def sample_walk():
+    from udp_edge.demo import SAMPLE_MOTION
+    from udp_edge.motion import load_motion
+
+    return synthesize(load_motion(SAMPLE_MOTION), noise=None, seed=0)
+
+
+def test_segments_continue_from_their_history_without_a_translation_jump(sample_walk):
+    """The packaged model on the sample walk (10 s, segments of 120 frames): at each segment start with
+    history the body moves like it did just before; on main before the seam correction it jumped 5-17 cm
+    in one frame there, while no other frame moved more than 3.8 cm."""
+    s = sample_walk
+    p = Poser.load(None, seed=0)
+    out = p.estimate(s.acc, s.ori, s.dist, s.mask)
+    step = np.linalg.norm(np.diff(out.translation, axis=0), axis=1)  # step[i-1]: frame i-1 -> i
+    starts = np.zeros(len(step), bool)
+    starts[np.arange(p.N, len(out), p.N) - 1] = True
+    assert starts.sum() == 4
+    assert step[starts].max() <= 0.03
+    assert step[starts].max() <= 1.5 * np.percentile(step[~starts], 99)
+    # the velocity carries across: the step into a segment start equals the step before it (x, z chained)
+    d = np.diff(out.translation, axis=0)
+    i = np.nonzero(starts)[0]
+    np.testing.assert_allclose(d[i][:, [0, 2]], d[i - 1][:, [0, 2]], atol=1e-6)
+    # streaming gives the same translations
+    p.reset()
+    pushed = _push_all(p, s)
+    assert np.abs(pushed.translation - out.translation).max() <= 1e-4
+
+
+def test_history_translations_are_relative_to_the_last_history_frame(sample_walk, monkeypatch):
+    """As in training (export.data: origin = the last history frame's x, z): the denoiser's history prefix
+    gets x, z relative to the last history frame and absolute y, whatever distance the body has walked."""
+    s = sample_walk
+    p = Poser.load(None, seed=0, prefetch=False)
+    seen = []
+    run_prefix = p.model.run_prefix
+
+    def spy(t, history, ar):
+        seen.append((np.array(history), np.array(ar)))
+        return run_prefix(t, history, ar)
+
+    monkeypatch.setattr(p.model, "run_prefix", spy)
+    out = p.estimate(s.acc, s.ori, s.dist, s.mask)
+    assert len(seen) == 5 and not seen[0][1].any() and all(a.all() for _, a in seen[1:])
+    np.testing.assert_array_equal(seen[0][0], 0.0)  # no history: zeros
+    for k, (hist, _) in enumerate(seen[1:], start=1):
+        start = k * p.N
+        world = out.translation[start - p.H:start]  # the outputs that are this segment's history
+        np.testing.assert_allclose(hist[0, :, 144:147], (world - world[-1] * [1, 0, 1]).astype(np.float32), atol=1e-5)
+        assert np.abs(hist[0, -1, [144, 146]]).max() <= 1e-6
+    assert np.linalg.norm(out.translation[-1, [0, 2]]) > 1.0  # the walk goes far enough to tell
+
+
+@pytest.fixture(scope="module")
+def int8_estimator_model(tiny_run, tmp_path_factory):
+    """The tiny model exported with the 8-bit one-frame Rotation Estimator (below the size that gets it)."""
+    from export.onnx import export_model
+
+    d = tmp_path_factory.mktemp("int8_re")
+    export_model(tiny_run["model"], d, {"test": True}, estimator_int8_min_bytes=0)
+    return OrtModel.load(d, threads=1)
+
+
+def test_estimator_rewarm_spread_over_frames_equals_the_rewarm_at_the_segment_start(int8_estimator_model, seq,
+                                                                                      monkeypatch):
+    """The 8-bit one-frame estimator re-warms for the next segment over its history frames as they come
+    (_advance_warm), in pushes and in chunks that cut through the history windows; done all at once at the
+    segment start instead, the poses are the same."""
+    import udp_edge.poser as poser_mod
+
+    m, s = int8_estimator_model, seq
+    assert m.estimator_per_frame
+    spread = Poser(m, seed=0, prefetch=False)
+    a = _push_all(spread, s)
+    spread.reset()
+    chunks = PoseSequence.concat([spread.estimate(s.acc[i:i + 25], s.ori[i:i + 25], s.dist[i:i + 25], s.mask[i:i + 25])
+                                  for i in range(0, len(s), 25)])
+    calls = []
+    monkeypatch.setattr(poser_mod, "_advance_warm", lambda *a_: calls.append(1))
+    whole = Poser(m, seed=0, prefetch=False)
+    b = _push_all(whole, s)
+    assert calls  # the spread re-warm was switched off
+    assert len(a) == len(b) == len(chunks) == len(s)
+    np.testing.assert_allclose(a.local_rot, b.local_rot, atol=1e-5)
+    np.testing.assert_allclose(a.translation, b.translation, atol=1e-5)
+    np.testing.assert_allclose(chunks.local_rot, b.local_rot, atol=1e-5)
+    np.testing.assert_allclose(chunks.translation, b.translation, atol=1e-5)

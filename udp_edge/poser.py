@@ -92,6 +92,8 @@ class _Stream:
         self.warm_h = self.warm_c = None  # estimator re-warm for the next segment, advanced over its history frames
         self.pending = None  # Future of this stream's next segment start, computed in the idle time after a push
         self.meas_ori = None  # (S, 6, 3, 3) the current chunk's measured orientations (NaN: invalid tag)
+        self.ar = False  # the current segment continues from history
+        self.seam: np.ndarray | None = None  # (3,) this segment's first-frame translation offset (see _seam)
 
 
 class Poser:
@@ -516,6 +518,8 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     S = xs[0].shape[0]
     X = np.concatenate(xs)  # (B·S, 147)
     local, trans = vector_to_motion(X)
+    for b, p in enumerate(posers):
+        trans[b * S:(b + 1) * S] -= _seam(p._st, trans[b * S:(b + 1) * S], p.H)
     trans = trans + np.repeat(np.stack([p._st.origin for p in posers]), S, 0)
     seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
     sensors = seq.sensors
@@ -548,6 +552,30 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
         o.frame = np.arange(st.frame - S, st.frame)
         out.append(o)
     return out
+
+
+def _seam(st: _Stream, trans: np.ndarray, blend: int) -> np.ndarray:
+    """Correction ``(S, 3)`` to subtract from a chunk's sampled translations ``(S, 3)`` (relative to the
+    segment origin) so that a segment continues from its history without a jump.
+
+    The denoiser sees the history but nothing in training ties its first frame to the last history frame,
+    so a segment's first translation lands 5–17 cm off the constant-velocity continuation (measured on the
+    sample walk), where every other frame moves ≤ 4 cm. At the first frame of a segment with history the
+    offset from that continuation is kept for the whole segment: x, z are chained (only their increments
+    carry information, and the offset is the model's error), y is absolute (height above the floor), so
+    its offset fades out over ``blend`` frames. Segments without history (the first, after a gap) are
+    left as sampled.
+    """
+    S = trans.shape[0]
+    if st.n == 0:
+        st.seam = None
+        if st.ar and len(st.hist_out) >= 2:
+            last, before = st.hist_out[-1][144:147], st.hist_out[-2][144:147]
+            st.seam = trans[0] - (2 * last - before - st.origin)
+    if st.seam is None:
+        return np.zeros((S, 3))
+    fade = np.clip(1.0 - (st.n + np.arange(S)) / blend, 0.0, 1.0)
+    return np.stack([np.full(S, st.seam[0]), st.seam[1] * fade, np.full(S, st.seam[2])], -1)
 
 
 def _join(states: list, axis: int) -> np.ndarray:
