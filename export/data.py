@@ -2,8 +2,19 @@
 
 ``python -m export.data --mocap ../shared/data/mocap [--amass DIR] --out data/cmu`` writes
 ``clips/*.npz`` (float32: 6D pose, pelvis position, clean sensor positions/orientations/accelerations, for
-the clip and its mirror) and ``meta.json`` (split by CMU take, provenance, licence, attribution).
-Sensors are synthesized once here; windows then add yaw, body-scale and sensor-noise augmentation.
+the clip and its mirror) and ``meta.json`` (split by CMU take, motion category, provenance, licence,
+attribution). Sensors are synthesized once here; windows then add yaw, body-scale, playback-speed and
+sensor-noise augmentation.
+
+Splits, decided per CMU take so that one take in several conversions lands in one split:
+
+- ``val``: a fixed 10 % hash of the take ids (``is_validation``), the split the project has always
+  reported (``docs/validation_clips.txt``);
+- ``unseen``: every other take whose motion category is in ``UNSEEN_CATEGORIES`` or that any conversion
+  of which comes from a source in ``UNSEEN_SOURCES`` (a whole rig): motion unlike the rest, to judge
+  how a model does on what it has never seen (``docs/unseen_clips.txt``, ``--list unseen``);
+- ``train``: the rest. ``python -m export.train --train-splits train,unseen`` trains on both, which is
+  the split every model before the unseen split was trained on.
 """
 from __future__ import annotations
 
@@ -44,6 +55,52 @@ def take_key(row: dict) -> str:
     return path
 
 
+# Motion categories from the index's descriptions, first match wins (fighting before jumping: "jump kick").
+CATEGORY_RULES: tuple[tuple[str, str], ...] = (
+    ("fighting", r"martial|swordplay|kick(?! ball)|punch|box|fight"),
+    ("dance", r"dance|salsa|arabesque|pirouette|jete"),
+    ("sports", r"basketball|soccer|golf|tennis|baseball"),
+    ("household", r"drink|sit on|stool|laugh|wave|traffic|scoop|wash|sweep"),
+    ("climbing", r"ladder|steps|climb"),
+    ("acrobatics", r"cartwheel|flip|helicopter|roll|get up|dive|slip|twist|dangle|swing|fall"),
+    ("locomotion", r"walk|run|jog|stride|stop"),
+    ("jumping", r"jump|leap|hop"),
+)
+# Held out of ``train``: whole categories (fighting, sports, household, ladder/steps) and one whole rig,
+# the CC3 re-export (its ballet and playground takes go with it). Dance stays in training: it is 40 % of
+# the motion here, and a model that never saw it would be judged on too little.
+UNSEEN_CATEGORIES: tuple[str, ...] = ("fighting", "sports", "household", "climbing")
+UNSEEN_SOURCES: tuple[str, ...] = ("iclone_cmu",)
+
+
+def motion_category(description: str) -> str:
+    """Category of an ``index.csv`` description (``CATEGORY_RULES``), ``"other"`` when none matches."""
+    d = description.lower()
+    m = re.search(r'action "([a-z_]+)"', d)  # the exp-map benchmark names its action; the rest is boilerplate
+    d = m.group(1).replace("_", " ") if m else d.split(";")[0]
+    for name, pattern in CATEGORY_RULES:
+        if re.search(pattern, d):
+            return name
+    return "other"
+
+
+def index_splits(rows: list[dict]) -> list[str]:
+    """``val`` / ``unseen`` / ``train`` for each ``index.csv`` row (see the module docstring)."""
+    keys = [take_key(r) for r in rows]
+    held = {k for k, r in zip(keys, rows)
+            if motion_category(r.get("description", "")) in UNSEEN_CATEGORIES or r["source"] in UNSEEN_SOURCES}
+    return ["val" if is_validation(k) else "unseen" if k in held else "train" for k in keys]
+
+
+def read_index(mocap: Path) -> list[dict]:
+    """Rows of ``MOCAP/index.csv`` that are motion clips, each with its ``split`` and ``category``."""
+    with open(Path(mocap) / "index.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if "not a motion clip" not in r["description"]]
+    for r, split in zip(rows, index_splits(rows)):
+        r["split"], r["category"] = split, motion_category(r["description"])
+    return rows
+
+
 def is_validation(key: str, fraction: float = 0.1) -> bool:
     h = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16)
     return (h % 1000) < fraction * 1000
@@ -68,29 +125,27 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
     (out / "clips").mkdir(parents=True, exist_ok=True)
     items = []
     if mocap is not None:
-        with open(Path(mocap) / "index.csv", newline="") as f:
-            for row in csv.DictReader(f):
-                if "not a motion clip" in row["description"]:
-                    continue
-                # the index's frame rate, not the header's: some headers state the wrong one (SOURCES.md)
-                items.append((Path(mocap) / row["path"], take_key(row), row["source"], float(row["fps"])))
+        for row in read_index(mocap):
+            # the index's frame rate, not the header's: some headers state the wrong one (SOURCES.md)
+            items.append((Path(mocap) / row["path"], take_key(row), row["source"], float(row["fps"]),
+                          row["split"], row["category"]))
     if amass is not None:
         for p in sorted(Path(amass).rglob("*.npz")):
             if p.name.endswith(("shape.npz", "_stagei.npz")):
                 continue
-            items.append((p, str(p.relative_to(amass)), "amass", None))
+            key = str(p.relative_to(amass))
+            items.append((p, key, "amass", None, "val" if is_validation(key) else "train", "amass"))
     items = items[:limit] if limit else items
     clips = []
-    for path, key, source, fps in tqdm(items, desc="clips", disable=None if progress else True):
+    for path, key, source, fps, split, category in tqdm(items, desc="clips", disable=None if progress else True):
         m = load_motion(path, source_fps=fps)
         if len(m) < min_frames:
             continue
         name = re.sub(r"[^A-Za-z0-9_]+", "_", str(path.relative_to(path.parents[2]) if len(path.parents) > 2 else path.name))
-        split = "val" if is_validation(key) else "train"
         for variant, mm in (("orig", m), ("mirror", mirror_motion(m))):
             np.savez(out / "clips" / f"{name}_{variant}.npz", **clip_arrays(mm))
             clips.append({"file": f"clips/{name}_{variant}.npz", "source": source, "path": str(path), "take": key,
-                          "split": split, "frames": len(mm), "variant": variant})
+                          "split": split, "category": category, "frames": len(mm), "variant": variant})
     if clips and not any(c["split"] == "val" for c in clips):
         for c in clips:  # tiny datasets: keep one take out for validation
             if c["take"] == clips[-1]["take"]:
@@ -99,6 +154,32 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
             "sources": sorted({c["source"] for c in clips})}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta
+
+
+def time_warped(c: dict, start: int, W: int, speed: float):
+    """``W`` frames of clip arrays ``c`` played back ``speed`` times as fast, from frame ``start`` on.
+
+    Frame ``i`` of the window is source time ``start + i * speed`` (linear interpolation; rotations
+    through their 6D form, re-orthonormalised). Where the clip ends first the window starts earlier,
+    and a clip too short for the speed is played as fast as it allows. Kinematic accelerations scale
+    with ``speed²``. Returns ``pose6d (W, 144)``, ``root (W, 3)``, ``pos (W, 6, 3)``, ``ori (W, 6, 3, 3)``,
+    ``acc (W, 6, 3)``.
+    """
+    T = len(c["root"])
+    speed = min(speed, (T - 1) / (W - 1))
+    start = min(float(start), T - 1 - (W - 1) * speed)
+    t = start + np.arange(W) * speed
+    i0 = np.minimum(np.floor(t).astype(int), T - 2)
+    w = t - i0
+
+    def lerp(a):
+        ww = w.reshape((-1,) + (1,) * (a.ndim - 1))
+        return a[i0] * (1 - ww) + a[i0 + 1] * ww
+
+    pose6d = lerp(c["pose6d"]).reshape(W, -1, 6)
+    pose6d = matrix_to_rotation_6d(rotation_6d_to_matrix(pose6d)).reshape(W, -1)
+    ori = rotation_6d_to_matrix(lerp(matrix_to_rotation_6d(c["ori"])))
+    return pose6d, lerp(c["root"]), lerp(c["pos"]), ori, lerp(c["acc"]) * speed**2
 
 
 @dataclass
@@ -115,18 +196,25 @@ class Batch:
 class WindowSampler:
     """Random training windows of ``history + segment`` frames with augmentation."""
 
-    def __init__(self, data_dir: Path, split: str, history: int, segment: int, noise: str | None = "realistic",
-                 augment: bool = True, seed: int = 0):
+    def __init__(self, data_dir: Path, split: str | tuple[str, ...], history: int, segment: int,
+                 noise: str | None = "realistic", augment: bool = True, seed: int = 0,
+                 time_warp: tuple[float, float] | None = None):
+        """``split``: one split name or several (``("train", "unseen")``); ``time_warp=(lo, hi)`` plays each
+        augmented window back at a uniform random speed in ``[lo, hi]`` (1 = as captured)."""
         meta = json.loads((Path(data_dir) / "meta.json").read_text())
+        splits = (split,) if isinstance(split, str) else tuple(split)
         self.H, self.N = history, segment
         self.W = history + segment
+        if time_warp is not None and not 0 < time_warp[0] <= time_warp[1]:
+            raise ValueError(f"time_warp: expected 0 < lo <= hi, got {time_warp}")
+        self.time_warp = time_warp
         self.clips = []
         for c in meta["clips"]:
-            if c["split"] == split and c["frames"] > self.W:
+            if c["split"] in splits and c["frames"] > self.W:
                 with np.load(Path(data_dir) / c["file"]) as z:
                     self.clips.append({k: z[k].astype(np.float64) for k in z.files})
         if not self.clips:
-            raise ValueError(f"{data_dir}: no {split} clips longer than {self.W} frames")
+            raise ValueError(f"{data_dir}: no {'/'.join(splits)} clips longer than {self.W} frames")
         self.lengths = np.array([len(c["root"]) for c in self.clips])
         self.noise = NoiseModel.preset(noise) if noise else None
         self.augment = augment
@@ -144,9 +232,12 @@ class WindowSampler:
 
     def _window(self, c: dict, s: int):
         rng, W, H = self.rng, self.W, self.H
-        sl = slice(s, s + W)
-        pose6d, root = c["pose6d"][sl].copy(), c["root"][sl].copy()
-        pos, ori, acc = c["pos"][sl].copy(), c["ori"][sl].copy(), c["acc"][sl].copy()
+        if self.augment and self.time_warp is not None:
+            pose6d, root, pos, ori, acc = time_warped(c, s, W, float(rng.uniform(*self.time_warp)))
+        else:
+            sl = slice(s, s + W)
+            pose6d, root = c["pose6d"][sl].copy(), c["root"][sl].copy()
+            pos, ori, acc = c["pos"][sl].copy(), c["ori"][sl].copy(), c["acc"][sl].copy()
         scale = 1.0
         if self.augment:
             # Yaw about the vertical through the pelvis at frame 0, and a uniform body scale.
@@ -184,15 +275,25 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m export.data", description=__doc__.splitlines()[0])
     p.add_argument("--mocap", type=Path, default=None, help="folder with index.csv (../shared/data/mocap)")
     p.add_argument("--amass", type=Path, default=None, help="AMASS root folder (optional)")
-    p.add_argument("--out", type=Path, required=True)
     p.add_argument("--limit", type=int, default=None, help="first N clips only (smoke tests)")
+    p.add_argument("--out", type=Path, default=None, help="dataset folder to write")
+    p.add_argument("--list", choices=["train", "val", "unseen"], default=None,
+                   help="print the clip files of one split of --mocap (one per line) and write nothing")
     a = p.parse_args(argv)
+    if a.list:
+        if a.mocap is None:
+            p.error("--list needs --mocap")
+        print("\n".join(sorted(str(Path(a.mocap) / r["path"]) for r in read_index(a.mocap) if r["split"] == a.list)))
+        return 0
+    if a.out is None:
+        p.error("give --out (or --list SPLIT)")
     if a.mocap is None and a.amass is None:
         p.error("give --mocap and/or --amass")
     meta = build_dataset(a.mocap, a.out, a.amass, limit=a.limit)
     tr = sum(c["frames"] for c in meta["clips"] if c["split"] == "train")
     va = sum(c["frames"] for c in meta["clips"] if c["split"] == "val")
-    print(f"wrote {len(meta['clips'])} clip variants to {a.out}: {tr} train / {va} val frames")
+    un = sum(c["frames"] for c in meta["clips"] if c["split"] == "unseen")
+    print(f"wrote {len(meta['clips'])} clip variants to {a.out}: {tr} train / {va} val / {un} unseen frames")
     return 0
 
 

@@ -60,7 +60,12 @@ def _ddp():
 
 def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, lr: float = 1e-3,
           weight_decay: float = 1e-5, seed: int = 17, val_every: int = 200, resume: bool = False,
-          val_batches: int = 4, progress: bool = True, threads: int | None = None) -> dict:
+          val_batches: int = 4, progress: bool = True, threads: int | None = None,
+          train_splits: tuple[str, ...] = ("train",), time_warp: tuple[float, float] | None = None) -> dict:
+    """Train ``cfg`` on the ``train_splits`` of ``data`` (see ``export.data``) and checkpoint to ``out``.
+
+    ``time_warp=(lo, hi)`` plays training windows back at a random speed in that range.
+    """
     from tqdm import tqdm
 
     rank, world = _ddp()
@@ -86,12 +91,14 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
         lr_sched.load_state_dict(ck["lr_sched"])
         start, best = ck["step"], ck["best"]
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
-    train_s = WindowSampler(data, "train", cfg.history, cfg.segment, seed=seed + 1000 * rank + start)
+    train_s = WindowSampler(data, train_splits, cfg.history, cfg.segment, seed=seed + 1000 * rank + start,
+                            time_warp=time_warp)
     val_s = WindowSampler(data, "val", cfg.history, cfg.segment, augment=True, seed=12345)
     val_batches_fixed = [val_s.sample(batch) for _ in range(val_batches)]
     (out / "config.json").write_text(json.dumps({"model": cfg.to_dict(), "data": str(data), "batch": batch, "lr": lr,
                                                  "weight_decay": weight_decay, "seed": seed, "steps": steps,
-                                                 "world_size": world}, indent=2))
+                                                 "world_size": world, "train_splits": list(train_splits),
+                                                 "time_warp": list(time_warp) if time_warp else None}, indent=2))
     log = open(out / "log.jsonl", "a") if rank == 0 else None
     gen = torch.Generator(device=device).manual_seed(seed + rank + start)
     t0 = time.time()
@@ -153,11 +160,28 @@ def main(argv=None) -> int:
     p.add_argument("--inputs", choices=["full", "no_spl", "imu_only"], default="full", help="input ablation")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    p.add_argument("--train-splits", default="train",
+                   help="comma-separated splits to train on (default train; 'train,unseen' = every non-validation "
+                        "take, the split of models before the unseen split)")
+    p.add_argument("--time-warp", default=None, metavar="LO,HI",
+                   help="play training windows back at a random speed in [LO, HI], e.g. 0.7,1.4 (default: off)")
     a = p.parse_args(argv)
+    splits = tuple(x.strip() for x in a.train_splits.split(",") if x.strip())
+    if not splits or not set(splits) <= {"train", "unseen", "val"}:
+        p.error(f"--train-splits: expected names from train,unseen,val, got {a.train_splits!r}")
+    warp = None
+    if a.time_warp:
+        try:
+            lo, hi = (float(x) for x in a.time_warp.split(","))
+        except ValueError:
+            p.error(f"--time-warp: expected LO,HI (two numbers), got {a.time_warp!r}")
+        if not 0 < lo <= hi:
+            p.error(f"--time-warp: expected 0 < LO <= HI, got {a.time_warp!r}")
+        warp = (lo, hi)
     cfg = CONFIGS[a.config] if a.segment is None else replace(CONFIGS[a.config], segment=a.segment)
     cfg = replace(cfg, inputs=a.inputs, name=cfg.name if a.inputs == "full" else f"{cfg.name}_{a.inputs}")
     rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
-                threads=a.threads)
+                threads=a.threads, train_splits=splits, time_warp=warp)
     print(json.dumps(rec))
     return 0
 

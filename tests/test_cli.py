@@ -34,7 +34,7 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "OVERALL" in r.stdout and "JPE_cm" in r.stdout
     res = json.loads(j.read_text())
-    keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "seg_ori_deg", "frames"}
+    keys = {"SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "segment_ori_err_deg", "frames"}
     assert keys <= set(res["overall"]) and "08_01.bvh.xz" in res["clips"]
     assert res["overall"]["frames"] == 139
     assert res["settings"]["guidance_noise"] == "uip" and res["settings"]["prior_std"] == 0.05
@@ -47,6 +47,22 @@ def test_evaluate_prints_table_and_writes_json(tiny_run, tmp_path):
         out[prec] = json.loads(j.read_text())
         assert out[prec]["settings"]["precision"] == prec
     assert abs(out["int8"]["overall"]["JPE_cm"] - out["fp32"]["overall"]["JPE_cm"]) <= 0.1
+
+
+def test_evaluate_realistic_sensor_noise(tmp_path):
+    """``--uwb-noise realistic`` (the training preset: IMU noise and bias, NLOS, 20 Hz hold, dropouts) on the
+    packaged model: every metric finite despite dropped tags; the distances can no longer all be met."""
+    clip = str(ROOT / "udp_edge/data/sample_motion.npz")
+    res = {}
+    for noise in ("clean", "realistic"):
+        j = tmp_path / f"{noise}.json"
+        r = cli("evaluate", clip, "--uwb-noise", noise, "--json", str(j))
+        assert r.returncode == 0, r.stderr[-2000:]
+        res[noise] = json.loads(j.read_text())
+        assert res[noise]["settings"]["uwb_noise"] == noise
+    o = res["realistic"]["overall"]
+    assert all(np.isfinite(o[k]) for k in ("SIP_deg", "JPE_cm", "uwb_residual_cm", "segment_ori_err_deg"))
+    assert o["uwb_residual_cm"] > 2 * res["clean"]["overall"]["uwb_residual_cm"]  # noisy pairs cannot all be met
 
 
 def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):

@@ -130,16 +130,17 @@ def _cmd_evaluate(args) -> int:
                 out = HeadsetAnchor(fps=m.fps).shift_sequence(out, h[0])
             r = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
-            r["seg_ori_deg"] = segment_orientation_deg(out.local_rot, s.ori)
+            r["segment_ori_err_deg"] = segment_orientation_deg(out.local_rot, s.ori)
             r["ms_per_frame"] = float(np.mean(out.compute_ms))
             clips[Path(path).name] = r
         bar.update(len(group))
     bar.close()
     overall = combine(clips)
-    cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "seg_ori_deg", "frames"]
-    print(f"{'clip':28s} " + " ".join(f"{c:>14s}" for c in cols))
+    cols = ["SIP_deg", "GAE_deg", "JPE_cm", "jitter_km_s3", "TE2_m", "TE5_m", "uwb_residual_cm", "segment_ori_err_deg", "frames"]
+    w = [max(14, len(c)) for c in cols]
+    print(f"{'clip':28s} " + " ".join(f"{c:>{n}s}" for c, n in zip(cols, w)))
     for name, r in list(clips.items()) + [("OVERALL", overall)]:
-        print(f"{name[:28]:28s} " + " ".join(f"{r[c]:14.3f}" if c != "frames" else f"{r[c]:14d}" for c in cols))
+        print(f"{name[:28]:28s} " + " ".join(f"{r[c]:{n}.3f}" if c != "frames" else f"{r[c]:{n}d}" for c, n in zip(cols, w)))
     if args.json:
         Path(args.json).write_text(dumps_json({"overall": overall, "clips": clips, "settings": {
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
@@ -374,7 +375,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ddpm", action="store_true", help="with --steps 50: ancestral DDPM instead of DDIM")
     s.add_argument("--guidance", type=float, default=None, help="guidance strength: the fraction of the Gauss-Newton step for DDIM (default: the model's)")
     s.add_argument("--no-guidance", action="store_true", help='no UWB guidance (the denoiser alone)')
-    s.add_argument("--uwb-noise", default="clean", help="clean | uip | FLOAT (scale of the UIP table)")
+    s.add_argument("--uwb-noise", default="clean",
+                   help="synthesized sensor error: clean | uip (UIP-DB UWB table) | realistic (the training preset: UIP table, "
+                        "IMU noise and bias, NLOS outliers, 20 Hz hold, dropouts) | FLOAT (scale of the UIP table)")
     s.add_argument("--guidance-noise", default=None,
                    help="UWB error the guidance expects (clean | uip | FLOAT); default: the --uwb-noise synthesized")
     s.add_argument("--prior-std", type=float, default=None, help="guidance prior std (default: the model's)")

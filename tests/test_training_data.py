@@ -1,0 +1,116 @@
+"""Training data (export.data): the splits of ../shared/data/mocap and the playback-speed augmentation."""
+import subprocess
+import sys
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from conftest import MOCAP, ROOT
+from export.data import (UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, is_validation, motion_category,
+                         read_index, take_key, time_warped)
+from udp_edge.rotations import rotation_6d_to_matrix
+
+
+@pytest.mark.parametrize("description,category", [
+    ("CMU 90_05: jump kick; retargeted to DeepMimic humanoid (Loop=none)", "fighting"),
+    ("CMU 10_05: soccer - kick ball; frame 0 = cgspeed T-pose", "sports"),
+    ("CMU 13_34: climb ladder; frame 0 = cgspeed T-pose", "climbing"),
+    ("CMU 14_37: drink soda; frame 0 = cgspeed T-pose", "household"),
+    ("CMU 05_03: dance - sideways arabesque, turn step, folding arms; re-exported at 60 fps", "dance"),
+    ("CMU 127_22: Run Jump Stop Run; retargeted to DeepMimic humanoid", "locomotion"),
+    ("CMU 13_39: jump; frame 0 = cgspeed T-pose", "jumping"),
+    ('CMU motion-prediction benchmark (train) action "basketball_signal"; row 0 = zero pose', "sports"),
+    ('CMU motion-prediction benchmark (test) action "walking_extra"; CMU subject/trial not given', "locomotion"),
+    ("something nobody filed", "other"),
+])
+def test_motion_category(description, category):
+    assert motion_category(description) == category
+
+
+def test_splits_of_the_shared_mocap():
+    """val is the project's fixed hash split (docs/validation_clips.txt, unchanged); unseen holds every other
+    take of a held-out category or of the held-out rig; train holds neither; a take in several conversions
+    lands in one split; the clip lists in docs/ are what ``--list`` prints."""
+    rows = read_index(MOCAP)
+    assert len(rows) == 314 and {r["category"] for r in rows} - {"other"} >= set(UNSEEN_CATEGORIES)
+    by_take = defaultdict(set)
+    for r in rows:
+        by_take[take_key(r)].add(r["split"])
+        if is_validation(take_key(r)):
+            assert r["split"] == "val"
+        elif r["category"] in UNSEEN_CATEGORIES or r["source"] in UNSEEN_SOURCES:
+            assert r["split"] == "unseen", r["path"]
+        if r["split"] == "train":
+            assert r["category"] not in UNSEEN_CATEGORIES and r["source"] not in UNSEEN_SOURCES
+    assert all(len(s) == 1 for s in by_take.values())
+    # the same take in the held-out rig and in DeepMimic: both unseen, though DeepMimic is not held out
+    dm = [r for r in rows if r["path"].endswith("02/02_04.txt.xz")]
+    assert len(dm) == 1 and dm[0]["source"] == "jump_cmu_deepmimic" and dm[0]["split"] == "unseen"
+    seconds = defaultdict(float)
+    for r in rows:
+        seconds[r["split"]] += float(r["seconds"])
+    assert 0.3 < seconds["unseen"] / sum(seconds.values()) < 0.45  # enough to judge, enough left to train
+    for split, listed in (("val", "validation_clips.txt"), ("unseen", "unseen_clips.txt")):
+        r = subprocess.run([sys.executable, "-m", "export.data", "--mocap", str(MOCAP), "--list", split], cwd=ROOT,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        want = [str(MOCAP / p.split("mocap/", 1)[1]) for p in (ROOT / "docs" / listed).read_text().split()]
+        assert r.stdout.split() == sorted(want)
+
+
+def _clip(T=200, seed=0):
+    rng = np.random.default_rng(seed)
+    t = np.arange(T)[:, None]
+    ang = 0.02 * t * rng.normal(size=(1, 24 * 3))
+    from udp_edge.rotations import axis_angle_to_matrix, matrix_to_rotation_6d
+
+    rot = axis_angle_to_matrix(ang.reshape(T, 24, 3))
+    ori = axis_angle_to_matrix(0.03 * t[:, :, None] * rng.normal(size=(1, 6, 3)))
+    return {"pose6d": matrix_to_rotation_6d(rot).reshape(T, 144), "root": 0.01 * t * [1.0, 0.1, 0.5],
+            "pos": rng.normal(size=(1, 6, 3)) + 0.01 * t[:, :, None], "ori": ori,
+            "acc": np.sin(0.1 * t)[:, :, None] * np.ones((1, 6, 3))}
+
+
+def test_time_warp_plays_the_window_back_faster_or_slower():
+    c = _clip()
+    same = time_warped(c, 10, 50, 1.0)
+    for got, k in zip(same, ("pose6d", "root", "pos", "ori", "acc")):
+        np.testing.assert_allclose(got, c[k][10:60], atol=1e-9)
+    fast = time_warped(c, 10, 50, 2.0)  # every other frame, accelerations x4
+    np.testing.assert_allclose(fast[1], c["root"][10:110:2], atol=1e-12)
+    np.testing.assert_allclose(fast[4], 4 * c["acc"][10:110:2], atol=1e-12)
+    slow = time_warped(c, 10, 50, 0.5)  # half-way frames interpolated
+    np.testing.assert_allclose(slow[1][1::2], (c["root"][10:35] + c["root"][11:36]) / 2, atol=1e-12)
+    np.testing.assert_allclose(slow[4][::2], 0.25 * c["acc"][10:35], atol=1e-12)  # accelerations x1/4
+    R = rotation_6d_to_matrix(slow[0].reshape(50, 24, 6))
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    np.testing.assert_allclose(slow[3] @ np.swapaxes(slow[3], -1, -2), np.broadcast_to(np.eye(3), slow[3].shape),
+                               atol=1e-9)
+    # near the clip's end the window starts earlier; a clip too short for the speed plays as fast as it can
+    end = time_warped(c, 190, 50, 1.4)
+    np.testing.assert_allclose(end[1][-1], c["root"][-1], atol=1e-12)
+    capped = time_warped(c, 0, 50, 10.0)
+    np.testing.assert_allclose(capped[1][[0, -1]], c["root"][[0, -1]], atol=1e-12)
+
+
+def test_window_sampler_over_several_splits_with_time_warp(tiny_run):
+    data = tiny_run["data"]
+    one = WindowSampler(data, "train", 10, 30, seed=1)
+    both = WindowSampler(data, ("train", "val"), 10, 30, seed=1, time_warp=(0.7, 1.4))
+    assert len(both.clips) > len(one.clips)
+    b = both.sample(4)
+    assert b.target.shape == (4, 30, 147) and b.history.shape == (4, 10, 147) and np.isfinite(b.x_imu).all()
+    with pytest.raises(ValueError, match=r"time_warp: expected 0 < lo <= hi, got \(1.4, 0.7\)"):
+        WindowSampler(data, "train", 10, 30, time_warp=(1.4, 0.7))
+    with pytest.raises(ValueError, match="no unseen clips longer than 40 frames"):
+        WindowSampler(data, "unseen", 10, 30)
+
+
+def test_train_cli_rejects_bad_split_and_warp_arguments(tmp_path):
+    for args, msg in ((["--train-splits", "train,test"], "--train-splits: expected names from train,unseen,val, got 'train,test'"),
+                      (["--time-warp", "1.4"], "--time-warp: expected LO,HI (two numbers), got '1.4'"),
+                      (["--time-warp", "1.4,0.7"], "--time-warp: expected 0 < LO <= HI, got '1.4,0.7'")):
+        r = subprocess.run([sys.executable, "-m", "export.train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
+                            *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(msg), r.stderr
