@@ -65,6 +65,17 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     assert o["uwb_residual_cm"] > 2 * res["clean"]["overall"]["uwb_residual_cm"]  # noisy pairs cannot all be met
 
 
+def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):
+    clips = [str(MOCAP / "papagina_cmu/indian/06.bvh.xz"), str(MOCAP / "papagina_cmu/martial/06.bvh.xz"),
+             str(MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz")]
+    j = tmp_path / "e.json"
+    r = cli("evaluate", *clips, "--model", str(tiny_run["model_dir"]), "--json", str(j))
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(j.read_text())
+    assert sorted(res["clips"]) == sorted([clips[0], clips[1], "08_01.bvh.xz"])
+    assert res["overall"]["frames"] == sum(c["frames"] for c in res["clips"].values())
+
+
 def test_evaluate_batched_clips_equal_one_at_a_time(tiny_run, tmp_path):
     clips = [str(MOCAP / "atelier_cmu_daz/08/08_01.bvh.xz"), str(ROOT / "udp_edge/data/sample_motion.npz")]
     res = {}

@@ -78,3 +78,25 @@ def test_push_many_errors(tiny_run, people):
         m1.push_many([s1, s2], [_frame(people[0], 0)] * 2)
     with pytest.raises(ValueError, match="2 streams but 1 frames"):
         m1.push_many([s1, m1.create_stream()], [_frame(people[0], 0)])
+
+
+def test_push_many_with_bad_readings_and_orientation_guidance_equals_separate_streams(tiny_run, people):
+    """The batched per-frame path (_inputs_frames) gates readings and hands each stream its own measured
+    orientations: with a missing acceleration in one person's frames, an impossible orientation in
+    another's, and orientation-aware guidance, every pose is that person's own Poser's."""
+    model = PoseModel.load(tiny_run["model_dir"], steps=5, ori_noise=3.0)
+    streams = [model.create_stream(seed=k) for k in range(3)]
+    alone = [Poser.load(tiny_run["model_dir"], steps=5, ori_noise=3.0, seed=k) for k in range(3)]
+    rejected = []
+    for i in range(50):
+        frames = [_frame(s, i) for s in people[:3]]
+        if i % 5 == 2:
+            frames[0].acc[3] = np.nan  # a missing acceleration: the tag is held
+            frames[1].ori[2] = 2.0 * np.eye(3)  # no rotation: rejected and held
+        poses = model.push_many(streams, frames)
+        for k, f in enumerate(frames):
+            w = alone[k].push(f)
+            assert np.abs(poses[k].local_rot - w.local_rot).max() <= 1e-4, (i, k)
+            assert poses[k].quality == w.quality
+        rejected.append(poses[1].quality.rejected_readings)
+    assert [i for i, r in enumerate(rejected) if r] == list(range(2, 50, 5))  # counted where it was bad

@@ -557,3 +557,33 @@ def test_estimator_rewarm_spread_over_frames_equals_the_rewarm_at_the_segment_st
     np.testing.assert_allclose(a.translation, b.translation, atol=1e-5)
     np.testing.assert_allclose(chunks.local_rot, b.local_rot, atol=1e-5)
     np.testing.assert_allclose(chunks.translation, b.translation, atol=1e-5)
+
+
+def test_orientation_guidance_weighs_the_pairs_by_the_uwb_noise_it_is_told(model, seq):
+    """With ori_noise the MAP step weighs each pair by the UWB error expected: the UIP table gives other
+    poses than clean pairs, and clean inputs pulled with small ori_noise meet the tag orientations."""
+    from udp_edge.metrics import segment_orientation_deg
+
+    n = 60
+    args = (seq.acc[:n], seq.ori[:n], seq.dist[:n], seq.mask[:n])
+    clean = Poser(model, steps=5, seed=2, ori_noise=2.0, uwb_noise="clean").estimate(*args)
+    uip = Poser(model, steps=5, seed=2, ori_noise=2.0, uwb_noise="uip").estimate(*args)
+    loose = Poser(model, steps=5, seed=2, ori_noise=60.0, uwb_noise="uip").estimate(*args)
+    assert np.abs(clean.local_rot - uip.local_rot).max() > 1e-3
+    assert segment_orientation_deg(uip.local_rot, seq.ori[:n]) < segment_orientation_deg(loose.local_rot, seq.ori[:n])
+
+
+def test_load_passes_its_settings_and_table_checks(tmp_path, seq):
+    p = Poser.load(None, guidance_start=7, seed=0)
+    assert p.guidance_start == 7 and p.fps == 60.0
+    est = p.estimate(seq.acc[:10], seq.ori[:10], seq.dist[:10], seq.mask[:10])
+    np.testing.assert_allclose(np.diff(est.timestamp), 1 / 60)
+    table = np.full((6, 6), 0.05)
+    np.fill_diagonal(table, 0.0)  # a tag's distance to itself has no error
+    Poser.load(None, uwb_noise=table)
+    with pytest.raises(ValueError, match=r"uwb_noise: expected a \(6, 6\) array of per-pair std >= 0 in m, got shape \(6, 5\)"):
+        Poser.load(None, uwb_noise=np.full((6, 5), 0.05))
+    bad = table.copy()
+    bad[0, 1] = -0.1
+    with pytest.raises(ValueError, match=r"uwb_noise: expected a \(6, 6\) array"):
+        Poser.load(None, uwb_noise=bad)

@@ -114,3 +114,30 @@ def test_train_cli_rejects_bad_split_and_warp_arguments(tmp_path):
         r = subprocess.run([sys.executable, "-m", "export.train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
                             *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(msg), r.stderr
+
+
+def test_report_groups_evaluate_results_by_category_and_source(tmp_path):
+    import json
+
+    files = {"03.bvh.xz": str(MOCAP / "papagina_cmu/martial/03.bvh.xz"),
+             "13_34.bvh.xz": str(MOCAP / "atelier_cmu_daz/13/13_34.bvh.xz"),
+             "14_35.bvh.xz": str(MOCAP / "atelier_cmu_daz/14/14_35.bvh.xz")}
+    clip = lambda jpe, frames: {"JPE_cm": jpe, "SIP_deg": 2 * jpe, "segment_ori_err_deg": 3 * jpe, "frames": frames}  # noqa: E731
+    res = {"overall": {"JPE_cm": 3.0}, "settings": {"files": files},
+           "clips": {"03.bvh.xz": clip(9.0, 100), "13_34.bvh.xz": clip(2.0, 100), "14_35.bvh.xz": clip(4.0, 300)}}
+    j = tmp_path / "a.json"
+    j.write_text(json.dumps(res))
+    run = lambda *a: subprocess.run([sys.executable, "-m", "export.report", "--mocap", str(MOCAP), *a], cwd=ROOT,  # noqa: E731
+                                    capture_output=True, text=True, timeout=120)
+    r = run(str(j), "--labels", "m")
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert "| climbing | 2 | 400 | 3.50 | 7.00 | 10.50 |" in lines  # frame-weighted: (2·100 + 4·300) / 400
+    assert "| fighting | 1 | 100 | 9.00 | 18.00 | 27.00 |" in lines
+    assert lines[-1] == "m: clips above 2.5x the mean JPE (3.00 cm): papagina_cmu/martial/03.bvh.xz (fighting) 9.0 cm"
+    r = run(str(j), "--by", "source")
+    assert "| atelier_cmu_daz | 2 | 400 | 3.50 | 7.00 | 10.50 |" in r.stdout.splitlines()
+    res["settings"]["files"]["03.bvh.xz"] = str(tmp_path / "03.bvh.xz")
+    j.write_text(json.dumps(res))
+    r = run(str(j))
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(f"clip {tmp_path / '03.bvh.xz'}: not a clip of {MOCAP}/index.csv")

@@ -110,6 +110,9 @@ def _cmd_evaluate(args) -> int:
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
                        ori_noise=args.ori_noise)
     clips = {}
+    # clips are named by their file name, or by the path as given where two share one (salsa/04, indian/04)
+    base = [Path(x).name for x in args.motion]
+    names = {x: b if base.count(b) == 1 else x for x, b in zip(args.motion, base)}
     bar = tqdm(total=len(args.motion), desc="clips", disable=True if len(args.motion) < 2 else None)  # terminals only
     for g in range(0, len(args.motion), args.batch):
         # Clips of a group run through the Poser together (Poser.estimate_batch): the same poses as one
@@ -132,7 +135,7 @@ def _cmd_evaluate(args) -> int:
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
             r["segment_ori_err_deg"] = segment_orientation_deg(out.local_rot, s.ori)
             r["ms_per_frame"] = float(np.mean(out.compute_ms))
-            clips[Path(path).name] = r
+            clips[names[path]] = r
         bar.update(len(group))
     bar.close()
     overall = combine(clips)
@@ -146,7 +149,7 @@ def _cmd_evaluate(args) -> int:
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
-            "ori_noise": args.ori_noise,
+            "ori_noise": args.ori_noise, "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 

@@ -70,11 +70,10 @@ class SensorFrame:
 class _Stream:
     """Everything the causal pass carries between frames."""
 
-    def __init__(self, model: OrtModel, K: int):
+    def __init__(self, model: OrtModel):
         md = model.manifest["dims"]
         self.re_shape = (md["estimator_layers"], 1, md["estimator_hidden"])
         self.den_shape = (md["denoiser_layers"], 1, md["denoiser_latent"])
-        self.K = K
         self.layout = LayoutState.initial()
         self.n = 0  # position in the current segment
         self.frame = 0
@@ -213,7 +212,7 @@ class Poser:
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
-        self._st = _Stream(self.model, len(self.timesteps))
+        self._st = _Stream(self.model)
         self._smoother = None if self.smoothing is None else Smoother(self.smoothing, self.skeleton.offsets, fps=self.fps,
                                                                         placement=self.placement)
         self._held: deque[Pose] = deque()  # poses drained from the smoother at a gap, handed out by push
