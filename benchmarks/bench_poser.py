@@ -42,9 +42,10 @@ WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=1, prefetch=True):
+                  frame_threads=1, prefetch=True, ori_noise=None):
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
-                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch)
+                      fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch,
+                      ori_noise=ori_noise)
 
 
 class Pass(np.ndarray):
@@ -159,7 +160,9 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
 # twins, the default), one thread, 2 threads for the frame calls too, and the float32 graphs
 SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
                 "ddim5_guided_2thread_frames": {"frame_threads": 2},
-                "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"}}
+                "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"},
+                # orientation-aware guidance (MAP over distances and orientations): fused 'map' graph, and the loop
+                "ddim5_guided_ori2": {"ori_noise": 2.0}, "ddim5_guided_ori2_loop": {"ori_noise": 2.0, "fused": False}}
 
 
 def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):

@@ -9,7 +9,9 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
 * ``denoiser.onnx``: (x_t (B,S,147), cond (B,S,145), t (B,), h0, c0) -> (x0 (B,S,147), h, c)
 * ``fk_jacobian.onnx``: (pose6d (B,144), scale (B,1)) -> (sensors (B,6,3), jac (B,18,144))
 * ``sampler_ddim<K>.onnx`` (one per ``--fused-steps`` entry, default 5): the fused per-frame DDIM sampler
-  with Gauss–Newton guidance of ``export/sampler_graph.py``
+  with Gauss–Newton guidance of ``export/sampler_graph.py``; ``sampler_ddim<K>_map.onnx`` the same with the
+  MAP step over distances and segment orientations (``ori``, ``omask``, ``ori_damping`` inputs too), which
+  a Poser with ``ori_noise`` runs
 
 Two precisions (``--lstm-weights int8``, the default): next to the float32 graphs, which take whole
 sequences per call (fastest for batched offline work), ``sampler_ddim<K>_int8.onnx`` has 8-bit LSTM
@@ -38,7 +40,7 @@ from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
 from .graph_io import export_graph
 from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
-from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, estimator_lstm_bytes, export_estimator_step, export_sampler
+from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, GUIDANCE, estimator_lstm_bytes, export_estimator_step, export_sampler
 
 OPSET = 17
 
@@ -93,11 +95,12 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
     graphs = ["rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx"]
     samplers, extra = [], {}
     for k in fused_steps:
-        for w in ("fp32", "int8") if lstm_weights == "int8" else ("fp32",):
-            name = f"sampler_ddim{k}{'_int8' if w == 'int8' else ''}.onnx"
-            samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start, cfg.diffusion_steps,
-                                                             OPSET, w)})
-            graphs.append(name)
+        for guidance in GUIDANCE:
+            for w in ("fp32", "int8") if lstm_weights == "int8" else ("fp32",):
+                name = f"sampler_ddim{k}{'_map' if guidance == 'map' else ''}{'_int8' if w == 'int8' else ''}.onnx"
+                samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start,
+                                                                 cfg.diffusion_steps, OPSET, w, guidance)})
+                graphs.append(name)
     if lstm_weights == "int8" and estimator_lstm_bytes(est) >= estimator_int8_min_bytes:
         export_estimator_step(est, out / "rotation_estimator_int8.onnx", OPSET)
         extra["estimator_int8"] = {"graph": "rotation_estimator_int8.onnx", "frames_per_call": 1}

@@ -159,10 +159,13 @@ class DistanceJacobian(nn.Module):
         """Row-major 4 × 4 products of ``(..., 16)`` flattened matrices."""
         return ((a @ self.mm_a) * (b @ self.mm_b)) @ self.mm_sum
 
-    def forward(self, x0: torch.Tensor):
-        """``x0 (N, 147)`` -> ``dh (N, 15)`` pair distances and ``Jd (N, 15, J·6)`` at unit scale."""
-        # shapes written with -1 for the batch: a dynamic size costs a chain of Shape/Gather/Concat nodes
-        J, E = len(self.order), len(PAIRS)
+    def chain_pose(self, x0: torch.Tensor):
+        """``x0 (N, 147)`` -> the chain joints' Gram–Schmidt columns and 6D parts ``(c0, c1, c2, a-norm, e-norm,
+        c0·b)`` each ``(N, J, ·)``, their row-vector world transforms ``M (N, J, 16)`` (Gᵀ top-left, position
+        in 12:15), sensor points ``ps (N, 6, 3)``, pair distances ``dh (N, 15)`` and directions ``u (N, 15, 3)``,
+        and ``w (N, P, 3)``: for each (joint, pair) combination, ``r × u`` with ``r`` the part of the pair's
+        difference the joint moves; all at unit scale."""
+        J = len(self.order)
         d6 = (x0 @ self.sel).reshape(-1, J, 6)
         a, b = d6[..., :3], d6[..., 3:]
         na = a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
@@ -180,14 +183,119 @@ class DistanceJacobian(nn.Module):
         diff = ps[:, self.pa] - ps[:, self.pb]
         dh = diff.norm(dim=-1)
         u = diff / dh.clamp_min(1e-6)[..., None]  # (N, 15, 3)
+        r = (ps[:, self.c_sensor] - M[:, self.c_joint, 12:15]) * self.c_sign  # (N, P, 3)
+        w = self._cross(r, u[:, self.c_pair])
+        return (c0, c1, c2, na, ne, cb), M, ps, dh, u, w
+
+    def forward(self, x0: torch.Tensor):
+        """``x0 (N, 147)`` -> ``dh (N, 15)`` pair distances and ``Jd (N, 15, J·6)`` at unit scale."""
+        # shapes written with -1 for the batch: a dynamic size costs a chain of Shape/Gather/Concat nodes
+        J, E = len(self.order), len(PAIRS)
+        (c0, c1, c2, na, ne, cb), M, ps, dh, u, w = self.chain_pose(x0)
         # W_j rows (ω's coefficients of k = G_jᵀ w): [−(c0·b)/(|a||e|) c2, c2/|e|], [−c2/|a|, 0], [c1/|a|, 0]
         W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, c1 / na], -1)  # W's non-zero entries (N, J, 12)
         Z = ((M @ self.gw_g) * (W @ self.gw_w)) @ self.gw_sum  # G_j W_j: (N, J, 18)
-        r = (ps[:, self.c_sensor] - M[:, self.c_joint, 12:15]) * self.c_sign  # (N, P, 3)
-        w = self._cross(r, u[:, self.c_pair])
         Jc = ((w @ self.vec_expand) * Z[:, self.c_joint]) @ self.vec_sum  # (N, P, 6)
         Jd = torch.cat([Jc, Jc[:, :1] * 0.0], 1)[:, self.dense_index].reshape(-1, E, J * 6)  # zero row for the rest
         return dh, Jd
+
+
+class MapCorrection(nn.Module):
+    """The MAP Gauss–Newton x̂₀ step over the 15 distances and the 6 segment orientations; mirrors
+    :func:`udp_edge.map_guidance.map_step` (rotation-vector corrections ``R_k ← R_k exp([δ_k]×)`` of the
+    local rotations, every joint's 6D re-orthonormalised, translation untouched).
+
+    Only the chain joints (``DistanceJacobian.order``) move a tag, so only they get a correction (the
+    reference's other columns are zero, and its prior keeps them at 0). Rows, as the reference: a distance
+    ``∂d_e/∂δ_k = (r × u)ᵀ G_k`` for the (joint, pair) combinations of :class:`DistanceJacobian` (turning a
+    common ancestor, the root included, moves a pair rigidly); an orientation residual
+    ``r_s = log(R_measᵀ G_s)`` changes by ``J_r⁻¹(r_s) G_sᵀ G_k`` for the ancestors-or-self k of the tag's
+    joint. With the damping ``μ = σ²/σ_p²`` of each residual the step is ``δ = −f Jᵀ (J Jᵀ + diag μ)⁻¹ r``
+    (the reference's ``−σ_p² Jᵀ (σ_p² J Jᵀ + diag σ²)⁻¹ r``), the 33 × 33 solve in float64.
+    """
+
+    def __init__(self, jac: DistanceJacobian, placement: Placement = DEFAULT_PLACEMENT):
+        super().__init__()
+        self.jac = jac
+        order, J = jac.order, len(jac.order)
+        anc = torch.zeros(6, J)  # tag s's joint has chain joint i as ancestor-or-self
+        for s, js in enumerate(placement.joints):
+            for i, j in enumerate(order):
+                anc[s, i] = float(j in chain(js))
+        self.register_buffer("anc", anc[None, :, :, None, None], persistent=False)
+        spread = torch.zeros(J * 3, 72)  # chain-joint corrections -> all 24 joints' (3 each)
+        for i, j in enumerate(order):
+            spread[3 * i:3 * i + 3, 3 * j:3 * j + 3] = torch.eye(3)
+        self.register_buffer("spread", spread, persistent=False)
+
+    @staticmethod
+    def _skew(v):
+        z = torch.zeros_like(v[..., 0])
+        return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
+                            torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+    @classmethod
+    def _log(cls, R):
+        """Rotation vectors ``(..., 3)`` of ``R (..., 3, 3)`` (angles below 180°)."""
+        v = 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+        s = v.norm(dim=-1, keepdim=True)
+        c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)[..., None]
+        th = torch.atan2(s, c)
+        return v * torch.where(s > 1e-7, th / s.clamp_min(1e-7), torch.ones_like(s))
+
+    @classmethod
+    def _inv_right_jacobian(cls, r):
+        """SO(3)'s ``J_r⁻¹(r) = I + K/2 + c(θ) K²``; ``c`` by its series below 0.2 rad, where the closed
+        form cancels in float32."""
+        th = r.norm(dim=-1, keepdim=True)[..., None]
+        K = cls._skew(r)
+        t = th.clamp_min(0.2)
+        closed = 1.0 / t**2 - (1.0 + torch.cos(t)) / (2.0 * t * torch.sin(t))
+        series = 1.0 / 12.0 + th**2 / 720.0 + th**4 / 30240.0
+        c = torch.where(th < 0.2, series, closed)
+        return torch.eye(3) + 0.5 * K + c * (K @ K)
+
+    @classmethod
+    def _exp(cls, d):
+        """``exp([d]×) (..., 3, 3)`` of rotation vectors ``(..., 3)`` (Rodrigues; series near 0)."""
+        th2 = (d * d).sum(-1, keepdim=True)[..., None]
+        th = th2.sqrt()
+        small = th < 1e-3
+        t = th.clamp_min(1e-3)
+        a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(t) / t)
+        b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(t)) / (t * t))
+        K = cls._skew(d)
+        return torch.eye(3) + a * K + b * (K @ K)
+
+    def forward(self, x0, dist, pmask, damping, ori, omask, ori_damping, scale, fraction):
+        """``x0 (B, S, 147)``, ``dist/pmask/damping (B, S, 15)`` (PAIRS order; damping σ²/σ_p²), ``ori (B, S, 6, 3, 3)``
+        measured segment orientations (anything where ``omask (B, S, 6)`` is 0), ``ori_damping (6,)``,
+        ``scale (B,)``, ``fraction (1,)`` -> the corrected x̂₀ ``(B, S, 147)``."""
+        jac = self.jac
+        J, E = len(jac.order), len(PAIRS)
+        flat = x0.reshape(-1, 147)
+        _, M, ps, dh, u, w = jac.chain_pose(flat)
+        Gt = M.reshape(-1, J, 4, 4)[..., :3, :3]  # Gᵀ of the chain joints
+        sm = (scale[:, None, None] * pmask).reshape(-1, E)
+        rd = dh * sm - dist.reshape(-1, E) * pmask.reshape(-1, E)
+        Jdc = (Gt[:, jac.c_joint] @ w[..., None])[..., 0]  # (N, P, 3): G_kᵀ (r × u)
+        Jd = torch.cat([Jdc, Jdc[:, :1] * 0.0], 1)[:, jac.dense_index].reshape(-1, E, J * 3) * sm[..., None]
+        Gs_t = Gt[:, jac.sensor_pos]  # (N, 6, 3, 3) G_sᵀ
+        om = omask.reshape(-1, 6)
+        meas = ori.reshape(-1, 6, 3, 3)
+        ro = self._log(meas.transpose(-1, -2) @ Gs_t.transpose(-1, -2)) * om[..., None]  # (N, 6, 3)
+        Jr = self._inv_right_jacobian(ro)
+        Jo = (Jr @ Gs_t)[:, :, None] @ Gt.transpose(-1, -2)[:, None]  # (N, 6, J, 3, 3): J_r⁻¹ G_sᵀ G_k
+        Jo = (Jo * self.anc * om[:, :, None, None, None]).transpose(2, 3).reshape(-1, 18, J * 3)
+        Jm = torch.cat([Jd, Jo], 1)  # (N, 33, J·3)
+        r = torch.cat([rd, ro.reshape(-1, 18)], 1)
+        mu = torch.cat([damping.reshape(-1, E), ori_damping.repeat_interleave(3)[None].expand(Jm.shape[0], 18)], 1)
+        A = (Jm @ Jm.transpose(-1, -2)).double() + mu.double()[..., None] * torch.eye(E + 18, dtype=torch.float64)
+        y = (torch.linalg.inv(A) @ r.double()[..., None]).to(x0.dtype)
+        delta = -fraction * (y.transpose(-1, -2) @ Jm)[:, 0] @ self.spread  # (N, 72)
+        R = rotation_6d_to_matrix(flat[:, :144].reshape(-1, 24, 6)) @ self._exp(delta.reshape(-1, 24, 3))
+        d6 = torch.cat([R[..., :, 0], R[..., :, 1]], -1).reshape(-1, 144)
+        return torch.cat([d6, flat[:, 144:]], -1).reshape(x0.shape)
 
 
 CELL_WEIGHT = "lstm_cell_w"  # initializer-name prefix of the cell products that get 8-bit weights
@@ -262,8 +370,10 @@ class GuidedDDIM(nn.Module):
     """
 
     def __init__(self, den: Denoiser, steps: int, t_start: int, T: int, placement: Placement = DEFAULT_PLACEMENT,
-                 per_frame: bool = False):
+                 per_frame: bool = False, guidance: str = "distance"):
         super().__init__()
+        if guidance not in GUIDANCE:
+            raise ValueError(f"guidance: expected one of {GUIDANCE}, got {guidance!r}")
         self.den = den
         self.cell = LSTMCell(den.lstm) if per_frame else None
         sch = Schedule.linear_alpha_bar(T)
@@ -276,6 +386,7 @@ class GuidedDDIM(nn.Module):
                               float(np.sqrt(ab[tp])) if tp >= 0 else None, float(np.sqrt(1 - ab[tp])) if tp >= 0 else None))
         self.guided = [t <= t_start for t in self.timesteps]
         self.jac = DistanceJacobian(placement)
+        self.map = MapCorrection(self.jac, placement) if guidance == "map" else None
 
     def correction(self, x0, dist, pmask, damping, scale):
         """Gauss–Newton x̂₀ step ``(B, S, 147)``; mirrors :func:`udp_edge.diffusion.gauss_newton_step`."""
@@ -289,7 +400,9 @@ class GuidedDDIM(nn.Module):
         y = (torch.linalg.inv(A) @ r.double()[..., None]).to(x0.dtype)
         return (-(y.transpose(-1, -2) @ Jd) @ self.jac.scatter).reshape(x0.shape)
 
-    def forward(self, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
+    def forward(self, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale, ori=None, omask=None, ori_damping=None):
+        """The inputs of the module docstring; with ``guidance='map'`` also ``ori (B,S,6,3,3)``, ``omask (B,S,6)``,
+        ``ori_damping (6,)`` (:class:`MapCorrection`)."""
         x = x_T
         hs, cs = [], []
         ctok = self.den.cond_tokens(cond)  # once for all K steps
@@ -303,7 +416,9 @@ class GuidedDDIM(nn.Module):
                 x0 = self.den.out(y)[:, None]
             hs.append(h)
             cs.append(c)
-            if self.guided[k]:
+            if self.guided[k] and self.map is not None:
+                x0 = self.map(x0, dist, pmask, damping, ori, omask, ori_damping, scale, fraction)
+            elif self.guided[k]:
                 x0 = x0 + fraction * self.correction(x0, dist, pmask, damping, scale)
             sa, s1a, sap, s1ap = self.coef[k]
             x = x0 if sap is None else sap * x0 + s1ap * (x - sa * x0) / s1a
@@ -316,24 +431,37 @@ def _inverse_symbolic(g, x):
     return out
 
 
-def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset: int, lstm_weights: str = "int8") -> dict:
-    """Write the fused graph for ``steps`` DDIM steps; returns its manifest entry (without sha256)."""
+GUIDANCE = ("distance", "map")  # the fused samplers' guidance: distances only, or MAP over distances + orientations
+
+
+def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset: int, lstm_weights: str = "int8",
+                   guidance: str = "distance") -> dict:
+    """Write the fused graph for ``steps`` DDIM steps; returns its manifest entry (without sha256).
+
+    ``guidance='map'``: the MAP step over distances and orientations (:class:`MapCorrection`), with the
+    inputs ``ori``, ``omask`` and ``ori_damping`` after the distance graph's ("udp-edge-sampler-map/1")."""
     from torch.onnx import register_custom_op_symbolic
 
     register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
     per_frame = lstm_weights == "int8"
-    g = GuidedDDIM(den, steps, t_start, T, per_frame=per_frame).eval()
+    g = GuidedDDIM(den, steps, t_start, T, per_frame=per_frame, guidance=guidance).eval()
     B, S, K = 2, 1 if per_frame else 3, steps
     hd = torch.zeros(K, den.layers, B, den.latent)
     args = (torch.randn(B, S, 147), torch.randn(B, S, 145), hd, hd, torch.rand(B, S, 15) + 0.3, torch.ones(B, S, 15),
             torch.full((B, S, 15), 1e-3), torch.tensor([0.5]), torch.ones(B))
     bs = {0: "batch"} if per_frame else {0: "batch", 1: "seq"}
     st = {2: "batch"}
-    export_graph(g, args, path, ["x_T", "cond", "h0", "c0", "dist", "pmask", "damping", "fraction", "scale"], ["x0", "h", "c"],
-                 {"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs, "scale": {0: "batch"},
-                  "x0": bs, "h": st, "c": st}, opset, custom_opsets={INVERSE_DOMAIN: 1})
-    entry = {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start, "inputs": "udp-edge-sampler/2",
-             "frames_per_call": 1 if per_frame else None, "lstm_weights": lstm_weights}
+    names = ["x_T", "cond", "h0", "c0", "dist", "pmask", "damping", "fraction", "scale"]
+    dynamic = {"x_T": bs, "cond": bs, "h0": st, "c0": st, "dist": bs, "pmask": bs, "damping": bs, "scale": {0: "batch"},
+               "x0": bs, "h": st, "c": st}
+    if guidance == "map":
+        args += (torch.eye(3).repeat(B, S, 6, 1, 1), torch.ones(B, S, 6), torch.full((6,), 0.04))
+        names += ["ori", "omask", "ori_damping"]
+        dynamic.update({"ori": bs, "omask": bs})
+    export_graph(g, args, path, names, ["x0", "h", "c"], dynamic, opset, custom_opsets={INVERSE_DOMAIN: 1})
+    entry = {"sampler": "ddim", "steps": steps, "timesteps": g.timesteps, "t_start": t_start,
+             "inputs": "udp-edge-sampler/2" if guidance == "distance" else "udp-edge-sampler-map/1",
+             "guidance": guidance, "frames_per_call": 1 if per_frame else None, "lstm_weights": lstm_weights}
     if per_frame:
         quantize_cell_products(path)
     return entry

@@ -82,7 +82,8 @@ def test_steps_bring_a_perturbed_pose_onto_the_measurements(case):
 
 def test_poser_with_orientation_guidance_agrees_with_the_tags():
     """The packaged model on the sample clip, clean tags: told to trust the orientations to 2°, the six
-    segments end within a few degrees of the tags (without: ~20°), push and estimate still agree."""
+    segments end within a few degrees of the tags (without: ~20°), push and estimate still agree, and the
+    per-step loop gives the fused graph's poses (within the 8-bit LSTM weights' quantization)."""
     from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion
     from udp_edge.metrics import segment_orientation_deg
 
@@ -90,12 +91,15 @@ def test_poser_with_orientation_guidance_agrees_with_the_tags():
     s = synthesize(m, noise=None)
     plain = Poser.load(uwb_noise="clean").estimate(s.acc, s.ori, s.dist, s.mask)
     p = Poser.load(uwb_noise="clean", ori_noise=2.0)
-    assert p._fused is None  # orientation guidance runs the per-step loop
+    assert p._fused is p.model.fused_sampler(p.timesteps, p.guidance_start, "map") is not None  # the fused MAP graph
     guided = p.estimate(s.acc, s.ori, s.dist, s.mask)
     e0, e1 = segment_orientation_deg(plain.local_rot, s.ori), segment_orientation_deg(guided.local_rot, s.ori)
     assert e1 < 5.0 and e1 < 0.4 * e0, (e0, e1)
     q = Poser.load(uwb_noise="clean", ori_noise=2.0)
     pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(60)]
-    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), guided.joints[:60], atol=1e-6)
+    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), guided.joints[:60], atol=1e-5)
+    loop = Poser.load(uwb_noise="clean", ori_noise=2.0, fused=False).estimate(s.acc, s.ori, s.dist, s.mask)
+    err = np.linalg.norm(loop.joints - guided.joints, axis=-1)
+    assert err.mean() <= 5e-3 and segment_orientation_deg(loop.local_rot, s.ori) < 5.0
     with pytest.raises(ValueError, match="ori_noise"):
         Poser.load(ori_noise=[1.0, 2.0])

@@ -15,6 +15,7 @@ from export.fk_jacobian import FKJacobian
 from udp_edge import layout as L
 from udp_edge.features import COND_DIM, MOTION_DIM, RE_DIM, condition, estimator_input
 from udp_edge.model import OrtModel, verify
+from udp_edge.poser import SensorFrame
 from udp_edge.placement import DEFAULT_PLACEMENT
 from udp_edge.procedural import generate
 from udp_edge.rotations import matrix_to_rotation_6d, rotation_6d_to_matrix
@@ -332,7 +333,8 @@ def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_r
     from udp_edge.diffusion import ddim_step, gauss_newton_step
 
     man = json.loads((tiny_run["model_dir"] / "manifest.json").read_text())
-    (entry,) = man["samplers"]
+    entry, map_entry = man["samplers"]
+    assert map_entry["graph"] == "sampler_ddim5_map.onnx" and map_entry["inputs"] == "udp-edge-sampler-map/1"
     assert entry["graph"] == "sampler_ddim5.onnx" and entry["timesteps"] == [40, 30, 20, 10, 0]
     assert entry["lstm_weights"] == "fp32" and entry["frames_per_call"] is None
     assert entry["graph"] in verify(tiny_run["model_dir"])
@@ -361,14 +363,89 @@ def test_fused_sampler_graph_is_listed_verified_and_matches_the_step_loop(tiny_r
             assert np.abs(got - _run_fused(m, inp, 0.0)[0]).max() > 1e-2
 
 
+def test_map_correction_mirrors_the_numpy_map_step(rng):
+    """The fused graph's MAP step (torch) = udp_edge.map_guidance.map_step (numpy, the reference): a body
+    scale, a missing pair, a missing tag, per-pair and per-tag noise, a denoiser-like non-orthonormal x̂₀."""
+    from export.sampler_graph import DistanceJacobian, MapCorrection
+    from udp_edge.features import motion_to_vector
+    from udp_edge.map_guidance import map_step
+    from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
+    from udp_edge.rotations import axis_angle_to_matrix
+    from udp_edge.skeleton import REST_OFFSETS, forward_kinematics
+
+    N, scale = 12, 1.07
+    x0 = motion_to_vector(axis_angle_to_matrix(rng.normal(0, 0.3, (N, 24, 3))), rng.normal(0, 0.5, (N, 3)))
+    x0[:, :144] += rng.normal(0, 0.05, (N, 144))
+    place = Placement(DEFAULT_PLACEMENT.joints, DEFAULT_PLACEMENT.offsets * scale)
+    G, Jt = forward_kinematics(axis_angle_to_matrix(rng.normal(0, 0.3, (N, 24, 3))), np.zeros((N, 3)), REST_OFFSETS * scale)
+    p = place.sensor_positions(G, Jt)
+    d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + rng.normal(0, 0.01, (N, 6, 6))
+    mask = np.ones((N, 6, 6), bool)
+    mask[:, 0, 3] = mask[:, 3, 0] = False
+    ori = place.sensor_orientations(G) @ axis_angle_to_matrix(rng.normal(0, 0.1, (N, 6, 3)))
+    ori[2, 4] = np.nan
+    sd, so, sp = rng.uniform(0.005, 0.05, 15), np.radians([2.0, 2.0, 3.0, 3.0, 2.0, 1.0]), np.radians(10.0)
+    want = map_step(x0, d, mask, ori, sd, so, sp, REST_OFFSETS * scale, place, fraction=0.8)
+    pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
+    ok = np.all(np.isfinite(ori), (-1, -2))
+    T = lambda a: torch.as_tensor(np.array(a), dtype=torch.float32)  # noqa: E731
+    got = MapCorrection(DistanceJacobian())(
+        T(x0[None]), T(np.where(pm, d[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)[None]), T(pm[None]), T((sd**2 / sp**2)[None, None].repeat(N, 1)),
+        T(np.where(ok[..., None, None], ori, np.eye(3))[None]), T(ok[None]), T(so**2 / sp**2), T([scale]), T([0.8]))[0].numpy()
+    assert np.abs(want - x0).max() > 0.1  # a real step
+    np.testing.assert_allclose(got, want, atol=5e-5)
+
+
+def test_map_sampler_graph_matches_the_step_loop(posed_models, rng):
+    """The fused 'map' graph = K calls of denoiser.onnx with numpy map_step guidance in between (float32),
+    and the Poser's fused and loop paths with ori_noise give the same poses."""
+    from udp_edge.diffusion import ddim_step
+    from udp_edge.map_guidance import map_step
+    from udp_edge.placement import PAIRS
+    from udp_edge.poser import Poser
+    from udp_edge.rotations import axis_angle_to_matrix
+
+    m = posed_models["fp32"]
+    entry = next(e for e, _ in m.samplers if e.get("guidance") == "map")
+    sess = m.fused_sampler(entry["timesteps"], entry["t_start"], "map")
+    assert sess is not None and m.fused_sampler(entry["timesteps"], entry["t_start"]) is not sess
+    S, K = 6, 5
+    inp = _sampler_inputs(m, rng, S)
+    ori = axis_angle_to_matrix(rng.normal(0, 0.4, (1, S, 6, 3)))
+    ori[0, 1, 2] = np.nan  # a missing tag
+    sd, so, sp = np.full(15, 0.01), np.radians(np.full(6, 3.0)), np.radians(10.0)
+    pm = inp["mask"][..., PAIRS[:, 0], PAIRS[:, 1]]
+    got, gh, gc = m.run_sampler(sess, inp["x_T"], inp["cond"], inp["h0"], inp["c0"], inp["d"][..., PAIRS[:, 0], PAIRS[:, 1]] * pm,
+                                pm, sd**2 / sp**2, 1.0, np.ones(1), ori, so**2 / sp**2)
+    x = inp["x_T"][0]
+    for k, t in enumerate(entry["timesteps"]):
+        x0, h, c = m.run_denoiser(x[None], inp["cond"], [t], inp["h0"][k], inp["c0"][k])
+        x0 = x0[0].astype(np.float64)
+        if t <= entry["t_start"]:
+            x0 = map_step(x0, inp["d"][0], inp["mask"][0], ori[0], sd, so, sp)
+        x = ddim_step(m.schedule, x, x0, t, entry["timesteps"][k + 1] if k + 1 < K else -1)
+    assert np.abs(got[0] - x).max() <= 5e-4
+    # the Poser: fused and loop are the same arithmetic, push = estimate
+    seq = synthesize(generate("mix", seconds=1.5, seed=3), noise="uip", seed=1)
+    fused, loop = Poser(m, seed=2, ori_noise=3.0), Poser(m, seed=2, ori_noise=3.0, fused=False)
+    assert fused._fused is sess and loop._fused is None
+    a = fused.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    b = loop.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
+    assert np.abs(a.joints - b.joints).max() <= 1e-3
+    fused.reset()
+    pushed = [fused.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i])) for i in range(len(seq))]
+    assert max(np.abs(q.joints - a.joints[i]).max() for i, q in enumerate(pushed)) <= 1e-4
+
+
 def test_int8_sampler_is_per_frame_close_to_float32_and_batch_independent(posed_models, rng):
     import onnx
 
     q, f = posed_models["int8"], posed_models["fp32"]
     # an int8 export holds both precisions; the float32 one is what an fp32-only export writes
-    assert [(e["graph"], e["lstm_weights"]) for e in q.manifest["samplers"]] == [("sampler_ddim5.onnx", "fp32"),
-                                                                             ("sampler_ddim5_int8.onnx", "int8")]
-    assert q.precision == "int8" and f.precision == "fp32" and len(q.samplers) == 1
+    assert [(e["graph"], e["lstm_weights"]) for e in q.manifest["samplers"]] == [
+        ("sampler_ddim5.onnx", "fp32"), ("sampler_ddim5_int8.onnx", "int8"),
+        ("sampler_ddim5_map.onnx", "fp32"), ("sampler_ddim5_map_int8.onnx", "int8")]
+    assert q.precision == "int8" and f.precision == "fp32" and len(q.samplers) == 2
     assert "estimator_int8" not in q.manifest  # the tiny estimator fits L2: float32 sequence graph
     entry = q.samplers[0][0]
     assert entry["lstm_weights"] == "int8" and entry["frames_per_call"] == 1

@@ -312,7 +312,7 @@ def test_precision_choice_float32_graphs_on_the_packaged_model(seq):
     from udp_edge.model import ModelError
 
     f = OrtModel.load(None, threads=1, precision="fp32")
-    assert f.precision == "fp32" and [e["graph"] for e, _ in f.samplers] == ["sampler_ddim5.onnx"]
+    assert f.precision == "fp32" and [e["graph"] for e, _ in f.samplers] == ["sampler_ddim5.onnx", "sampler_ddim5_map.onnx"]
     a = Poser(f, seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     p = Poser(f, seed=3)
     assert np.abs(_push_all(p, seq).joints - a.joints).max() <= 1e-4
@@ -379,8 +379,8 @@ def test_frame_calls_split_over_threads_that_spin_only_within_the_call(seq):
     """frame_threads=2: a streamed frame's calls run on 2 threads that spin between the call's nodes and stop
     when it returns; batched calls keep the non-spinning sessions; the poses are those of one thread."""
     m = OrtModel.load(None, threads=2, frame_threads=2)
-    (_, fused), = m.samplers
-    for sess in (fused, m.estimator, m.fk_jacobian):
+    (_, fused), (_, fused_map) = m.samplers
+    for sess in (fused, fused_map, m.estimator, m.fk_jacobian):
         assert _spins(sess.one) == (2, "1", "1") and _spins(sess.many) == (2, "0", "")
     assert _spins(OrtModel.load(None, threads=2).estimator.one) == (1, "", "")  # the default: one thread
     split = _push_all(Poser(m, seed=3), seq)

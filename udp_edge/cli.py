@@ -393,7 +393,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
     s.add_argument("--ori-noise", type=float, default=None, metavar="DEG",
                    help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (default: "
-                   "distances only); runs the per-step loop")
+                   "distances only); the model's fused 'map' sampler where it has one, else the per-step loop")
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")

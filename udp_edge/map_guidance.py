@@ -16,8 +16,9 @@ Weighted by the errors expected (``σ_d`` per pair in m, ``σ_o`` per tag in rad
 ``δ = −σ_p² Jᵀ (σ_p² J Jᵀ + W⁻¹)⁻¹ r`` over the 15 + 18 residuals (masked pairs and missing tags get zero
 rows), and the corrected x̂₀ carries ``R_k exp([δ_k]×)`` in its 6D columns (translation untouched).
 
-Not yet in the sampler: the Poser's guidance is still distance-only (``diffusion.gauss_newton_step``, the
-fused graph); this is the reference the per-step loop and the fused graph's torch mirror are to follow.
+A Poser given ``ori_noise`` runs this step: in its per-step loop through :func:`map_step`, and in the fused
+``'map'`` sampler graphs through the torch mirror ``export.sampler_graph.MapCorrection`` (checked against
+this reference in ``tests/test_model_export.py``).
 """
 from __future__ import annotations
 

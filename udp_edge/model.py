@@ -170,10 +170,12 @@ class OrtModel:
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(est), sess(GRAPHS[1]),
                    sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0])
 
-    def fused_sampler(self, timesteps, t_start: int):
-        """The fused sampler session for exactly these DDIM ``timesteps`` and guidance start, else None."""
+    def fused_sampler(self, timesteps, t_start: int, guidance: str = "distance"):
+        """The fused sampler session for exactly these DDIM ``timesteps``, guidance start and ``guidance``
+        (``'distance'``: UWB distances; ``'map'``: distances and segment orientations), else None."""
+        inputs = {"distance": "udp-edge-sampler/2", "map": "udp-edge-sampler-map/1"}[guidance]
         for entry, s in self.samplers:
-            if (entry.get("sampler") == "ddim" and entry.get("inputs") == "udp-edge-sampler/2"
+            if (entry.get("sampler") == "ddim" and entry.get("inputs") == inputs
                     and list(entry["timesteps"]) == [int(t) for t in timesteps] and int(entry["t_start"]) == int(t_start)):
                 return s
         return None
@@ -199,14 +201,23 @@ class OrtModel:
         return self.fk_jacobian.run(None, {"pose6d": pose6d.astype(np.float32), "scale": scale.astype(np.float32)})
 
     @staticmethod
-    def run_sampler(session, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale):
+    def run_sampler(session, x_T, cond, h0, c0, dist, pmask, damping, fraction, scale, ori=None, ori_damping=None):
         """``x_T (B,S,147), cond (B,S,145), h0/c0 (K,layers,B,L), dist/pmask (B,S,15)``, damping broadcast to
-        (B,S,15) -> ``x0 (B,S,147), h, c``; a one-frame-per-call graph is run frame after frame."""
+        (B,S,15) -> ``x0 (B,S,147), h, c``; a one-frame-per-call graph is run frame after frame. A ``'map'``
+        sampler also takes the measured segment orientations ``ori (B,S,6,3,3)`` (NaN: missing tag) and
+        their damping ``ori_damping (6,)``."""
         feed = {"x_T": x_T.astype(np.float32), "cond": cond.astype(np.float32), "h0": h0, "c0": c0,
                 "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "fraction": np.array([fraction], np.float32), "scale": np.asarray(scale, np.float32)}
-        return _run_frames(session, feed, ("x_T", "cond", "dist", "pmask", "damping"))
+        per_frame = ("x_T", "cond", "dist", "pmask", "damping")
+        if ori is not None:
+            ok = np.all(np.isfinite(ori), (-1, -2))
+            feed["ori"] = np.where(ok[..., None, None], ori, np.eye(3)).astype(np.float32)
+            feed["omask"] = ok.astype(np.float32)
+            feed["ori_damping"] = np.asarray(ori_damping, np.float32)
+            per_frame += ("ori", "omask")
+        return _run_frames(session, feed, per_frame)
 
 
 def _run_frames(session, feed: dict, per_frame: tuple):

@@ -128,7 +128,7 @@ class Poser:
             raise ValueError(f"prior_std: expected > 0, got {self.prior_std}")
         self.damping = guidance_damping(_uwb_sigma(self.uwb_noise), self.prior_std)
         # Orientation-aware guidance (map_guidance): the tags' orientations are trusted to ``ori_noise``
-        # degrees (scalar or per tag); it runs in the per-step loop (the fused graphs carry distances only).
+        # degrees (scalar or per tag); the model's 'map' fused sampler runs it where it ships one.
         self.ori_noise = None if ori_noise is None else _ori_sigma(ori_noise)
         self.ori_prior = float(np.deg2rad(ori_prior_deg))
         sig = _uwb_sigma(self.uwb_noise)
@@ -136,8 +136,12 @@ class Poser:
         # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
         self._pair_sigma = np.full(15, 0.005) if sig is None else np.maximum(sig[iu], 0.005)
         # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
-        use_fused = fused and sampler == "ddim" and self.ori_noise is None
-        self._fused = model.fused_sampler(self.timesteps, self.guidance_start) if use_fused else None
+        use_fused = fused and sampler == "ddim"
+        self._fused = (model.fused_sampler(self.timesteps, self.guidance_start,
+                                           "distance" if self.ori_noise is None else "map") if use_fused else None)
+        if self.ori_noise is not None:  # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step)
+            self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
+            self._ori_damping = np.square(self.ori_noise) / self.ori_prior**2
         self.seed = int(seed)
         self._set_scale(scale)
         self.H = int(cfg["history"])
@@ -203,7 +207,8 @@ class Poser:
 
         ``ori_noise``: degrees (one, or one per tag) of orientation error to expect; given, the DDIM guidance
         pulls each pose toward the six measured segment orientations as well as the distances
-        (:mod:`udp_edge.map_guidance`), through the per-step loop. None: distances only (the fused graph).
+        (:mod:`udp_edge.map_guidance`): in the model's fused ``'map'`` sampler when it ships one for these
+        steps (the packaged model does, for DDIM-5), else in the per-step loop. None: distances only.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
@@ -593,10 +598,12 @@ def _sample_streams(posers: list, chunks: list) -> list:
     """The fused sampler for streams at the same place in their segment, in one onnxruntime call per frame
     for all of them; advances each stream's denoiser states -> each stream's x̂₀ ``(S, 147)``."""
     p0, st = posers[0], [p._st for p in posers]
+    ori = None if p0.ori_noise is None else np.stack([ch.ori for ch in chunks])
     x, h, c = p0.model.run_sampler(p0._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
                                    _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
-                                   np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]), p0.damping,
-                                   p0.guidance, np.full(len(posers), p0.scale))
+                                   np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]),
+                                   p0.damping if ori is None else p0._map_damping, p0.guidance,
+                                   np.full(len(posers), p0.scale), ori, None if ori is None else p0._ori_damping)
     for x_, hj, cj in zip(st, _split(h, 2), _split(c, 2)):
         x_.den_h, x_.den_c = hj, cj
     return list(x.astype(np.float64))
