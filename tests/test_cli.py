@@ -63,6 +63,10 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     o = res["realistic"]["overall"]
     assert all(np.isfinite(o[k]) for k in ("SIP_deg", "JPE_cm", "uwb_residual_cm", "segment_ori_err_deg"))
     assert o["uwb_residual_cm"] > 2 * res["clean"]["overall"]["uwb_residual_cm"]  # noisy pairs cannot all be met
+    for bad in ("-3", "loud"):
+        r = cli("evaluate", clip, "--ori-noise", bad)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
+            f"argument --ori-noise: expected degrees > 0 or 'off', got '{bad}'"), r.stderr
 
 
 def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):

@@ -434,7 +434,8 @@ def test_prefetched_segment_starts_give_the_same_poses(model, seq):
 
 
 def test_manifest_guidance_defaults_are_read(tmp_path):
-    """The DDIM fraction, prior std and t_start come from the model's manifest when not given."""
+    """The DDIM fraction, prior std, t_start and orientation noise come from the model's manifest when not
+    given; ``ori_noise='off'`` turns the orientation guidance off."""
     import json
     import shutil
 
@@ -450,6 +451,15 @@ def test_manifest_guidance_defaults_are_read(tmp_path):
     assert (p.guidance, p.prior_std, p.guidance_start, p.uwb_noise) == (0.7, 0.08, 30, "clean")
     q = Poser.load(dst, guidance=0.3, prior_std=0.02)
     assert (q.guidance, q.prior_std) == (0.3, 0.02)
+    assert p.ori_noise is None  # no manifest default: distances only
+    man["guidance"]["ori_noise"] = [2.0, 2.0, 3.0, 3.0, 1.5, 2.5]
+    (dst / "manifest.json").write_text(json.dumps(man))
+    r = Poser.load(dst)
+    np.testing.assert_allclose(np.degrees(r.ori_noise), man["guidance"]["ori_noise"])
+    assert r._fused is r.model.fused_sampler(r.timesteps, r.guidance_start, "map")
+    np.testing.assert_allclose(np.degrees(Poser.load(dst, ori_noise=4.0).ori_noise), 4.0)
+    off = Poser.load(dst, ori_noise="off")
+    assert off.ori_noise is None and off._fused is off.model.fused_sampler(off.timesteps, off.guidance_start)
 
 
 def test_ddpm_guidance_pulls_toward_the_distances():

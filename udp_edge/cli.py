@@ -64,6 +64,19 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _ori_noise_arg(text: str):
+    """``--ori-noise DEG | off`` -> degrees (float) or ``'off'``."""
+    if text == "off":
+        return "off"
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected degrees > 0 or 'off', got {text!r}")
+    return v
+
+
 def _headset_noise(spec):
     """``--headset CM,DEG`` -> (position std m, rotation std rad), or None."""
     if spec is None:
@@ -149,7 +162,7 @@ def _cmd_evaluate(args) -> int:
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
-            "ori_noise": args.ori_noise, "files": {n: x for x, n in names.items()},
+            "ori_noise": None if poser.ori_noise is None else np.degrees(poser.ori_noise).round(6).tolist(), "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -391,9 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
-    s.add_argument("--ori-noise", type=float, default=None, metavar="DEG",
-                   help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (default: "
-                   "distances only); the model's fused 'map' sampler where it has one, else the per-step loop")
+    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|off",
+                   help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees ('off': "
+                   "distances only; default: the model's); the model's fused 'map' sampler where it has one, else "
+                   "the per-step loop")
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")
@@ -432,8 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
-    s.add_argument("--ori-noise", type=float, default=None, metavar="DEG",
-                   help="orientation-aware guidance: trust the tags' orientations to DEG degrees (default: distances only)")
+    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|off",
+                   help="orientation-aware guidance: trust the tags' orientations to DEG degrees ('off': distances "
+                   "only; default: the model's)")
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')

@@ -129,7 +129,8 @@ class Poser:
         self.damping = guidance_damping(_uwb_sigma(self.uwb_noise), self.prior_std)
         # Orientation-aware guidance (map_guidance): the tags' orientations are trusted to ``ori_noise``
         # degrees (scalar or per tag); the model's 'map' fused sampler runs it where it ships one.
-        self.ori_noise = None if ori_noise is None else _ori_sigma(ori_noise)
+        ori_noise = g.get("ori_noise") if ori_noise is None else ori_noise  # the manifest's default, if any
+        self.ori_noise = None if ori_noise is None or (isinstance(ori_noise, str) and ori_noise == "off") else _ori_sigma(ori_noise)
         self.ori_prior = float(np.deg2rad(ori_prior_deg))
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
@@ -205,10 +206,11 @@ class Poser:
         scale is used unless ``scale`` is given. The resets (:meth:`reset_heading`, :meth:`reset_mounting`,
         :meth:`reset_full`) work with or without one.
 
-        ``ori_noise``: degrees (one, or one per tag) of orientation error to expect; given, the DDIM guidance
+        ``ori_noise``: degrees (one, or one per tag) of orientation error to expect; the DDIM guidance then
         pulls each pose toward the six measured segment orientations as well as the distances
         (:mod:`udp_edge.map_guidance`): in the model's fused ``'map'`` sampler when it ships one for these
-        steps (the packaged model does, for DDIM-5), else in the per-step loop. None: distances only.
+        steps (the packaged model does, for DDIM-5), else in the per-step loop. None: the manifest's
+        ``guidance.ori_noise`` (distances only where it has none); ``'off'``: distances only.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
