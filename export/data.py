@@ -106,6 +106,15 @@ def is_validation(key: str, fraction: float = 0.1) -> bool:
     return (h % 1000) < fraction * 1000
 
 
+def in_subset(key: str, fraction: float) -> bool:
+    """Whether take ``key`` is in the ``fraction`` subset of the takes: a hash of its own (not the
+    validation one), so the subsets are nested and spread over every source and category."""
+    if fraction >= 1:
+        return True
+    h = int(hashlib.sha256(f"subset:{key}".encode()).hexdigest()[:8], 16)
+    return (h % 10000) < fraction * 10000
+
+
 def clip_arrays(m: Motion) -> dict:
     pos, ori, acc = clean_readings(m)
     return {
@@ -198,9 +207,10 @@ class WindowSampler:
 
     def __init__(self, data_dir: Path, split: str | tuple[str, ...], history: int, segment: int,
                  noise: str | None = "realistic", augment: bool = True, seed: int = 0,
-                 time_warp: tuple[float, float] | None = None):
+                 time_warp: tuple[float, float] | None = None, fraction: float = 1.0):
         """``split``: one split name or several (``("train", "unseen")``); ``time_warp=(lo, hi)`` plays each
-        augmented window back at a uniform random speed in ``[lo, hi]`` (1 = as captured)."""
+        augmented window back at a uniform random speed in ``[lo, hi]`` (1 = as captured); ``fraction`` keeps
+        that share of the CMU takes (``in_subset``: nested, 25 % ⊂ 50 % ⊂ 100 %), for learning curves."""
         meta = json.loads((Path(data_dir) / "meta.json").read_text())
         splits = (split,) if isinstance(split, str) else tuple(split)
         self.H, self.N = history, segment
@@ -209,8 +219,10 @@ class WindowSampler:
             raise ValueError(f"time_warp: expected 0 < lo <= hi, got {time_warp}")
         self.time_warp = time_warp
         self.clips = []
+        if not 0 < fraction <= 1:
+            raise ValueError(f"fraction: expected a share of the takes in (0, 1], got {fraction}")
         for c in meta["clips"]:
-            if c["split"] in splits and c["frames"] > self.W:
+            if c["split"] in splits and c["frames"] > self.W and in_subset(c["take"], fraction):
                 with np.load(Path(data_dir) / c["file"]) as z:
                     self.clips.append({k: z[k].astype(np.float64) for k in z.files})
         if not self.clips:

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from conftest import MOCAP, ROOT
-from export.data import (UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, is_validation, motion_category,
-                         read_index, take_key, time_warped)
+from export.data import (UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, in_subset, is_validation,
+                         motion_category, read_index, take_key, time_warped)
 from udp_edge.rotations import rotation_6d_to_matrix
 
 
@@ -110,7 +110,8 @@ def test_window_sampler_over_several_splits_with_time_warp(tiny_run):
 def test_train_cli_rejects_bad_split_and_warp_arguments(tmp_path):
     for args, msg in ((["--train-splits", "train,test"], "--train-splits: expected names from train,unseen,val, got 'train,test'"),
                       (["--time-warp", "1.4"], "--time-warp: expected LO,HI (two numbers), got '1.4'"),
-                      (["--time-warp", "1.4,0.7"], "--time-warp: expected 0 < LO <= HI, got '1.4,0.7'")):
+                      (["--time-warp", "1.4,0.7"], "--time-warp: expected 0 < LO <= HI, got '1.4,0.7'"),
+                      (["--train-fraction", "1.5"], "--train-fraction: expected a share in (0, 1], got 1.5")):
         r = subprocess.run([sys.executable, "-m", "export.train", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
                             *args], cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(msg), r.stderr
@@ -141,3 +142,20 @@ def test_report_groups_evaluate_results_by_category_and_source(tmp_path):
     j.write_text(json.dumps(res))
     r = run(str(j))
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(f"clip {tmp_path / '03.bvh.xz'}: not a clip of {MOCAP}/index.csv")
+
+
+def test_learning_curve_subsets_are_nested_shares_of_the_takes():
+    keys = sorted({take_key(r) for r in read_index(MOCAP) if r["split"] == "train"})
+    sub = {f: {k for k in keys if in_subset(k, f)} for f in (0.25, 0.5, 1.0)}
+    assert sub[0.25] < sub[0.5] < sub[1.0] == set(keys)
+    for f in (0.25, 0.5):
+        assert abs(len(sub[f]) / len(keys) - f) < 0.08, (f, len(sub[f]) / len(keys))
+    # not the validation hash: a subset is no slice of the hash the validation split was cut by
+    assert {is_validation(k, 0.3) for k in sub[0.25]} == {False, True}
+
+
+def test_window_sampler_fraction(tiny_run):
+    data = tiny_run["data"]
+    with pytest.raises(ValueError, match=r"fraction: expected a share of the takes in \(0, 1\], got 0"):
+        WindowSampler(data, "train", 10, 30, fraction=0)
+    assert WindowSampler(data, "train", 10, 30, fraction=1.0).frames >= WindowSampler(data, "train", 10, 30, fraction=0.999).frames

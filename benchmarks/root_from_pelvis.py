@@ -1,0 +1,79 @@
+"""Should the root orientation come straight from the pelvis tag? A measurement, not a test.
+
+    python benchmarks/root_from_pelvis.py $(cat docs/validation_clips.txt) --index-csv ../shared/data/mocap/index.csv \
+        --json docs/eval/root_from_pelvis.json
+
+For each sensor-noise preset (clean, realistic) and guidance (distances only, orientation-aware with
+``--ori-noise``), the Poser's poses are scored as they come and with the root's rotation replaced by the
+pelvis tag's measured orientation (held over frames where the tag is missing): JPE, SIP, GAE and the root's
+angle to the true pelvis rotation, frame-weighted over the clips.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from udp_edge import Poser  # noqa: E402
+from udp_edge.metrics import combine, pose_metrics  # noqa: E402
+from udp_edge.motion import index_fps, load_motion  # noqa: E402
+from udp_edge.placement import DEFAULT_PLACEMENT  # noqa: E402
+from udp_edge.rotations import angle_between_rotations  # noqa: E402
+from udp_edge.synthesis import synthesize  # noqa: E402
+
+PELVIS_TAG = list(DEFAULT_PLACEMENT.joints).index(0)
+
+
+def _held(ori: np.ndarray) -> np.ndarray:
+    """``ori (T, 3, 3)`` with NaN frames replaced by the last valid one (identity before the first)."""
+    out = ori.copy()
+    last = np.eye(3)
+    for t in range(len(out)):
+        if np.all(np.isfinite(out[t])):
+            last = out[t]
+        else:
+            out[t] = last
+    return out
+
+
+def score(clips, index_csv, noise: str, ori_noise, seed: int = 0) -> dict:
+    poser = Poser.load(None, seed=seed, ori_noise=ori_noise)
+    motions = [load_motion(c, source_fps=index_fps(c, index_csv) if index_csv else None) for c in clips]
+    sens = [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
+    outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=1)
+    res = {"as_sampled": {}, "root_from_pelvis_tag": {}}
+    for c, m, s, o in zip(clips, motions, sens, outs):
+        for key, local in (("as_sampled", o.local_rot),
+                           ("root_from_pelvis_tag", np.concatenate([_held(s.ori[:, PELVIS_TAG])[:, None], o.local_rot[:, 1:]], 1))):
+            r = pose_metrics(local, o.translation, m.local_rot, m.root_pos)
+            r["root_err_deg"] = float(np.degrees(angle_between_rotations(local[:, 0], m.local_rot[:, 0])).mean())
+            res[key][c] = r
+    return {k: {m: round(v, 4) for m, v in combine(v).items() if m in ("JPE_cm", "SIP_deg", "GAE_deg", "root_err_deg", "frames")}
+            for k, v in res.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("clips", nargs="+")
+    ap.add_argument("--index-csv", default=None)
+    ap.add_argument("--ori-noise", type=float, default=3.0, help="degrees for the orientation-aware rows")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    out = {}
+    for noise in ("clean", "realistic"):
+        for guid, on in (("distances", "off"), (f"ori{a.ori_noise:g}", a.ori_noise)):
+            out[f"{noise}/{guid}"] = row = score(a.clips, a.index_csv, noise, on)
+            print(f"{noise}/{guid}", json.dumps(row), flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps({"command": " ".join(sys.argv), "rows": out}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
