@@ -6,7 +6,8 @@
 For each sensor-noise preset (clean, realistic) and guidance (distances only, orientation-aware with
 ``--ori-noise``), the Poser's poses are scored as they come and with the root's rotation replaced by the
 pelvis tag's measured orientation (held over frames where the tag is missing): JPE, SIP, GAE and the root's
-angle to the true pelvis rotation, frame-weighted over the clips.
+angle to the true pelvis rotation, frame-weighted over the clips. (JPE, SIP and GAE are taken relative to the
+root as the paper's metrics are, so only ``root_err_deg`` can tell the two apart.)
 """
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ def _held(ori: np.ndarray) -> np.ndarray:
 
 
 def score(clips, index_csv, noise: str, ori_noise, seed: int = 0) -> dict:
-    poser = Poser.load(None, seed=seed, ori_noise=ori_noise)
+    poser = Poser.load(None, seed=seed, ori_noise=ori_noise, uwb_noise=noise)  # guidance told the noise, as evaluate
     motions = [load_motion(c, source_fps=index_fps(c, index_csv) if index_csv else None) for c in clips]
     sens = [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
     outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=1)

@@ -36,7 +36,7 @@ from udp_edge.diffusion import Schedule, ddim_timesteps
 from udp_edge.placement import DEFAULT_PLACEMENT, PAIRS, Placement
 from udp_edge.skeleton import DEPTH, PARENTS, REST_OFFSETS, chain, pointer_jumps
 
-from .fk_jacobian import SKEW
+from .fk_jacobian import SKEW, _skew
 from .graph_io import export_graph
 from .models import Denoiser
 from .torch_math import rotation_6d_to_matrix
@@ -200,6 +200,10 @@ class DistanceJacobian(nn.Module):
         return dh, Jd
 
 
+# R (9,) @ VEE_TRACE -> [vee((R − Rᵀ)/2), trace R]: vee((R − Rᵀ)/2)_k = ½ Σ_ij SKEW[k, 3i + j] R[i, j]
+VEE_TRACE = torch.cat([0.5 * SKEW.t(), torch.eye(3).reshape(9, 1)], 1)
+
+
 class MapCorrection(nn.Module):
     """The MAP Gauss–Newton x̂₀ step over the 15 distances and the 6 segment orientations; mirrors
     :func:`udp_edge.map_guidance.map_step` (rotation-vector corrections ``R_k ← R_k exp([δ_k]×)`` of the
@@ -227,33 +231,37 @@ class MapCorrection(nn.Module):
         for i, j in enumerate(order):
             spread[3 * i:3 * i + 3, 3 * j:3 * j + 3] = torch.eye(3)
         self.register_buffer("spread", spread, persistent=False)
+        self.register_buffer("pad_pairs", torch.eye(len(PAIRS), len(PAIRS) + 18), persistent=False)  # (15, 33)
+        self.register_buffer("pad_tags", torch.cat([torch.zeros(6, len(PAIRS)), torch.eye(6).repeat_interleave(3, 1)], 1),
+                             persistent=False)  # (6, 33): each tag's damping on its three rows
+
+    # Written for a lean graph (each onnxruntime node costs ~0.3 µs and three guided steps run per frame):
+    # cross-product matrices and the vee map as one MatMul with the SKEW table, [v]×² as v vᵀ − |v|² I.
 
     @staticmethod
-    def _skew(v):
-        z = torch.zeros_like(v[..., 0])
-        return torch.stack([torch.stack([z, -v[..., 2], v[..., 1]], -1), torch.stack([v[..., 2], z, -v[..., 0]], -1),
-                            torch.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-    @classmethod
-    def _log(cls, R):
+    def _log(R):
         """Rotation vectors ``(..., 3)`` of ``R (..., 3, 3)`` (angles below 180°)."""
-        v = 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+        vt = R.reshape(R.shape[:-2] + (9,)) @ VEE_TRACE  # (..., 4): vee((R − Rᵀ)/2), trace
+        v, tr = vt[..., :3], vt[..., 3:]
         s = v.norm(dim=-1, keepdim=True)
-        c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)[..., None]
-        th = torch.atan2(s, c)
+        th = torch.atan2(s, 0.5 * (tr - 1.0))
         return v * torch.where(s > 1e-7, th / s.clamp_min(1e-7), torch.ones_like(s))
+
+    @staticmethod
+    def _square(v, th2):
+        """``[v]×² = v vᵀ − |v|² I`` for ``v (..., 3)``, ``th2 = |v|² (..., 1, 1)``."""
+        return v[..., :, None] * v[..., None, :] - th2 * torch.eye(3)
 
     @classmethod
     def _inv_right_jacobian(cls, r):
         """SO(3)'s ``J_r⁻¹(r) = I + K/2 + c(θ) K²``; ``c`` by its series below 0.2 rad, where the closed
         form cancels in float32."""
-        th = r.norm(dim=-1, keepdim=True)[..., None]
-        K = cls._skew(r)
+        th2 = (r * r).sum(-1, keepdim=True)[..., None]
+        th = th2.sqrt()
         t = th.clamp_min(0.2)
-        closed = 1.0 / t**2 - (1.0 + torch.cos(t)) / (2.0 * t * torch.sin(t))
-        series = 1.0 / 12.0 + th**2 / 720.0 + th**4 / 30240.0
-        c = torch.where(th < 0.2, series, closed)
-        return torch.eye(3) + 0.5 * K + c * (K @ K)
+        closed = 1.0 / (t * t) - (1.0 + torch.cos(t)) / (2.0 * t * torch.sin(t))
+        c = torch.where(th < 0.2, 1.0 / 12.0 + th2 / 720.0 + th2 * th2 / 30240.0, closed)
+        return torch.eye(3) + 0.5 * _skew(r) + c * cls._square(r, th2)
 
     @classmethod
     def _exp(cls, d):
@@ -264,8 +272,7 @@ class MapCorrection(nn.Module):
         t = th.clamp_min(1e-3)
         a = torch.where(small, 1.0 - th2 / 6.0, torch.sin(t) / t)
         b = torch.where(small, 0.5 - th2 / 24.0, (1.0 - torch.cos(t)) / (t * t))
-        K = cls._skew(d)
-        return torch.eye(3) + a * K + b * (K @ K)
+        return torch.eye(3) + a * _skew(d) + b * cls._square(d, th2)
 
     def forward(self, x0, dist, pmask, damping, ori, omask, ori_damping, scale, fraction):
         """``x0 (B, S, 147)``, ``dist/pmask/damping (B, S, 15)`` (PAIRS order; damping σ²/σ_p²), ``ori (B, S, 6, 3, 3)``
@@ -289,7 +296,7 @@ class MapCorrection(nn.Module):
         Jo = (Jo * self.anc * om[:, :, None, None, None]).transpose(2, 3).reshape(-1, 18, J * 3)
         Jm = torch.cat([Jd, Jo], 1)  # (N, 33, J·3)
         r = torch.cat([rd, ro.reshape(-1, 18)], 1)
-        mu = torch.cat([damping.reshape(-1, E), ori_damping.repeat_interleave(3)[None].expand(Jm.shape[0], 18)], 1)
+        mu = damping.reshape(-1, E) @ self.pad_pairs + ori_damping @ self.pad_tags  # (N, 33)
         A = (Jm @ Jm.transpose(-1, -2)).double() + mu.double()[..., None] * torch.eye(E + 18, dtype=torch.float64)
         y = (torch.linalg.inv(A) @ r.double()[..., None]).to(x0.dtype)
         delta = -fraction * (y.transpose(-1, -2) @ Jm)[:, 0] @ self.spread  # (N, 72)

@@ -452,10 +452,14 @@ def test_manifest_guidance_defaults_are_read(tmp_path):
     q = Poser.load(dst, guidance=0.3, prior_std=0.02)
     assert (q.guidance, q.prior_std) == (0.3, 0.02)
     assert p.ori_noise is None  # no manifest default: distances only
-    man["guidance"]["ori_noise"] = [2.0, 2.0, 3.0, 3.0, 1.5, 2.5]
+    assert p.ori_prior == pytest.approx(np.radians(10.0))
+    man["guidance"].update(ori_noise=[2.0, 2.0, 3.0, 3.0, 1.5, 2.5], ori_prior_deg=6.0)
     (dst / "manifest.json").write_text(json.dumps(man))
     r = Poser.load(dst)
     np.testing.assert_allclose(np.degrees(r.ori_noise), man["guidance"]["ori_noise"])
+    assert r.ori_prior == pytest.approx(np.radians(6.0)) and Poser.load(dst, ori_prior_deg=4.0).ori_prior == pytest.approx(np.radians(4.0))
+    with pytest.raises(ValueError, match="ori_prior_deg: expected degrees > 0, got 0"):
+        Poser.load(dst, ori_prior_deg=0)
     assert r._fused is r.model.fused_sampler(r.timesteps, r.guidance_start, "map")
     np.testing.assert_allclose(np.degrees(Poser.load(dst, ori_noise=4.0).ori_noise), 4.0)
     off = Poser.load(dst, ori_noise="off")

@@ -102,7 +102,7 @@ class Poser:
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
-                 ori_prior_deg: float = 10.0):
+                 ori_prior_deg: float | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -131,7 +131,10 @@ class Poser:
         # degrees (scalar or per tag); the model's 'map' fused sampler runs it where it ships one.
         ori_noise = g.get("ori_noise") if ori_noise is None else ori_noise  # the manifest's default, if any
         self.ori_noise = None if ori_noise is None or (isinstance(ori_noise, str) and ori_noise == "off") else _ori_sigma(ori_noise)
-        self.ori_prior = float(np.deg2rad(ori_prior_deg))
+        prior_deg = float(g.get("ori_prior_deg", 10.0) if ori_prior_deg is None else ori_prior_deg)
+        if not (np.isfinite(prior_deg) and prior_deg > 0):
+            raise ValueError(f"ori_prior_deg: expected degrees > 0, got {ori_prior_deg!r}")
+        self.ori_prior = float(np.deg2rad(prior_deg))
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
         # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
@@ -176,7 +179,7 @@ class Poser:
              guidance_start: int | None = None, uwb_noise=None, prior_std: float | None = None, seed: int = 0,
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
-             frame_threads: int = 1, calibration=None, ori_noise=None) -> "Poser":
+             frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -211,11 +214,14 @@ class Poser:
         (:mod:`udp_edge.map_guidance`): in the model's fused ``'map'`` sampler when it ships one for these
         steps (the packaged model does, for DDIM-5), else in the per-step loop. None: the manifest's
         ``guidance.ori_noise`` (distances only where it has none); ``'off'``: distances only.
+        ``ori_prior_deg``: the MAP step's prior std per joint rotation around the denoiser's x̂₀ (degrees;
+        default the manifest's ``guidance.ori_prior_deg``, else 10): smaller trusts the denoiser more.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
-                   prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise)
+                   prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
+                   ori_prior_deg=ori_prior_deg)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
