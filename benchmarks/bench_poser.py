@@ -161,8 +161,9 @@ def paced_side_by_side(model_dir, seq, frames, fps=60.0, passes=2) -> dict:
 SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
                 "ddim5_guided_2thread_frames": {"frame_threads": 2},
                 "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"},
-                # orientation-aware guidance (MAP over distances and orientations): fused 'map' graph, and the loop
-                "ddim5_guided_ori2": {"ori_noise": 2.0}, "ddim5_guided_ori2_loop": {"ori_noise": 2.0, "fused": False}}
+                # the manifest's guidance is the first row (the packaged model: the MAP step over distances and
+                # orientations, fused 'map' graph); distances only, and the MAP step in the per-step loop
+                "ddim5_guided_distances": {"ori_noise": "off"}, "ddim5_guided_map_loop": {"ori_noise": 3.0, "fused": False}}
 
 
 def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):

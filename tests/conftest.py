@@ -72,7 +72,9 @@ def tiny_run(tmp_path_factory):
     rec = train(CONFIGS["tiny"], root / "data", root / "run", steps=30, batch=8, val_every=15, progress=False)
     model, ck = load_run(root / "run")
     # float32 LSTM weights: these graphs are compared with torch to 1e-4 (the int8 export has its own test)
-    export_model(model, root / "model", {"test": True, **ck}, lstm_weights="fp32")
+    # distances-only guidance by default: the untrained model's poses make the MAP step ill-conditioned
+    # (the orientation-aware graphs have their own tests, with a posed model)
+    export_model(model, root / "model", {"test": True, **ck}, lstm_weights="fp32", ori_noise=None)
     (root / "last.json").write_text(json.dumps(rec, default=float))
     return {"root": root, "data": root / "data", "run": root / "run", "model_dir": root / "model", "model": model,
             "last": rec}

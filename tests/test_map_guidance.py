@@ -89,7 +89,7 @@ def test_poser_with_orientation_guidance_agrees_with_the_tags():
 
     m = load_motion(SAMPLE_MOTION).slice(0, 240)
     s = synthesize(m, noise=None)
-    plain = Poser.load(uwb_noise="clean").estimate(s.acc, s.ori, s.dist, s.mask)
+    plain = Poser.load(uwb_noise="clean", ori_noise="off").estimate(s.acc, s.ori, s.dist, s.mask)
     p = Poser.load(uwb_noise="clean", ori_noise=2.0)
     assert p._fused is p.model.fused_sampler(p.timesteps, p.guidance_start, "map") is not None  # the fused MAP graph
     guided = p.estimate(s.acc, s.ori, s.dist, s.mask)
@@ -103,3 +103,20 @@ def test_poser_with_orientation_guidance_agrees_with_the_tags():
     assert err.mean() <= 5e-3 and segment_orientation_deg(loop.local_rot, s.ori) < 5.0
     with pytest.raises(ValueError, match="ori_noise"):
         Poser.load(ori_noise=[1.0, 2.0])
+
+
+def test_clean_tags_and_small_ori_noise_put_the_segments_on_the_tags():
+    """The acceptance property on a validation take (CMU 12_02 walk, never trained on): clean tags, the
+    Poser told to trust them to 1°: the six segments within 2° of the tags (distances only: ~15°)."""
+    from conftest import MOCAP
+    from udp_edge import Poser, load_motion
+    from udp_edge.metrics import segment_orientation_deg
+    from udp_edge.motion import index_fps
+
+    path = MOCAP / "atelier_cmu_daz/12/12_02.bvh.xz"
+    m = load_motion(path, source_fps=index_fps(path, MOCAP / "index.csv"))
+    s = synthesize(m, noise=None)
+    on = Poser.load(uwb_noise="clean", ori_noise=1.0).estimate(s.acc, s.ori, s.dist, s.mask)
+    off = Poser.load(uwb_noise="clean", ori_noise="off").estimate(s.acc, s.ori, s.dist, s.mask)
+    e_on, e_off = segment_orientation_deg(on.local_rot, s.ori), segment_orientation_deg(off.local_rot, s.ori)
+    assert e_on <= 2.0 and e_off > 5 * e_on, (e_on, e_off)

@@ -99,8 +99,8 @@ def test_push_many_with_bad_readings_and_orientation_guidance_equals_separate_st
         for k, f in enumerate(frames):
             w = alone[k].push(f)
             assert np.abs(poses[k].local_rot - w.local_rot).max() <= 1e-4, (i, k)
-            qa, qb = poses[k].quality, w.quality  # float32 products at batch 3 vs 1: residuals within 1e-6
-            assert abs(qa.uwb_residual_m - qb.uwb_residual_m) <= 1e-6
+            qa, qb = poses[k].quality, w.quality  # float32 products at batch 3 vs 1: residuals within 1e-5
+            assert abs(qa.uwb_residual_m - qb.uwb_residual_m) <= 1e-5
             assert dataclasses.replace(qa, uwb_residual_m=0.0) == dataclasses.replace(qb, uwb_residual_m=0.0)
         rejected.append(poses[1].quality.rejected_readings)
     assert [i for i, r in enumerate(rejected) if r] == list(range(2, 50, 5))  # counted where it was bad

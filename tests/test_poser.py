@@ -270,11 +270,14 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing, pa
     before = p.estimate(seq.acc[:5], seq.ori[:5], seq.dist[:5])
     got = p.estimate_batch(recs)
     assert [len(g) for g in got] == [len(seq), len(short), 97]
+    # The packaged model's default MAP step (orientations too) solves a stiffer 33 x 33 system, which carries
+    # the float32 rounding of products at batch 3 vs 1 further: 0.55 mm after 180 frames (measured).
+    tol = 1e-3 if packaged else 1e-4
     for g, r in zip(got, recs):
         q = Poser(model, steps=5, seed=7, smoothing=smoothing)
         ref = q.estimate(*r)
-        assert np.abs(g.joints - ref.joints).max() <= 1e-4
-        assert np.abs(g.translation - ref.translation).max() <= 1e-4
+        assert np.abs(g.joints - ref.joints).max() <= tol
+        assert np.abs(g.translation - ref.translation).max() <= tol
         assert np.array_equal(g.quality.segment_start, ref.quality.segment_start)
         assert np.array_equal(g.quality.pairs_valid, ref.quality.pairs_valid)
         assert np.all(g.compute_ms > 0)
@@ -445,6 +448,8 @@ def test_manifest_guidance_defaults_are_read(tmp_path):
     dst = tmp_path / "m"
     shutil.copytree(src, dst)
     man = json.loads((dst / "manifest.json").read_text())
+    assert man["guidance"]["ori_noise"] == 3.0 and man["guidance"]["ori_prior_deg"] == 5.0  # the packaged defaults
+    del man["guidance"]["ori_noise"], man["guidance"]["ori_prior_deg"]
     man["guidance"].update(ddim_fraction=0.7, prior_std=0.08, t_start=30, uwb_noise="clean")
     (dst / "manifest.json").write_text(json.dumps(man))
     p = Poser.load(dst)
@@ -543,7 +548,7 @@ def int8_estimator_model(tiny_run, tmp_path_factory):
     from export.onnx import export_model
 
     d = tmp_path_factory.mktemp("int8_re")
-    export_model(tiny_run["model"], d, {"test": True}, estimator_int8_min_bytes=0)
+    export_model(tiny_run["model"], d, {"test": True}, estimator_int8_min_bytes=0, ori_noise=None)
     return OrtModel.load(d, threads=1)
 
 
