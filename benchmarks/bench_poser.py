@@ -84,6 +84,9 @@ def sampler_replay(p, seq, frame: int = 10) -> tuple:
     sl = slice(frame, frame + 1)
     c = p._prepare(seq.acc[sl], seq.ori[sl], seq.dist[sl], seq.mask[sl], np.array([frame / 60.0]))
     st = p._st
+    if p.ori_noise is not None:  # the fused 'map' sampler: the measured orientations and their damping too
+        return (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p._map_damping,
+                p.guidance, np.array([p.scale]), c.ori[None], p._ori_damping)
     return (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p.damping,
             p.guidance, np.array([p.scale]))
 
@@ -91,8 +94,9 @@ def sampler_replay(p, seq, frame: int = 10) -> tuple:
 def speed_probe(model_dir, seq, calls: int = 300) -> dict:
     """This machine's speed right now: one frame's fused sampler call replayed back to back on one thread
     (same inputs, same work every time), median / min / max ms. Recorded at the start and the end of each
-    config's rows, so that runs made in the VM's slow phases can be told apart."""
-    p = _stream_poser(model_dir, threads=1)
+    config's rows, so that runs made in the VM's slow phases can be told apart. Always the distance-guided
+    graph, whatever the manifest's default, so that probes of different days compare."""
+    p = _stream_poser(model_dir, threads=1, ori_noise="off")
     args = sampler_replay(p, seq)
     ms = []
     for _ in range(calls):
