@@ -284,8 +284,8 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing, pa
     assert got[0].quality.pairs_valid[10:14].tolist() == [14] * 4
     # split over two worker threads: the same poses, in the order given
     two = p.estimate_batch(recs, workers=2)
-    for g, t in zip(got, two):
-        assert np.abs(g.joints - t.joints).max() <= 1e-6 and len(g) == len(t)
+    for g, t in zip(got, two):  # (other batches: the packaged model's MAP step again within its 1 mm)
+        assert np.abs(g.joints - t.joints).max() <= (tol if packaged else 1e-6) and len(g) == len(t)
     # the Poser's own stream is untouched: it continues where it was
     assert p._st.frame == len(before)
     with pytest.raises(ValueError, match=r"recording 1: expected acc \(T, 6, 3\)"):
