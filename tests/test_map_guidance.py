@@ -98,7 +98,9 @@ def test_poser_with_orientation_guidance_agrees_with_the_tags():
     q = Poser.load(uwb_noise="clean", ori_noise=2.0)
     pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(60)]
     np.testing.assert_allclose(np.stack([x.joints for x in pushed]), guided.joints[:60], atol=1e-5)
-    loop = Poser.load(uwb_noise="clean", ori_noise=2.0, fused=False).estimate(s.acc, s.ori, s.dist, s.mask)
+    lp = Poser.load(uwb_noise="clean", ori_noise=2.0, fused=False)
+    assert lp._fused is None  # load passes fused=False on
+    loop = lp.estimate(s.acc, s.ori, s.dist, s.mask)
     err = np.linalg.norm(loop.joints - guided.joints, axis=-1)
     assert err.mean() <= 5e-3 and segment_orientation_deg(loop.local_rot, s.ori) < 5.0
     with pytest.raises(ValueError, match="ori_noise"):

@@ -71,6 +71,8 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     dist[40:50] = np.nan  # all distances missing
     mask[60:70, 0, :] = mask[60:70, :, 0] = False
     dist[80, 1, 3] = np.inf
+    dist[90, 2, 5] = dist[90, 5, 2] = 10.0  # absurd: two tags of one person 10 m apart
+    dist[91, 0, 4] = dist[91, 4, 0] = -0.2  # absurd: negative
     p = Poser(model, steps=5)
     out = p.estimate(acc, ori, dist, mask)
     assert np.all(np.isfinite(out.local_rot)) and np.all(np.isfinite(out.translation))
@@ -79,6 +81,7 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     assert q.pairs_valid[45] == 0 and q.layout_completed[45]
     assert q.pairs_valid[65] == 10
     assert q.pairs_valid[80] == 14
+    assert q.pairs_valid[[90, 91]].tolist() == [14, 14] and q.rejected_readings[[89, 90, 91]].tolist() == [0, 1, 1]
     # the same through push
     p.reset()
     pushed = PoseSequence.from_poses([p.push(SensorFrame(acc[i], ori[i], dist[i], mask[i])) for i in range(len(acc))])
@@ -128,6 +131,15 @@ def test_smoothing_keeps_every_pose_across_a_gap(model, seq):
     alone = Poser(model, steps=5, seed=4, smoothing="gaussian").estimate(seq.acc[:60], seq.ori[:60], seq.dist[:60],
                                                                        seq.mask[:60])
     assert np.abs(alone.local_rot - est.local_rot[:60]).max() <= 1e-4
+
+
+def test_estimate_continues_the_stream_clock(model, seq):
+    """A second estimate on the same stream goes on one frame after the first one's last timestamp."""
+    p = Poser(model, steps=5)
+    a = p.estimate(seq.acc[:30], seq.ori[:30], seq.dist[:30], seq.mask[:30])
+    b = p.estimate(seq.acc[30:50], seq.ori[30:50], seq.dist[30:50], seq.mask[30:50])
+    np.testing.assert_allclose(np.concatenate([a.timestamp, b.timestamp]), np.arange(50) / 60.0, atol=1e-12)
+    assert b.frame.tolist() == list(range(30, 50))
 
 
 def test_empty_recording_is_a_clear_error(model):
