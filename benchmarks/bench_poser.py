@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from udp_edge.poser import Poser, SensorFrame
+from udp_edge.poser import Poser, SensorFrame, _sampler_args
 from udp_edge.procedural import generate
 from udp_edge.synthesis import synthesize
 
@@ -83,12 +83,7 @@ def sampler_replay(p, seq, frame: int = 10) -> tuple:
         p.push(SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], seq.mask[i]))
     sl = slice(frame, frame + 1)
     c = p._prepare(seq.acc[sl], seq.ori[sl], seq.dist[sl], seq.mask[sl], np.array([frame / 60.0]))
-    st = p._st
-    if p.ori_noise is not None:  # the fused 'map' sampler: the measured orientations and their damping too
-        return (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p._map_damping,
-                p.guidance, np.array([p.scale]), c.ori[None], p._ori_damping)
-    return (p._fused, c.noise[:, 0][None], c.cond[None], st.den_h, st.den_c, c.dp[None], c.pm[None], p.damping,
-            p.guidance, np.array([p.scale]))
+    return _sampler_args([p], [c])
 
 
 def speed_probe(model_dir, seq, calls: int = 300) -> dict:

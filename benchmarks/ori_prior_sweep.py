@@ -16,10 +16,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from root_from_pelvis import synthesized_clips  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.metrics import combine, pose_metrics  # noqa: E402
-from udp_edge.motion import index_fps, load_motion  # noqa: E402
-from udp_edge.synthesis import synthesize  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -31,8 +30,7 @@ def main(argv=None) -> int:
     ap.add_argument("--priors", default="2,3,5,10,20", help="comma-separated degrees")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    ms = [load_motion(c, source_fps=index_fps(c, a.index_csv) if a.index_csv else None) for c in a.clips]
-    ss = [synthesize(m, noise=None if a.noise == "clean" else a.noise, seed=0) for m in ms]
+    ms, ss = synthesized_clips(a.clips, a.index_csv, a.noise)
     rows = {}
     for prior in (float(x) for x in a.priors.split(",")):
         p = Poser.load(None, seed=0, ori_noise=a.ori_noise, uwb_noise=a.noise, ori_prior_deg=prior)

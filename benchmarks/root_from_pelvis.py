@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from udp_edge import Poser  # noqa: E402
+from udp_edge.layout import forward_fill  # noqa: E402
 from udp_edge.metrics import combine, pose_metrics  # noqa: E402
 from udp_edge.motion import index_fps, load_motion  # noqa: E402
 from udp_edge.placement import DEFAULT_PLACEMENT  # noqa: E402
@@ -31,22 +32,21 @@ from udp_edge.synthesis import synthesize  # noqa: E402
 PELVIS_TAG = list(DEFAULT_PLACEMENT.joints).index(0)
 
 
+def synthesized_clips(clips, index_csv, noise: str, seed: int = 0):
+    """The clips' motions (true frame rates from ``index_csv``) and their sensors synthesized with ``noise``
+    and ``seed``, as ``udp-edge evaluate`` makes them -> ``(motions, sensor sequences)``."""
+    motions = [load_motion(c, source_fps=index_fps(c, index_csv) if index_csv else None) for c in clips]
+    return motions, [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
+
+
 def _held(ori: np.ndarray) -> np.ndarray:
     """``ori (T, 3, 3)`` with NaN frames replaced by the last valid one (identity before the first)."""
-    out = ori.copy()
-    last = np.eye(3)
-    for t in range(len(out)):
-        if np.all(np.isfinite(out[t])):
-            last = out[t]
-        else:
-            out[t] = last
-    return out
+    return forward_fill(ori, np.broadcast_to(np.all(np.isfinite(ori), (-1, -2))[:, None, None], ori.shape), np.eye(3))
 
 
 def score(clips, index_csv, noise: str, ori_noise, seed: int = 0) -> dict:
     poser = Poser.load(None, seed=seed, ori_noise=ori_noise, uwb_noise=noise)  # guidance told the noise, as evaluate
-    motions = [load_motion(c, source_fps=index_fps(c, index_csv) if index_csv else None) for c in clips]
-    sens = [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
+    motions, sens = synthesized_clips(clips, index_csv, noise, seed)
     outs = poser.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=1)
     res = {"as_sampled": {}, "root_from_pelvis_tag": {}}
     for c, m, s, o in zip(clips, motions, sens, outs):

@@ -85,19 +85,21 @@ def motion_category(description: str) -> str:
 
 
 def index_splits(rows: list[dict]) -> list[str]:
-    """``val`` / ``unseen`` / ``train`` for each ``index.csv`` row (see the module docstring)."""
+    """``val`` / ``unseen`` / ``train`` for each ``index.csv`` row carrying its ``category`` (see the module
+    docstring)."""
     keys = [take_key(r) for r in rows]
-    held = {k for k, r in zip(keys, rows)
-            if motion_category(r.get("description", "")) in UNSEEN_CATEGORIES or r["source"] in UNSEEN_SOURCES}
+    held = {k for k, r in zip(keys, rows) if r["category"] in UNSEEN_CATEGORIES or r["source"] in UNSEEN_SOURCES}
     return ["val" if is_validation(k) else "unseen" if k in held else "train" for k in keys]
 
 
 def read_index(mocap: Path) -> list[dict]:
-    """Rows of ``MOCAP/index.csv`` that are motion clips, each with its ``split`` and ``category``."""
+    """Rows of ``MOCAP/index.csv`` that are motion clips, each with its ``category`` and ``split``."""
     with open(Path(mocap) / "index.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if "not a motion clip" not in r["description"]]
+    for r in rows:
+        r["category"] = motion_category(r["description"])
     for r, split in zip(rows, index_splits(rows)):
-        r["split"], r["category"] = split, motion_category(r["description"])
+        r["split"] = split
     return rows
 
 

@@ -602,16 +602,25 @@ def _split(batch: np.ndarray, axis: int) -> list:
     return [np.ascontiguousarray(np.take(batch, [j], axis)) for j in range(batch.shape[axis])]
 
 
+def _sampler_args(posers: list, chunks: list) -> tuple:
+    """The arguments of :meth:`OrtModel.run_sampler` for these streams' chunks (Posers configured as
+    ``posers[0]``): the distance graph's, and for the ``'map'`` graph the measured orientations and the MAP
+    step's damping too."""
+    p0, st = posers[0], [p._st for p in posers]
+    args = (p0._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
+            _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
+            np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]))
+    if p0.ori_noise is None:
+        return args + (p0.damping, p0.guidance, np.full(len(posers), p0.scale))
+    return args + (p0._map_damping, p0.guidance, np.full(len(posers), p0.scale), np.stack([ch.ori for ch in chunks]),
+                   p0._ori_damping)
+
+
 def _sample_streams(posers: list, chunks: list) -> list:
     """The fused sampler for streams at the same place in their segment, in one onnxruntime call per frame
     for all of them; advances each stream's denoiser states -> each stream's x̂₀ ``(S, 147)``."""
-    p0, st = posers[0], [p._st for p in posers]
-    ori = None if p0.ori_noise is None else np.stack([ch.ori for ch in chunks])
-    x, h, c = p0.model.run_sampler(p0._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
-                                   _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
-                                   np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]),
-                                   p0.damping if ori is None else p0._map_damping, p0.guidance,
-                                   np.full(len(posers), p0.scale), ori, None if ori is None else p0._ori_damping)
+    st = [p._st for p in posers]
+    x, h, c = posers[0].model.run_sampler(*_sampler_args(posers, chunks))
     for x_, hj, cj in zip(st, _split(h, 2), _split(c, 2)):
         x_.den_h, x_.den_c = hj, cj
     return list(x.astype(np.float64))
