@@ -54,6 +54,11 @@ def test_seed_changes_samples_deterministically(model, seq):
     c = Poser(model, steps=5, seed=2).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
     np.testing.assert_array_equal(a.local_rot, b.local_rot)
     assert not np.allclose(a.local_rot, c.local_rot)
+    # the documented default is seed 0, in the Poser and in load
+    d = Poser(model, steps=5).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
+    e = Poser(model, steps=5, seed=0).estimate(seq.acc[:20], seq.ori[:20], seq.dist[:20])
+    np.testing.assert_array_equal(d.local_rot, e.local_rot)
+    assert Poser.load(None).seed == 0
 
 
 def test_guidance_pulls_toward_measured_distances(model):
