@@ -209,10 +209,13 @@ class WindowSampler:
 
     def __init__(self, data_dir: Path, split: str | tuple[str, ...], history: int, segment: int,
                  noise: str | None = "realistic", augment: bool = True, seed: int = 0,
-                 time_warp: tuple[float, float] | None = None, fraction: float = 1.0):
+                 time_warp: tuple[float, float] | None = None, fraction: float = 1.0,
+                 exclude_sources: tuple[str, ...] = ()):
         """``split``: one split name or several (``("train", "unseen")``); ``time_warp=(lo, hi)`` plays each
         augmented window back at a uniform random speed in ``[lo, hi]`` (1 = as captured); ``fraction`` keeps
-        that share of the CMU takes (``in_subset``: nested, 25 % ⊂ 50 % ⊂ 100 %), for learning curves."""
+        that share of the CMU takes (``in_subset``: nested, 25 % ⊂ 50 % ⊂ 100 %), for learning curves;
+        ``exclude_sources`` leaves out whole sources (``index.csv``'s ``source``), e.g. a rig whose segment
+        orientations are not the body's (DeepMimic's hinge elbows: issue 18)."""
         meta = json.loads((Path(data_dir) / "meta.json").read_text())
         splits = (split,) if isinstance(split, str) else tuple(split)
         self.H, self.N = history, segment
@@ -223,8 +226,12 @@ class WindowSampler:
         self.clips = []
         if not 0 < fraction <= 1:
             raise ValueError(f"fraction: expected a share of the takes in (0, 1], got {fraction}")
+        unknown = set(exclude_sources) - set(meta.get("sources", []))
+        if unknown:
+            raise ValueError(f"exclude_sources: {sorted(unknown)} not among {data_dir}'s sources {meta.get('sources')}")
         for c in meta["clips"]:
-            if c["split"] in splits and c["frames"] > self.W and in_subset(c["take"], fraction):
+            if (c["split"] in splits and c["frames"] > self.W and in_subset(c["take"], fraction)
+                    and c["source"] not in exclude_sources):
                 with np.load(Path(data_dir) / c["file"]) as z:
                     self.clips.append({k: z[k].astype(np.float64) for k in z.files})
         if not self.clips:

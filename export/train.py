@@ -62,11 +62,12 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
           weight_decay: float = 1e-5, seed: int = 17, val_every: int = 200, resume: bool = False,
           val_batches: int = 4, progress: bool = True, threads: int | None = None,
           train_splits: tuple[str, ...] = ("train",), time_warp: tuple[float, float] | None = None,
-          train_fraction: float = 1.0) -> dict:
+          train_fraction: float = 1.0, exclude_sources: tuple[str, ...] = ()) -> dict:
     """Train ``cfg`` on the ``train_splits`` of ``data`` (see ``export.data``) and checkpoint to ``out``.
 
     ``time_warp=(lo, hi)`` plays training windows back at a random speed in that range; ``train_fraction``
-    trains on that share of the takes (``export.data.in_subset``), for a learning curve.
+    trains on that share of the takes (``export.data.in_subset``), for a learning curve; ``exclude_sources``
+    leaves whole sources out of training (validation keeps them, so checkpoints are chosen as before).
     """
     from tqdm import tqdm
 
@@ -94,7 +95,7 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
         start, best = ck["step"], ck["best"]
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     train_s = WindowSampler(data, train_splits, cfg.history, cfg.segment, seed=seed + 1000 * rank + start,
-                            time_warp=time_warp, fraction=train_fraction)
+                            time_warp=time_warp, fraction=train_fraction, exclude_sources=exclude_sources)
     val_s = WindowSampler(data, "val", cfg.history, cfg.segment, augment=True, seed=12345)
     val_batches_fixed = [val_s.sample(batch) for _ in range(val_batches)]
     (out / "config.json").write_text(json.dumps({"model": cfg.to_dict(), "data": str(data), "batch": batch, "lr": lr,
@@ -102,6 +103,7 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
                                                  "world_size": world, "train_splits": list(train_splits),
                                                  "time_warp": list(time_warp) if time_warp else None,
                                                  "train_fraction": train_fraction,
+                                                 "exclude_sources": list(exclude_sources),
                                                  "train_frames": train_s.frames}, indent=2))
     log = open(out / "log.jsonl", "a") if rank == 0 else None
     gen = torch.Generator(device=device).manual_seed(seed + rank + start)
@@ -171,6 +173,8 @@ def main(argv=None) -> int:
                    help="play training windows back at a random speed in [LO, HI], e.g. 0.7,1.4 (default: off)")
     p.add_argument("--train-fraction", type=float, default=1.0,
                    help="train on this share of the takes (nested subsets, for a learning curve; default 1)")
+    p.add_argument("--exclude-sources", default="", metavar="SRC[,SRC]",
+                   help="leave these sources (index.csv 'source') out of training, e.g. jump_cmu_deepmimic")
     a = p.parse_args(argv)
     if not 0 < a.train_fraction <= 1:
         p.error(f"--train-fraction: expected a share in (0, 1], got {a.train_fraction}")
@@ -189,7 +193,8 @@ def main(argv=None) -> int:
     cfg = CONFIGS[a.config] if a.segment is None else replace(CONFIGS[a.config], segment=a.segment)
     cfg = replace(cfg, inputs=a.inputs, name=cfg.name if a.inputs == "full" else f"{cfg.name}_{a.inputs}")
     rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
-                threads=a.threads, train_splits=splits, time_warp=warp, train_fraction=a.train_fraction)
+                threads=a.threads, train_splits=splits, time_warp=warp, train_fraction=a.train_fraction,
+                exclude_sources=tuple(x.strip() for x in a.exclude_sources.split(",") if x.strip()))
     print(json.dumps(rec))
     return 0
 

@@ -159,3 +159,24 @@ def test_window_sampler_fraction(tiny_run):
     with pytest.raises(ValueError, match=r"fraction: expected a share of the takes in \(0, 1\], got 0"):
         WindowSampler(data, "train", 10, 30, fraction=0)
     assert WindowSampler(data, "train", 10, 30, fraction=1.0).frames >= WindowSampler(data, "train", 10, 30, fraction=0.999).frames
+
+
+def test_window_sampler_leaves_whole_sources_out(tiny_run, tmp_path):
+    """``exclude_sources`` (``export.train --exclude-sources``) drops every clip of those sources and only
+    them; a source the data does not have is an error, not a silent no-op."""
+    import json
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_run["data"], data)
+    meta = json.loads((data / "meta.json").read_text())
+    train = [c for c in meta["clips"] if c["split"] == "train" and c["frames"] > 40]
+    assert len(train) >= 2
+    train[0]["source"] = "hinge_rig"  # one clip from another rig
+    meta["sources"] = sorted({c["source"] for c in meta["clips"]})
+    (data / "meta.json").write_text(json.dumps(meta))
+    every = WindowSampler(data, "train", 10, 30)
+    kept = WindowSampler(data, "train", 10, 30, exclude_sources=("hinge_rig",))
+    assert len(kept.clips) == len(every.clips) - 1 and every.frames - kept.frames == train[0]["frames"]
+    with pytest.raises(ValueError, match=r"exclude_sources: \['no_such_rig'\] not among"):
+        WindowSampler(data, "train", 10, 30, exclude_sources=("no_such_rig",))
