@@ -3,7 +3,6 @@ readers this project did not write: json, numpy/zipfile, the ``bvh`` package wit
 Values are checked against the poses, not only names and counts."""
 import io
 import json
-import time
 import zipfile
 
 import numpy as np
@@ -13,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from test_app_outputs import MIRROR_X, SMPL_OF, UNITY_PARENT, OscRecorder, bvh_world, unity_world, vmc_frames
 from udp_edge import SAMPLE_MOTION, load_motion
 from udp_edge.outputs import (UNITY_BONES, VRCHAT_HEAD, VRCHAT_TRACKERS, BvhWriter, JsonlWriter, NpzWriter, VmcSender,
-                              VrchatSender, to_unity, unity_euler_zxy)
+                              VrchatSender, from_unity, to_unity, unity_euler_zxy)
 from udp_edge.placement import DEFAULT_PLACEMENT
 from udp_edge.pose import Quality, pose_sequence
 from udp_edge.rotations import quaternion_to_matrix
@@ -248,3 +247,216 @@ def test_unity_conversions_keep_any_batch_shape():
     e = unity_euler_zxy(qu)
     assert e.shape == (2, 3, 3)
     np.testing.assert_allclose(e.reshape(6, 3), unity_euler_zxy(flat), atol=1e-12)
+
+
+def test_from_unity_inverts_to_unity_against_scipy():
+    """A headset pose as a Unity app sends it (left-handed, x mirrored; Unity's ``(x, y, z, w)`` reordered to
+    ``(w, x, y, z)``) comes back as the SDK's right-handed rotation M R M and position M p, and
+    ``from_unity(to_unity(...))`` is the identity for any batch shape."""
+    R = Rotation.random(50, random_state=11)
+    pos = np.random.default_rng(12).normal(size=(50, 3))
+    R_unity = MIRROR_X @ R.as_matrix() @ MIRROR_X
+    xyzw = Rotation.from_matrix(R_unity).as_quat()
+    p, q = from_unity(pos * [-1, 1, 1], np.roll(xyzw, 1, -1))
+    np.testing.assert_allclose(p, pos, atol=1e-12)
+    assert q.shape == (50, 4)
+    np.testing.assert_allclose(quaternion_to_matrix(q), R.as_matrix(), atol=1e-12)
+    q_wxyz = np.roll(R.as_quat(), 1, -1).reshape(5, 10, 4)
+    pu, qu = to_unity(pos.reshape(5, 10, 3), q_wxyz)
+    pb, qb = from_unity(pu, np.roll(qu, 1, -1))
+    np.testing.assert_allclose(pb, pos.reshape(5, 10, 3), atol=1e-12)
+    np.testing.assert_allclose(qb, q_wxyz, atol=1e-12)
+    # lists (an OSC message's floats) are accepted; a known value: Unity yaw +90° about y (turning right,
+    # as seen from above in a left-handed frame) is the SDK's yaw −90° about y
+    p1, q1 = from_unity([1.0, 2.0, 3.0], [np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0])
+    np.testing.assert_allclose(p1, [-1.0, 2.0, 3.0])
+    np.testing.assert_allclose(q1, [np.cos(np.pi / 4), 0.0, -np.sin(np.pi / 4), 0.0], atol=1e-12)
+
+
+def test_jsonl_lines_reach_the_file_and_the_pipe_as_written_at_the_documented_precision(poses, tmp_path, monkeypatch):
+    """A reader following the file (``tail -f``) or a pipe sees each pose when it is written, not at close;
+    values are rounded as the docstring says (1 µs, 10 µm, 1e-6), so the line stays small."""
+    path = tmp_path / "live.jsonl"
+    w = JsonlWriter(path)
+    w.write(poses[1])  # t = 5.0166…, compute_ms = 1.0256…: more digits than kept
+    text = path.read_text()  # before close
+    assert text.count("\n") == 1 and text.endswith("\n")
+    r, p = json.loads(text), poses[1]
+    assert r["t"] != p.timestamp and r["compute_ms"] != p.compute_ms
+    assert r["t"] == round(p.timestamp, 6) and r["compute_ms"] == round(p.compute_ms, 3)
+    assert r["translation"] == np.round(p.translation, 5).tolist() and r["joints"] == np.round(p.joints, 5).tolist()
+    from udp_edge.rotations import matrix_to_quaternion
+    assert r["local_rot_quat_wxyz"] == np.round(matrix_to_quaternion(p.local_rot), 6).tolist()
+    assert len(text) < 4096
+    w.close()
+    raw = io.BytesIO()
+    out = io.TextIOWrapper(raw, encoding="utf-8")  # buffered as a pipe's stdout is
+    monkeypatch.setattr("sys.stdout", out)
+    w = JsonlWriter("-")
+    w.write(poses[1])
+    assert json.loads(raw.getvalue().decode())["frame"] == poses[1].frame  # flushed, not waiting in the buffer
+    w.close()
+    assert not out.closed  # stdout is not ours to close
+
+
+def test_writer_and_sender_defaults_as_constructed(tmp_path):
+    """The documented defaults as the objects hold them (not only as the signatures read)."""
+    assert NpzWriter(tmp_path / "a.npz").checkpoint_s == 10.0
+    b = BvhWriter(tmp_path / "a.bvh")
+    assert b.flush_s == 1.0
+    b.close()
+    v = VmcSender()
+    assert (v.client._address, v.client._port, v.mtu) == ("127.0.0.1", 39539, 1400)
+    r = VrchatSender()
+    assert (r.client._address, r.client._port, r.mtu) == ("127.0.0.1", 9000, 1400) and r.min_dt == 1 / 60
+
+
+def test_npz_checkpoints_only_when_due_from_a_named_daemon_thread(poses, tmp_path):
+    path = tmp_path / "due.npz"
+    w = NpzWriter(path, checkpoint_s=3600.0)
+    for k in range(200):
+        w.write(poses[k % T])
+    assert w.checkpoints == 0 and w._worker is None and not path.exists()  # not due: nothing written yet
+    w.close()
+    assert w.checkpoints == 1 and len(load_motion(path)) == 200
+    w = NpzWriter(tmp_path / "now.npz", checkpoint_s=0.0)
+    w.write(poses[0])
+    # a checkpoint never keeps the process alive, and shows by name in a thread dump (py-spy, faulthandler)
+    assert w._worker.daemon and w._worker.name == "udp-edge-npz-checkpoint"
+    w.close()
+
+
+def test_a_failed_npz_checkpoint_is_kept_reported_and_healed_on_close(poses, tmp_path, monkeypatch, capsys):
+    """A checkpoint that fails (disk full for a moment) does not stop the stream; close writes the complete
+    file, and ``stream``'s output says the checkpoint failed instead of dropping the error."""
+    import udp_edge.outputs as outputs
+    from udp_edge.ingest import Ingest, UdpSource
+    from udp_edge.stream import Status, _Sink
+
+    real = outputs.save_pose_npz
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(outputs, "save_pose_npz", full)
+    path = tmp_path / "heal.npz"
+    w = NpzWriter(path, checkpoint_s=0.0)
+    assert w.error is None
+    w.write(poses[0])
+    w._worker.join()
+    w.write(poses[1])
+    w._worker.join()
+    assert w.failed_checkpoints == 2 and w.checkpoints == 0 and isinstance(w.error, OSError)
+    monkeypatch.setattr(outputs, "save_pose_npz", real)
+    for p in poses[1:]:
+        w.write(p)
+    src = UdpSource("127.0.0.1", 0)
+    sink = _Sink("--npz", w, Status(Ingest(src), enabled=False))
+    assert sink.close() is True
+    src.close()
+    assert len(load_motion(path)) == T + 1  # poses 0, 1, then 1..T-1: every pose written, none lost
+    err = capsys.readouterr().err
+    assert "--npz: 2 checkpoint(s) failed" in err and "No space left on device" in err and "complete" in err
+    monkeypatch.setattr(outputs, "save_pose_npz", full)  # and a failing final save is an error, not a success
+    w = NpzWriter(tmp_path / "lost.npz", checkpoint_s=3600.0)
+    w.write(poses[0])
+    with pytest.raises(OSError):
+        w.close()
+
+
+def test_bvh_without_poses_leaves_no_file_even_if_it_was_removed_meanwhile(tmp_path):
+    path = tmp_path / "gone.bvh"
+    w = BvhWriter(path)
+    path.unlink()  # the user tidied up while streaming
+    w.close()
+    assert not path.exists()
+
+
+def test_osc_sender_errors_name_the_flag(monkeypatch):
+    from udp_edge.ingest import IngestError
+
+    with pytest.raises(IngestError, match="--vmc: port 70000"):
+        VmcSender(port=70000)
+    with pytest.raises(IngestError, match="--vrchat: port -1"):
+        VrchatSender(port=-1)
+    with pytest.raises(IngestError, match="--vmc: cannot resolve host"):
+        VmcSender("x" * 64)  # an over-long label fails locally (no DNS)
+    with pytest.raises(IngestError, match="--vrchat: cannot resolve host"):
+        VrchatSender("x" * 64)
+    monkeypatch.setitem(__import__("sys").modules, "pythonosc.udp_client", None)  # python-osc not installed
+    with pytest.raises(RuntimeError, match=r"--vmc needs python-osc: pip install 'udp-edge\[vmc\]'"):
+        VmcSender()
+
+
+def test_osc_senders_send_to_the_host_they_are_given(poses):
+    """127.0.0.2 is loopback too, but not the default: a sender that ignored its host would miss it."""
+    import socket
+
+    for make in (lambda port: VmcSender("127.0.0.2", port), lambda port: VrchatSender("127.0.0.2", port)):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.2", 0))
+        sock.settimeout(2.0)
+        make(sock.getsockname()[1]).write(poses[0])
+        assert sock.recv(65536).startswith(b"#bundle\0")
+        sock.close()
+
+
+def _bundle_elements(datagram: bytes) -> list[int]:
+    """Sizes of an OSC bundle's elements (#bundle, 8-byte time tag, then int32 size + element each)."""
+    assert datagram[:8] == b"#bundle\0"
+    sizes, k = [], 16
+    while k < len(datagram):
+        n = int.from_bytes(datagram[k:k + 4], "big")
+        sizes.append(n)
+        k += 4 + n
+    assert k == len(datagram)
+    return sizes
+
+
+def test_osc_bundles_are_packed_greedily_to_the_byte_for_every_mtu(poses):
+    """For 300 MTUs: every bundle ≤ mtu, and a bundle is closed only when the next message would not fit
+    (16-byte header + 4 bytes a message): some MTUs fit a bundle exactly, so an off-by-one either way fails."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
+    sock.settimeout(2.0)
+    exact = 0
+    for mtu in range(150, 450):
+        s = VmcSender("127.0.0.1", sock.getsockname()[1], mtu=mtu)
+        s.write(poses[0])
+        grams = [sock.recv(65536) for _ in range(s.sent_bundles)]
+        elems = [_bundle_elements(g) for g in grams]
+        assert max(len(g) for g in grams) <= mtu and sum(map(len, elems)) == 25  # root, 22 bones, OK, T
+        for g, nxt in zip(grams, elems[1:]):
+            assert len(g) + 4 + nxt[0] > mtu, (mtu, len(g), nxt[0])
+        exact += sum(len(g) == mtu for g in grams)
+    sock.close()
+    assert exact > 0  # the boundary case was reached
+
+
+def test_unity_euler_at_gimbal_lock_is_finite():
+    """At ±90° pitch the matrix's entry can pass ±1 by rounding; the angle stays ±90°, never NaN."""
+    for pitch in (90.0, -90.0):
+        R = Rotation.from_euler("zxy", np.stack([np.zeros(361), np.full(361, pitch), np.linspace(-180, 180, 361)], -1),
+                                degrees=True)
+        q_unity = R.as_quat()  # already Unity's frame: the angles are Unity's
+        e = unity_euler_zxy(q_unity)
+        assert np.all(np.isfinite(e))
+        np.testing.assert_allclose(e[:, 0], pitch, atol=1e-5)
+
+
+def test_vrchat_drops_a_repeated_timestamp(poses):
+    """Two poses with the same time (a re-sent frame): one bundle, one skipped."""
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    s = VrchatSender("127.0.0.1", sock.getsockname()[1])
+    s.write(poses[0])
+    s.write(poses[0])
+    assert s.sent_bundles == 1 and s.skipped == 1
+    s.write(poses[1])  # 1/60 s later: due
+    assert s.sent_bundles == 2
+    sock.close()

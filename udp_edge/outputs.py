@@ -55,7 +55,12 @@ def from_unity(pos: np.ndarray, quat_wxyz_unity: np.ndarray):
 
 class JsonlWriter:
     """One JSON object per pose and line (``path`` or ``-`` for stdout): ``t``, ``frame``, ``translation``,
-    ``local_rot_quat_wxyz (24, 4)``, ``joints (24, 3)``, ``compute_ms``, ``quality``; NaN written as null."""
+    ``local_rot_quat_wxyz (24, 4)``, ``joints (24, 3)``, ``compute_ms``, ``quality``; NaN written as null.
+
+    Rounded to what the measurements support, so a line stays ~2 kB at 60 Hz: times to 1 µs, positions
+    (``translation``, ``joints``, metres) to 10 µm, quaternion components to 1e-6, ``compute_ms`` to 1 µs.
+    Each line reaches the file (or the pipe) when it is written, so a reader following it sees every pose.
+    """
 
     def __init__(self, path):
         self._f = sys.stdout if str(path) == "-" else open(path, "w", buffering=1)  # line-buffered
@@ -65,8 +70,8 @@ class JsonlWriter:
         rec = {"t": round(pose.timestamp, 6), "frame": pose.frame, "translation": np.round(pose.translation, 5).tolist(),
                "local_rot_quat_wxyz": np.round(matrix_to_quaternion(pose.local_rot), 6).tolist(),
                "joints": np.round(pose.joints, 5).tolist(), "compute_ms": round(pose.compute_ms, 3),
-               "quality": {k: (v.item() if hasattr(v, "item") else v) for k, v in vars(q).items()}}
-        self._f.write(dumps_json(rec) + "\n")  # uwb_residual_m is NaN without valid pairs: null, not NaN
+               "quality": vars(q)}
+        self._f.write(dumps_json(rec) + "\n")  # numpy values made plain; a NaN uwb_residual_m written as null
         if self._f is sys.stdout:
             self._f.flush()
 
@@ -100,8 +105,8 @@ class NpzWriter:
         self._frames = _Frames()
         self._t0 = self._last = time.monotonic()
         self._worker: threading.Thread | None = None
-        self.checkpoints = 0
-        self.error: Exception | None = None
+        self.checkpoints = self.failed_checkpoints = 0
+        self.error: Exception | None = None  # the last failed checkpoint's (``udp-edge stream`` reports it)
 
     def write(self, pose) -> None:
         self._frames.add(pose)
@@ -119,8 +124,9 @@ class NpzWriter:
     def _save_guarded(self, poses, trans, n) -> None:
         try:
             self._save(poses, trans, n)
-        except OSError as e:  # reported on close; the stream goes on
+        except OSError as e:  # the stream goes on; the next checkpoint or close tries again
             self.error = e
+            self.failed_checkpoints += 1
 
     def _save(self, poses, trans, n) -> None:
         tmp = self.path.with_name(f".{self.path.name}.tmp")
@@ -134,10 +140,8 @@ class NpzWriter:
     def close(self) -> None:
         if self._worker is not None:
             self._worker.join()
-        if self._frames.n:
+        if self._frames.n:  # a failure here raises: the file is not complete
             self._save(self._frames.poses, self._frames.trans, self._frames.n)
-        if self.error is not None and not self._frames.n:
-            raise self.error
 
 
 class BvhWriter:
@@ -194,12 +198,12 @@ class BvhWriter:
 class _OscSender:
     """OSC over UDP (python-osc, ``vmc`` extra): bundles of messages kept under ``mtu`` bytes."""
 
-    def __init__(self, host: str, port: int, flag: str, mtu: int = 1400):
+    def __init__(self, host: str, port: int, flag: str, mtu: int):
         try:
             from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
             from pythonosc.osc_message_builder import OscMessageBuilder
             from pythonosc.udp_client import SimpleUDPClient
-        except ImportError as e:  # pragma: no cover
+        except ImportError as e:
             raise RuntimeError(f"{flag} needs python-osc: pip install 'udp-edge[vmc]'") from e
         from .ingest import check_port, resolve_host
 

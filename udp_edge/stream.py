@@ -105,9 +105,10 @@ class Status:
             sys.stderr.write("\r" + self.line() + "   ")
             sys.stderr.flush()
 
-    def say(self, msg: str) -> None:
-        """One event line, on its own line even while the status line is live."""
-        sys.stderr.write(("\n" if self.enabled else "") + f"udp-edge stream: {self.label}{msg}\n")
+    def say(self, msg: str, label: str | None = None) -> None:
+        """One event line (after ``label``, this suit's by default), on its own line even while the status
+        line is live."""
+        sys.stderr.write(("\n" if self.enabled else "") + f"udp-edge stream: {self.label if label is None else label}{msg}\n")
         sys.stderr.flush()
 
     def line(self) -> str:
@@ -194,13 +195,30 @@ class _OscListener:
 
 class ControlServer(_OscListener):
     """OSC control port (python-osc, loopback by default): ``/udp_edge/reset/heading``, ``…/mounting``,
-    ``…/full`` (no arguments) queue a reset."""
+    ``…/full`` queue a reset: with no argument for every suit, with an int ``K`` for suit K (1-based) of
+    ``resets`` (one :class:`ResetQueue` per suit). A suit out of range is refused and said, not dropped."""
 
     ADDRESSES = tuple(f"/udp_edge/reset/{k}" for k in ResetQueue.KINDS)
 
-    def __init__(self, host: str, port: int, resets: ResetQueue):
-        handlers = {f"/udp_edge/reset/{k}": (lambda _addr, *_a, k=k: resets.request(k)) for k in ResetQueue.KINDS}
+    def __init__(self, host: str, port: int, resets):
+        import queue
+
+        self.resets = [resets] if isinstance(resets, ResetQueue) else list(resets)
+        self.refused = queue.SimpleQueue()  # lines for the stream to say (it owns stderr's status line)
+        handlers = {f"/udp_edge/reset/{k}": (lambda addr, *a, k=k: self._on(addr, k, a)) for k in ResetQueue.KINDS}
         super().__init__(host, port, handlers, "udp-edge-control")
+
+    def _on(self, addr: str, kind: str, args: tuple) -> None:
+        if not args:
+            for q in self.resets:
+                q.request(kind)
+            return
+        n = len(self.resets)
+        suit = args[0]
+        if isinstance(suit, int) and not isinstance(suit, bool) and 1 <= suit <= n:
+            self.resets[suit - 1].request(kind)
+        else:
+            self.refused.put(f"--control: {addr} {suit!r}: expected no argument (every suit) or a suit 1..{n}; ignored")
 
 
 class HmdReceiver(_OscListener):
@@ -252,10 +270,14 @@ class _Sink:
     def close(self) -> bool:
         try:
             self.writer.close()
-            return not self.failed
         except (OSError, ValueError) as e:
             self.status.say(f"{self.name}: cannot finish the output ({e})")
             return False
+        failed = getattr(self.writer, "failed_checkpoints", 0)  # npz: the final save made the file complete
+        if failed:
+            self.status.say(f"{self.name}: {failed} checkpoint(s) failed while streaming (last: {self.writer.error}); "
+                            "the file written on close is complete")
+        return not self.failed
 
 
 class _Stop(Exception):
@@ -569,8 +591,6 @@ def run_streams(configs: list) -> int:
             _positive(args, name)
         _positive(args, "frames", integer=True)
         _check_outputs(args)
-    if several and any(c.web or c.control for c in configs):
-        raise ValueError("--web and --control: one input per process for now (run one stream per suit)")
     streams, model = _load_people(configs)
     people: list[_Person] = []
     try:
@@ -589,11 +609,14 @@ def run_streams(configs: list) -> int:
     if args0.web:
         from .web import WebView
 
-        web = WebView(*parse_hostport(args0.web, "--web"), on_reset=p0.resets.request)
-        p0.status.say(f"live view on http://{web.address[0]}:{web.address[1]}/ (figures: /status.json)")
+        web = WebView(*parse_hostport(args0.web, "--web"), suits=tuple(f"suit {k + 1}" for k in range(len(people))),
+                      on_reset=lambda kind, suit: people[suit - 1].resets.request(kind))
+        p0.status.say(f"live view on http://{web.address[0]}:{web.address[1]}/ (figures: /status.json"
+                      + (f"?suit=1..{len(people)})" if several else ")"))
     if args0.control:
-        control = ControlServer(*parse_hostport(args0.control, "--control"), p0.resets)
-        p0.status.say(f"resets on OSC {control.address[0]}:{control.address[1]} ({', '.join(ControlServer.ADDRESSES)})")
+        control = ControlServer(*parse_hostport(args0.control, "--control"), [p.resets for p in people])
+        p0.status.say(f"resets on OSC {control.address[0]}:{control.address[1]} ({', '.join(ControlServer.ADDRESSES)}"
+                      + (f"; an int argument 1..{len(people)} picks the suit, none: every suit)" if several else ")"))
     for p in people:
         if isinstance(p.source, UdpSource) and not p.args.quiet:
             host, port = p.source.address
@@ -602,7 +625,7 @@ def run_streams(configs: list) -> int:
             p.status.say(f"{p.source.path} holds {len(p.source.sessions)} sessions: replaying each in turn (re-primed between)")
     code = 0
     sig = _Signals()
-    last_pub = [0.0]
+    last_pub = [0.0] * len(people)
 
     def emit(p: _Person, pose):
         sig.hold()
@@ -613,9 +636,10 @@ def run_streams(configs: list) -> int:
             sig.release()
         p.status.update(pose)
         now = time.monotonic()
-        if web is not None and p is p0 and now - last_pub[0] >= 1.0 / 30:  # the page draws at up to 30 Hz
-            last_pub[0] = now
-            web.publish(pose.joints, p.status.figures())
+        k = people.index(p)
+        if web is not None and now - last_pub[k] >= 1.0 / 30:  # the page draws at up to 30 Hz
+            last_pub[k] = now
+            web.publish(pose.joints, p.status.figures(), suit=k + 1)
 
     def after(p: _Person, pose) -> None:
         for msg in p.resets.run():  # requests from the page or the control port, between frames
@@ -649,6 +673,8 @@ def run_streams(configs: list) -> int:
                     if not p.finished:
                         p.queue.extend(p.ing.poll())
                 run_queues()
+                while control is not None and not control.refused.empty():
+                    p0.status.say(control.refused.get(), label="")
                 for p in people:
                     while p.ing.events:
                         p.status.say(p.ing.events.popleft())
