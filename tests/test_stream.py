@@ -194,3 +194,6 @@ def test_two_suits_in_one_process_equal_two_processes(tiny_run, tmp_path):
     r = cli("stream", "--replay", caps[0], "--replay", caps[1], "--jsonl", both[0], "--model", tiny_run["model_dir"])
     assert r.returncode == 2 and r.stderr.count("\n") == 1
     assert "--jsonl: given 1 time(s) for 2 input(s)" in r.stderr
+    # a headset belongs to one suit: one --hmd-vmc port per suit (one port for two would be bound twice)
+    r = cli("stream", "--replay", caps[0], "--replay", caps[1], "--hmd-vmc", "127.0.0.1:0", "--model", tiny_run["model_dir"])
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--hmd-vmc: given 1 time(s) for 2 input(s)" in r.stderr

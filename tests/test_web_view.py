@@ -123,8 +123,8 @@ def test_reset_from_the_page_reaches_the_stream_and_sigterm_ends_it(live):
     async def press(kind):
         async with websockets.connect(url.replace("http", "ws") + "ws") as ws:
             first = json.loads(await asyncio.wait_for(ws.recv(), 5))
-            assert len(first["joints"]) == 24 and first["seq"] > 0
-            await ws.send(json.dumps({"reset": kind}))
+            assert len(first["suits"]) == 1 and len(first["suits"][0]["joints"]) == 24 and first["seq"] > 0
+            await ws.send(json.dumps({"reset": kind, "suit": 1}))
             await asyncio.sleep(0.5)
 
     asyncio.run(press("heading"))
@@ -138,3 +138,87 @@ def test_reset_from_the_page_reaches_the_stream_and_sigterm_ends_it(live):
     assert "heading reset:" in err
     lines = (tmp / "p.jsonl").read_text().splitlines()
     assert len(lines) > 100 and all(json.loads(x)["frame"] >= 0 for x in lines)
+
+
+def test_two_suits_share_the_page_and_the_control_port(tmp_path):
+    """``stream --replay a --replay b --web --control``: the page opened on ``?suit=2`` shows suit 2's
+    figures (= ``/status.json?suit=2`` of the snapshot it drew, not suit 1's), a reset from the page goes to
+    the suit it names and only there, an OSC reset with a suit number to that suit, one without to both, and
+    a suit out of range is refused with one line."""
+    import asyncio
+
+    import websockets
+    from pythonosc.udp_client import SimpleUDPClient
+
+    caps = []
+    for k, secs in enumerate(("12", "10")):
+        cap = tmp_path / f"s{k}.udpcap"
+        r = subprocess.run([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", f"file:{cap}",
+                            "--seconds", secs, "--seed", str(k + 3)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        caps.append(cap)
+    proc, line = start_stream("--replay", caps[0], "--replay", caps[1], "--replay-speed", "1", "--web", "127.0.0.1:0",
+                              "--control", "127.0.0.1:0", until="live view on")
+    try:
+        url = re.search(r"(http://127\.0\.0\.1:\d+/)", line).group(1)
+        assert "/status.json?suit=1..2" in line
+        line = proc.stderr.readline()
+        ctl = int(re.search(r"resets on OSC 127\.0\.0\.1:(\d+)", line).group(1))
+        assert "an int argument 1..2 picks the suit" in line
+        time.sleep(2.0)
+        dom = _chromium(f"--user-data-dir={tmp_path / 'ud'}", "--virtual-time-budget=3000", "--dump-dom", f"{url}?suit=2")
+        assert re.search(r'<body data-seq="\d+" data-suit="2"', dom), dom[:300]
+        seq = int(re.search(r'data-seq="(\d+)"', dom).group(1))
+        st2 = json.loads(_get(f"{url}status.json?seq={seq}&suit=2")[2])
+        st1 = json.loads(_get(f"{url}status.json?seq={seq}&suit=1")[2])
+        assert (st2["suit"], st2["suits"], st1["suit"]) == (2, 2, 1)
+        shown = html.unescape(re.search(r'id="frames">([^<]*)<', dom).group(1))
+        assert shown == str(st2["frames"]) and st2["frames"] > 60
+        rows = re.findall(r'<tr data-tag="(\w+)">(.*?)</tr>', dom)
+        packets = [re.findall(r"<td[^>]*>([^<]*)</td>", c)[1] for _, c in rows]
+        assert packets == [str(t["packets"]) for t in st2["tags"]]
+        assert packets != [str(t["packets"]) for t in st1["tags"]]  # another capture: the page shows suit 2's
+        assert '<select id="suit"' in dom and "suit 2</option>" in dom
+        with pytest.raises(urllib.error.HTTPError) as e:
+            _get(f"{url}status.json?suit=3")
+        assert e.value.code == 404
+
+        async def press():
+            async with websockets.connect(url.replace("http", "ws") + "ws") as ws:
+                first = json.loads(await asyncio.wait_for(ws.recv(), 5))
+                assert len(first["suits"]) == 2 and [s["name"] for s in first["suits"]] == ["suit 1", "suit 2"]
+                await ws.send(json.dumps({"reset": "heading", "suit": 2}))
+                await asyncio.sleep(0.5)
+
+        asyncio.run(press())
+
+        def resets(k):
+            return json.loads(_get(f"{url}status.json?suit={k}")[2])["resets"]
+
+        deadline = time.monotonic() + 5
+        while "heading" not in resets(2):
+            assert time.monotonic() < deadline, "the page's heading reset never reached suit 2"
+            time.sleep(0.1)
+        assert resets(1) == []
+        osc = SimpleUDPClient("127.0.0.1", ctl)
+
+        def wait_for(want):  # heading resets work in any pose (mounting and full need the calibration pose)
+            deadline = time.monotonic() + 5
+            while [resets(1), resets(2)] != want:
+                assert time.monotonic() < deadline, ([resets(1), resets(2)], want)
+                time.sleep(0.1)
+
+        osc.send_message("/udp_edge/reset/heading", 1)
+        wait_for([["heading"], ["heading"]])
+        osc.send_message("/udp_edge/reset/heading", 7)  # no suit 7
+        osc.send_message("/udp_edge/reset/heading", [])  # every suit
+        wait_for([["heading", "heading"], ["heading", "heading"]])
+        proc.send_signal(signal.SIGTERM)
+        err = proc.communicate(timeout=30)[1]
+        assert proc.returncode == 143, err
+        assert err.count("suit 1: heading reset:") == 2 and err.count("suit 2: heading reset:") == 2, err
+        assert err.count("--control: /udp_edge/reset/heading 7: expected no argument (every suit) or a suit 1..2; ignored") == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)

@@ -268,7 +268,7 @@ class _InputAction(argparse.Action):
         setattr(ns, self.dest, value)
 
 
-PER_INPUT = ("jsonl", "npz", "bvh", "vmc", "vrchat", "record", "calibration")  # given once per input, in order
+PER_INPUT = ("jsonl", "npz", "bvh", "vmc", "vrchat", "record", "calibration", "hmd_vmc")  # once per input, in order
 
 
 def stream_configs(ns) -> list:
@@ -456,10 +456,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the pose held for a mounting or full reset")
     s.add_argument("--control", nargs="?", const="127.0.0.1:9451", default=None, metavar="HOST:PORT",
                    help="OSC control port for resets: /udp_edge/reset/heading, /udp_edge/reset/mounting, "
-                   "/udp_edge/reset/full (default 127.0.0.1:9451 when given without a value)")
-    s.add_argument("--hmd-vmc", nargs="?", const="127.0.0.1:39541", default=None, metavar="HOST:PORT",
+                   "/udp_edge/reset/full; with several suits an int argument 1..N picks one, none: every suit "
+                   "(default 127.0.0.1:9451 when given without a value)")
+    s.add_argument("--hmd-vmc", action="append", nargs="?", const="127.0.0.1:39541", default=None, metavar="HOST:PORT",
                    help="VR headset anchoring: listen for the headset's pose as VMC /VMC/Ext/Hmd/Pos (Unity frame) on "
-                   "HOST:PORT (default 127.0.0.1:39541 when given without a value)")
+                   "HOST:PORT (default 127.0.0.1:39541 when given without a value; once per suit with several, "
+                   "each headset on its own port)")
     s.add_argument("--hmd-offset", default=None, metavar="X,Y,Z",
                    help="from the headset's origin to the head joint, metres in the head frame (default 0,0,0)")
     s.add_argument("--web", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",

@@ -7,6 +7,11 @@ gets them over a WebSocket (``/ws``) at up to 30 Hz and sends reset requests bac
 between frames (:class:`udp_edge.stream.ResetQueue`). The page draws with its own canvas code (no
 third-party bundle). Snapshots are numbered (``seq``); the last ones stay available as
 ``/status.json?seq=N``, so what a page shows can be checked against the figures it was drawn from.
+
+Several suits in one process (``udp-edge stream --replay a --replay b --web``) share one page: each snapshot
+holds every suit's newest pose and figures, the page draws all skeletons and shows one suit's figures (a
+selector; ``/?suit=K`` opens on suit K), and its reset buttons act on that suit. ``/status.json?suit=K`` gives
+suit K's figures (1-based; default 1) in the same flat form as for one suit, with ``suit`` and ``suits``.
 """
 from __future__ import annotations
 
@@ -27,15 +32,21 @@ KEEP_SNAPSHOTS = 256
 
 
 class WebView:
-    """Serve the live page on ``host:port`` (port 0: the OS picks one, see :attr:`address`)."""
+    """Serve the live page on ``host:port`` (port 0: the OS picks one, see :attr:`address`) for the suits
+    named ``suits`` (one by default). ``on_reset(kind, suit)`` is called from the server thread with
+    ``"heading"`` / ``"mounting"`` / ``"full"`` and the suit's 1-based number."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8765, on_reset=None):
+    def __init__(self, host: str = "127.0.0.1", port: int = 8765, on_reset=None, suits: tuple[str, ...] = ("suit 1",)):
         try:
             import websockets  # noqa: F401
         except ImportError as e:  # a plain install: the web view is an extra
             raise RuntimeError("--web needs websockets: pip install 'udp-edge[web]'") from e
-        self.on_reset = on_reset  # called with "heading" / "mounting" / "full" from the server thread
+        if not suits:
+            raise ValueError("suits: expected at least one name")
+        self.on_reset = on_reset
+        self.suits = tuple(suits)
         self._page = PAGE.read_text().replace("__PARENTS__", json.dumps([int(p) for p in PARENTS]))
+        self._people: list[dict | None] = [None] * len(self.suits)  # each suit's newest joints and figures
         self._snap: OrderedDict[int, dict] = OrderedDict()
         self._latest: dict | None = None
         self._seq = 0
@@ -52,11 +63,16 @@ class WebView:
             raise OSError(f"--web {host}:{port}: cannot listen ({self._error})") from self._error
 
     # ---------------------------------------------------------------- called by the stream's thread
-    def publish(self, joints, figures: dict) -> int:
-        """A new snapshot: ``joints (24, 3)`` (m, y-up) and the status figures; returns its ``seq``."""
+    def publish(self, joints, figures: dict, suit: int = 1) -> int:
+        """A new snapshot with suit ``suit``'s (1-based) newest ``joints (24, 3)`` (m, y-up) and status
+        figures, the other suits' as last published; returns its ``seq``."""
+        if not 1 <= suit <= len(self.suits):
+            raise ValueError(f"suit {suit}: expected 1..{len(self.suits)}")
         with self._lock:
             self._seq += 1
-            snap = {"seq": self._seq, "joints": [[round(float(v), 4) for v in j] for j in joints], "status": figures}
+            self._people[suit - 1] = {"name": self.suits[suit - 1], "joints": [[round(float(v), 4) for v in j] for j in joints],
+                                      "status": figures}
+            snap = {"seq": self._seq, "suits": list(self._people)}  # a new list: older snapshots keep theirs
             self._snap[self._seq] = snap
             while len(self._snap) > KEEP_SNAPSHOTS:
                 self._snap.popitem(last=False)
@@ -100,17 +116,21 @@ class WebView:
             return self._response(HTTPStatus.OK, self._page.encode(), "text/html; charset=utf-8")
         if url.path == "/status.json":
             q = parse_qs(url.query)
+            try:
+                suit = int(q.get("suit", ["1"])[0])
+                seq = int(q["seq"][0]) if "seq" in q else None
+            except ValueError:
+                return self._response(HTTPStatus.BAD_REQUEST, b'{"error": "suit and seq are numbers"}\n', "application/json")
+            if not 1 <= suit <= len(self.suits):
+                return self._response(HTTPStatus.NOT_FOUND, dumps_json({"error": f"no suit {suit} (1..{len(self.suits)})"}).encode()
+                                      + b"\n", "application/json")
             with self._lock:
-                if "seq" in q:
-                    try:
-                        snap = self._snap.get(int(q["seq"][0]))
-                    except ValueError:
-                        snap = None
-                    if snap is None:
-                        return self._response(HTTPStatus.NOT_FOUND, b'{"error": "no such snapshot"}\n', "application/json")
-                else:
-                    snap = self._latest
-            body = dumps_json({"seq": 0, "status": None} if snap is None else {"seq": snap["seq"], **snap["status"]})
+                snap = self._latest if seq is None else self._snap.get(seq)
+            if snap is None and seq is not None:
+                return self._response(HTTPStatus.NOT_FOUND, b'{"error": "no such snapshot"}\n', "application/json")
+            person = None if snap is None else snap["suits"][suit - 1]
+            head = {"seq": 0 if snap is None else snap["seq"], "suit": suit, "suits": len(self.suits)}
+            body = dumps_json({**head, "status": None} if person is None else {**head, **person["status"]})
             return self._response(HTTPStatus.OK, (body + "\n").encode(), "application/json")
         return self._response(HTTPStatus.NOT_FOUND, b"not found\n", "text/plain")
 
@@ -128,12 +148,13 @@ class WebView:
         async def receive():
             async for msg in ws:
                 try:
-                    kind = json.loads(msg).get("reset")
-                except (ValueError, AttributeError):
+                    req = json.loads(msg)
+                    kind, suit = req.get("reset"), int(req.get("suit", 1))
+                except (ValueError, AttributeError, TypeError):
                     continue
-                if kind and self.on_reset is not None:
+                if kind and self.on_reset is not None and 1 <= suit <= len(self.suits):
                     try:
-                        self.on_reset(kind)
+                        self.on_reset(kind, suit)
                     except ValueError:
                         pass  # an unknown reset: nothing to do
 
