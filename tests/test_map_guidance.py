@@ -122,3 +122,19 @@ def test_clean_tags_and_small_ori_noise_put_the_segments_on_the_tags():
     off = Poser.load(uwb_noise="clean", ori_noise="off").estimate(s.acc, s.ori, s.dist, s.mask)
     e_on, e_off = segment_orientation_deg(on.local_rot, s.ori), segment_orientation_deg(off.local_rot, s.ori)
     assert e_on <= 2.0 and e_off > 5 * e_on, (e_on, e_off)
+
+
+def test_ddpm_guidance_uses_the_orientations_too():
+    """The authors' sampler (DDPM, 50 steps) told to trust the tags' orientations to 2°: its x̂₀ gets the
+    MAP step over distances and orientations (instead of λ-guidance's distance gradient), which puts the
+    segments within a few degrees of clean tags (distances only: ~23°), as DDIM's does."""
+    from udp_edge import SAMPLE_MOTION, Poser, load_motion
+    from udp_edge.metrics import segment_orientation_deg
+
+    m = load_motion(SAMPLE_MOTION).slice(0, 150)
+    s = synthesize(m, noise=None)
+    kw = dict(uwb_noise="clean", steps=50, sampler="ddpm")
+    off = Poser.load(ori_noise="off", **kw).estimate(s.acc, s.ori, s.dist, s.mask)
+    on = Poser.load(ori_noise=2.0, **kw).estimate(s.acc, s.ori, s.dist, s.mask)
+    e_off, e_on = segment_orientation_deg(off.local_rot, s.ori), segment_orientation_deg(on.local_rot, s.ori)
+    assert e_on < 8.0 and e_on < 0.4 * e_off, (e_off, e_on)

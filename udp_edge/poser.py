@@ -212,7 +212,8 @@ class Poser:
         ``ori_noise``: degrees (one, or one per tag) of orientation error to expect; the DDIM guidance then
         pulls each pose toward the six measured segment orientations as well as the distances
         (:mod:`udp_edge.map_guidance`): in the model's fused ``'map'`` sampler when it ships one for these
-        steps (the packaged model does, for DDIM-5), else in the per-step loop. None: the manifest's
+        steps (the packaged model does, for DDIM-5), else in the per-step loop; DDPM's x̂₀ then gets the same
+        MAP step in place of λ-guidance's distance gradient. None: the manifest's
         ``guidance.ori_noise`` (distances only where it has none); ``'off'``: distances only.
         ``ori_prior_deg``: the MAP step's prior std per joint rotation around the denoiser's x̂₀ (degrees;
         default the manifest's ``guidance.ori_prior_deg``, else 10): smaller trusts the denoiser more.
@@ -505,7 +506,15 @@ class Poser:
                     x0 = x0 + self.guidance * self._guidance(x0, dist, m)
                 x = ddim_step(sch, x, x0, int(t), t_prev)
             else:
-                shift = self.guidance * sch.posterior_var[t] * self._guidance(x0, dist, m) if guided else None
+                shift = None
+                if guided and self.ori_noise is not None:
+                    # x̂₀ corrected by the MAP step (distances and orientations), as DDIM's: a gradient term
+                    # added to λ-guidance instead (ε = Σ r_d² + Σ σ̄_d²/σ_o² |r_s|²) barely moved the segments
+                    # (23.1° -> 21.1° on the sample clip) and raised SIP (9.5° -> 13.3°); MODEL_CARD.md
+                    x0 = map_step(x0, dist, m, ori, self._pair_sigma, self.ori_noise, self.ori_prior,
+                                  self.skeleton.offsets, self.placement)
+                elif guided:
+                    shift = self.guidance * sch.posterior_var[t] * self._guidance(x0, dist, m)
                 x = ddpm_step(sch, x, x0, int(t), noise[:, k + 1], shift)
         return x
 
