@@ -139,16 +139,16 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
         for row in read_index(mocap):
             # the index's frame rate, not the header's: some headers state the wrong one (SOURCES.md)
             items.append((Path(mocap) / row["path"], take_key(row), row["source"], float(row["fps"]),
-                          row["split"], row["category"]))
+                          row["split"], row["category"], row["skeleton"]))
     if amass is not None:
         for p in sorted(Path(amass).rglob("*.npz")):
             if p.name.endswith(("shape.npz", "_stagei.npz")):
                 continue
             key = str(p.relative_to(amass))
-            items.append((p, key, "amass", None, "val" if is_validation(key) else "train", "amass"))
+            items.append((p, key, "amass", None, "val" if is_validation(key) else "train", "amass", "smpl"))
     items = items[:limit] if limit else items
     clips = []
-    for path, key, source, fps, split, category in tqdm(items, desc="clips", disable=None if progress else True):
+    for path, key, source, fps, split, category, rig in tqdm(items, desc="clips", disable=None if progress else True):
         m = load_motion(path, source_fps=fps)
         if len(m) < min_frames:
             continue
@@ -156,7 +156,8 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
         for variant, mm in (("orig", m), ("mirror", mirror_motion(m))):
             np.savez(out / "clips" / f"{name}_{variant}.npz", **clip_arrays(mm))
             clips.append({"file": f"clips/{name}_{variant}.npz", "source": source, "path": str(path), "take": key,
-                          "split": split, "category": category, "frames": len(mm), "variant": variant})
+                          "split": split, "category": category, "frames": len(mm), "variant": variant,
+                          "skeleton": rig})
     if clips and not any(c["split"] == "val" for c in clips):
         for c in clips:  # tiny datasets: keep one take out for validation
             if c["take"] == clips[-1]["take"]:
@@ -202,6 +203,16 @@ class Batch:
     history: np.ndarray  # (B, H, 147)
     ar: np.ndarray  # (B,)
     scale: np.ndarray  # (B,)
+    joint_weight: np.ndarray  # (B, 24): 0 where the clip's rig cannot express the joint (RIG_UNEXPRESSED)
+
+
+# SMPL joints whose rotations a rig cannot express (docs/retargeting.md, "cannot express"): retargeting copies
+# the parent there (no collars, head, toes or hands) or keeps a hinge without twist (elbows), so the SMPL
+# rotation is an invention of the conversion, not the motion. ``WindowSampler(mask_unexpressed=True)``
+# (``export.train --mask-unexpressed``) leaves them out of the rotation losses of that rig's clips.
+RIG_UNEXPRESSED: dict[str, tuple[int, ...]] = {
+    "deepmimic_humanoid3d": (10, 11, 13, 14, 15, 18, 19, 22, 23),  # toes, collars, head, elbows (twist), hands
+}
 
 
 class WindowSampler:
@@ -210,12 +221,14 @@ class WindowSampler:
     def __init__(self, data_dir: Path, split: str | tuple[str, ...], history: int, segment: int,
                  noise: str | None = "realistic", augment: bool = True, seed: int = 0,
                  time_warp: tuple[float, float] | None = None, fraction: float = 1.0,
-                 exclude_sources: tuple[str, ...] = ()):
+                 exclude_sources: tuple[str, ...] = (), mask_unexpressed: bool = False):
         """``split``: one split name or several (``("train", "unseen")``); ``time_warp=(lo, hi)`` plays each
         augmented window back at a uniform random speed in ``[lo, hi]`` (1 = as captured); ``fraction`` keeps
         that share of the CMU takes (``in_subset``: nested, 25 % ⊂ 50 % ⊂ 100 %), for learning curves;
         ``exclude_sources`` leaves out whole sources (``index.csv``'s ``source``), e.g. a rig whose segment
-        orientations are not the body's (DeepMimic's hinge elbows: issue 18)."""
+        orientations are not the body's (DeepMimic's hinge elbows: issue 18); ``mask_unexpressed`` gives the
+        joints of :data:`RIG_UNEXPRESSED` weight 0 in :attr:`Batch.joint_weight` (the data must name each
+        clip's ``skeleton``: built by this version of ``export.data``)."""
         meta = json.loads((Path(data_dir) / "meta.json").read_text())
         splits = (split,) if isinstance(split, str) else tuple(split)
         self.H, self.N = history, segment
@@ -233,7 +246,15 @@ class WindowSampler:
             if (c["split"] in splits and c["frames"] > self.W and in_subset(c["take"], fraction)
                     and c["source"] not in exclude_sources):
                 with np.load(Path(data_dir) / c["file"]) as z:
-                    self.clips.append({k: z[k].astype(np.float64) for k in z.files})
+                    clip = {k: z[k].astype(np.float64) for k in z.files}
+                weight = np.ones(24)
+                if mask_unexpressed:
+                    if "skeleton" not in c:
+                        raise ValueError(f"{data_dir}: mask_unexpressed needs each clip's skeleton: rebuild the data "
+                                         f"with python -m export.data")
+                    weight[list(RIG_UNEXPRESSED.get(c["skeleton"], ()))] = 0.0
+                clip["joint_weight"] = weight
+                self.clips.append(clip)
         if not self.clips:
             raise ValueError(f"{data_dir}: no {'/'.join(splits)} clips longer than {self.W} frames")
         self.lengths = np.array([len(c["root"]) for c in self.clips])
@@ -249,7 +270,7 @@ class WindowSampler:
         w = (self.lengths - self.W).astype(np.float64)
         ci = self.rng.choice(len(self.clips), size=B, p=w / w.sum())
         out = [self._window(self.clips[i], int(self.rng.integers(0, self.lengths[i] - self.W))) for i in ci]
-        return Batch(*(np.stack([o[k] for o in out]) for k in range(7)))
+        return Batch(*(np.stack([o[k] for o in out]) for k in range(8)))
 
     def _window(self, c: dict, s: int):
         rng, W, H = self.rng, self.W, self.H
@@ -289,7 +310,8 @@ class WindowSampler:
         vec = np.concatenate([pose6d, trans], -1)
         hist = vec[:H] if ar else np.zeros((H, MOTION_DIM))
         return (x_imu.astype(np.float32), lay.resolved.astype(np.float32), lay.mirrored.astype(np.float32),
-                vec[H:].astype(np.float32), hist.astype(np.float32), np.float32(ar), np.float32(scale))
+                vec[H:].astype(np.float32), hist.astype(np.float32), np.float32(ar), np.float32(scale),
+                c["joint_weight"].astype(np.float32))
 
 
 def main(argv=None) -> int:

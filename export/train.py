@@ -41,8 +41,13 @@ def losses(net: nn.Module, cfg: ModelConfig, t: dict, alpha_bar: torch.Tensor, v
     ab = alpha_bar[steps][:, None, None]
     x_t = ab.sqrt() * x0 + (1 - ab).sqrt() * noise
     x0_hat = net(t["x_imu"], t["layout"], t["mirrored"], t["scale"], t["history"], t["ar"], x_t, steps)
-    l_simple = ((x0_hat - x0) ** 2).mean()
-    l_6d = (x0_hat[..., :144] - x0[..., :144]).abs().mean()
+    # per-joint weights (B, 24) on the rotation dims: 0 where the clip's rig cannot express a joint
+    # (export.data.RIG_UNEXPRESSED); means over what is weighted, so all-ones is the plain mean
+    w = t["joint_weight"].repeat_interleave(6, -1)[:, None, :].expand(-1, x0.shape[1], -1)  # (B, N, 144)
+    err = x0_hat - x0
+    n_rot = w.sum().clamp_min(1.0)
+    l_simple = ((err[..., :144] ** 2 * w).sum() + (err[..., 144:] ** 2).sum()) / (n_rot + err[..., 144:].numel())
+    l_6d = (err[..., :144].abs() * w).sum() / n_rot
     l_tran = ((x0_hat[..., 144:] - x0[..., 144:]) ** 2).mean()
     sp = lambda x: 60.0 * (x[:, 1:, 144:] - x[:, :-1, 144:]).norm(dim=-1)  # noqa: E731
     l_vel = ((sp(x0_hat) - sp(x0)) ** 2).mean()
@@ -62,12 +67,14 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
           weight_decay: float = 1e-5, seed: int = 17, val_every: int = 200, resume: bool = False,
           val_batches: int = 4, progress: bool = True, threads: int | None = None,
           train_splits: tuple[str, ...] = ("train",), time_warp: tuple[float, float] | None = None,
-          train_fraction: float = 1.0, exclude_sources: tuple[str, ...] = ()) -> dict:
+          train_fraction: float = 1.0, exclude_sources: tuple[str, ...] = (), mask_unexpressed: bool = False) -> dict:
     """Train ``cfg`` on the ``train_splits`` of ``data`` (see ``export.data``) and checkpoint to ``out``.
 
     ``time_warp=(lo, hi)`` plays training windows back at a random speed in that range; ``train_fraction``
     trains on that share of the takes (``export.data.in_subset``), for a learning curve; ``exclude_sources``
-    leaves whole sources out of training (validation keeps them, so checkpoints are chosen as before).
+    leaves whole sources out of training (validation keeps them, so checkpoints are chosen as before);
+    ``mask_unexpressed`` leaves the joints a rig cannot express out of the rotation losses
+    (``export.data.RIG_UNEXPRESSED``), in training and validation.
     """
     from tqdm import tqdm
 
@@ -95,8 +102,9 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
         start, best = ck["step"], ck["best"]
     net = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     train_s = WindowSampler(data, train_splits, cfg.history, cfg.segment, seed=seed + 1000 * rank + start,
-                            time_warp=time_warp, fraction=train_fraction, exclude_sources=exclude_sources)
-    val_s = WindowSampler(data, "val", cfg.history, cfg.segment, augment=True, seed=12345)
+                            time_warp=time_warp, fraction=train_fraction, exclude_sources=exclude_sources,
+                            mask_unexpressed=mask_unexpressed)
+    val_s = WindowSampler(data, "val", cfg.history, cfg.segment, augment=True, seed=12345, mask_unexpressed=mask_unexpressed)
     val_batches_fixed = [val_s.sample(batch) for _ in range(val_batches)]
     (out / "config.json").write_text(json.dumps({"model": cfg.to_dict(), "data": str(data), "batch": batch, "lr": lr,
                                                  "weight_decay": weight_decay, "seed": seed, "steps": steps,
@@ -104,6 +112,7 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
                                                  "time_warp": list(time_warp) if time_warp else None,
                                                  "train_fraction": train_fraction,
                                                  "exclude_sources": list(exclude_sources),
+                                                 "mask_unexpressed": mask_unexpressed,
                                                  "train_frames": train_s.frames}, indent=2))
     log = open(out / "log.jsonl", "a") if rank == 0 else None
     gen = torch.Generator(device=device).manual_seed(seed + rank + start)
@@ -175,6 +184,9 @@ def main(argv=None) -> int:
                    help="train on this share of the takes (nested subsets, for a learning curve; default 1)")
     p.add_argument("--exclude-sources", default="", metavar="SRC[,SRC]",
                    help="leave these sources (index.csv 'source') out of training, e.g. jump_cmu_deepmimic")
+    p.add_argument("--mask-unexpressed", action="store_true",
+                   help="leave the joints a rig cannot express (export.data.RIG_UNEXPRESSED: DeepMimic's toes, collars, "
+                   "head, elbows, hands) out of the rotation losses of its clips")
     a = p.parse_args(argv)
     if not 0 < a.train_fraction <= 1:
         p.error(f"--train-fraction: expected a share in (0, 1], got {a.train_fraction}")
@@ -194,7 +206,8 @@ def main(argv=None) -> int:
     cfg = replace(cfg, inputs=a.inputs, name=cfg.name if a.inputs == "full" else f"{cfg.name}_{a.inputs}")
     rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
                 threads=a.threads, train_splits=splits, time_warp=warp, train_fraction=a.train_fraction,
-                exclude_sources=tuple(x.strip() for x in a.exclude_sources.split(",") if x.strip()))
+                exclude_sources=tuple(x.strip() for x in a.exclude_sources.split(",") if x.strip()),
+                mask_unexpressed=a.mask_unexpressed)
     print(json.dumps(rec))
     return 0
 

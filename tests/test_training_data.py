@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import MOCAP, ROOT
-from export.data import (UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, in_subset, is_validation,
+from export.data import (Batch, UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, in_subset, is_validation,
                          motion_category, read_index, take_key, time_warped)
 from udp_edge.rotations import rotation_6d_to_matrix
 
@@ -180,3 +180,73 @@ def test_window_sampler_leaves_whole_sources_out(tiny_run, tmp_path):
     assert len(kept.clips) == len(every.clips) - 1 and every.frames - kept.frames == train[0]["frames"]
     with pytest.raises(ValueError, match=r"exclude_sources: \['no_such_rig'\] not among"):
         WindowSampler(data, "train", 10, 30, exclude_sources=("no_such_rig",))
+
+
+def test_unexpressed_joints_are_left_out_of_the_rotation_losses(tiny_run, tmp_path):
+    """``--mask-unexpressed``: a DeepMimic clip's invented joints (RIG_UNEXPRESSED) get weight 0, other rigs'
+    none; in the loss an error on a weight-0 joint changes nothing, on a weighted one it does, and all-ones
+    weights give the plain means (so runs without the option are unchanged)."""
+    import json
+    import shutil
+
+    import torch
+
+    from export.data import RIG_UNEXPRESSED
+    from export.models import CONFIGS, UDPModel
+    from export.train import losses, to_tensors
+    from udp_edge.diffusion import Schedule
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_run["data"], data)
+    meta = json.loads((data / "meta.json").read_text())
+    assert all(c["skeleton"] == "smpl" for c in meta["clips"])  # build_dataset records each clip's rig
+    train = [c for c in meta["clips"] if c["split"] == "train" and c["frames"] > 40]
+    train[0]["skeleton"] = "deepmimic_humanoid3d"
+    (data / "meta.json").write_text(json.dumps(meta))
+    s = WindowSampler(data, "train", 10, 30, mask_unexpressed=True)
+    weights = {tuple(np.nonzero(c["joint_weight"] == 0)[0]) for c in s.clips}
+    assert weights == {(), RIG_UNEXPRESSED["deepmimic_humanoid3d"]}
+    assert np.all(WindowSampler(data, "train", 10, 30).sample(3).joint_weight == 1)
+    old = json.loads((data / "meta.json").read_text())
+    for c in old["clips"]:
+        del c["skeleton"]
+    (data / "meta.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="mask_unexpressed needs each clip's skeleton: rebuild the data"):
+        WindowSampler(data, "train", 10, 30, mask_unexpressed=True)
+
+    cfg = CONFIGS["tiny"]
+    torch.manual_seed(0)
+    model = UDPModel(cfg).eval()
+    b = WindowSampler(tiny_run["data"], "train", cfg.history, cfg.segment, seed=2).sample(2)
+    ab = torch.as_tensor(Schedule.linear_alpha_bar(cfg.diffusion_steps).alpha_bar, dtype=torch.float32)
+
+    def loss(batch, weight=None, net=model):
+        t = to_tensors(batch, "cpu")
+        if weight is not None:
+            t["joint_weight"] = torch.as_tensor(weight, dtype=torch.float32)
+        with torch.no_grad():
+            total, parts = losses(net, cfg, t, ab, 0.3, torch.Generator().manual_seed(1))
+        return total.item(), parts
+
+    base, parts = loss(b)
+    with torch.no_grad():  # the plain means, recomputed here the way they were before the weights
+        t = to_tensors(b, "cpu")
+        g = torch.Generator().manual_seed(1)
+        steps = torch.randint(0, cfg.diffusion_steps, (2,), generator=g)
+        noise = torch.randn(t["target"].shape, generator=g)
+        a = ab[steps][:, None, None]
+        x0h = model(t["x_imu"], t["layout"], t["mirrored"], t["scale"], t["history"], t["ar"],
+                    a.sqrt() * t["target"] + (1 - a).sqrt() * noise, steps)
+        assert parts["simple"] == pytest.approx(((x0h - t["target"]) ** 2).mean().item(), rel=1e-5)
+        assert parts["6d"] == pytest.approx((x0h[..., :144] - t["target"][..., :144]).abs().mean().item(), rel=1e-5)
+
+    def wrong_head(*args):  # the model, its head rotation off by 5 in every 6D component
+        out = model(*args).clone()
+        out[..., 15 * 6:16 * 6] += 5.0
+        return out
+
+    w = np.ones((2, 24), np.float32)
+    w[:, 15] = 0.0
+    masked = loss(b, w)[0]
+    assert loss(b, w, wrong_head)[0] == pytest.approx(masked, rel=1e-6)  # ignored where masked
+    assert loss(b, None, wrong_head)[0] > base + 1e-2  # counted where not
