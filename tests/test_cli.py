@@ -63,10 +63,15 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     o = res["realistic"]["overall"]
     assert all(np.isfinite(o[k]) for k in ("SIP_deg", "JPE_cm", "uwb_residual_cm", "segment_ori_err_deg"))
     assert o["uwb_residual_cm"] > 2 * res["clean"]["overall"]["uwb_residual_cm"]  # noisy pairs cannot all be met
-    for bad in ("-3", "loud"):
+    for bad in ("-3", "loud", "1,2", "3,3,3,3,0,3"):
         r = cli("evaluate", clip, "--ori-noise", bad)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
-            f"argument --ori-noise: expected degrees > 0 or 'off', got '{bad}'"), r.stderr
+            f"argument --ori-noise: expected degrees > 0 (one, or six in tag order lw,rw,lk,rk,head,root) or 'off', "
+            f"got '{bad}'"), r.stderr
+    j = tmp_path / "per_tag.json"
+    r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--json", str(j))  # one per tag, as Poser.load takes
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(j.read_text())["settings"]["ori_noise"] == [3.0, 3.0, 3.0, 3.0, 1.0, 2.0]
 
 
 def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):

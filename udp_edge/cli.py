@@ -65,16 +65,18 @@ def _cmd_demo(args) -> int:
 
 
 def _ori_noise_arg(text: str):
-    """``--ori-noise DEG | off`` -> degrees (float) or ``'off'``."""
+    """``--ori-noise DEG | D1,...,D6 | off`` -> degrees (a float, or a list of 6 in tag order) or ``'off'``."""
     if text == "off":
         return "off"
+    parts = text.split(",")
     try:
-        v = float(text)
+        v = [float(x) for x in parts]
     except ValueError:
-        v = float("nan")
-    if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected degrees > 0 or 'off', got {text!r}")
-    return v
+        v = [float("nan")]
+    if len(v) not in (1, 6) or not all(np.isfinite(x) and x > 0 for x in v):
+        raise argparse.ArgumentTypeError(f"expected degrees > 0 (one, or six in tag order lw,rw,lk,rk,head,root) "
+                                         f"or 'off', got {text!r}")
+    return v[0] if len(v) == 1 else v
 
 
 def _headset_noise(spec):
@@ -404,10 +406,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=int, default=None, help="threads over the clips of a batch (default: CPUs available)")
     s.add_argument("--precision", choices=("int8", "fp32"), default="int8",
                    help="LSTM graphs: 8-bit per-frame (as streamed; default) or float32 sequence (faster offline)")
-    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|off",
-                   help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees ('off': "
-                   "distances only; default: the model's); the model's fused 'map' sampler where it has one, else "
-                   "the per-step loop")
+    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
+                   help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (or one per tag, "
+                   "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's); the model's fused 'map' "
+                   "sampler where it has one, else the per-step loop")
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")
@@ -446,9 +448,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--uwb-noise", default=None, help="UWB error the guidance expects: clean | uip | FLOAT "
                    "(scale of the UIP table); default: the model's (uip)")
     s.add_argument("--smoothing", choices=["gaussian", "causal"], default=None, help='output smoothing: gaussian (paper, 8 frames of delay) or causal (EMA, no delay); default none')
-    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|off",
-                   help="orientation-aware guidance: trust the tags' orientations to DEG degrees ('off': distances "
-                   "only; default: the model's)")
+    s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
+                   help="orientation-aware guidance: trust the tags' orientations to DEG degrees (or one per tag, "
+                   "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's)")
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')

@@ -379,7 +379,7 @@ class StreamConfig(TagInput):
     steps: int = 5
     guidance: float | None = None
     uwb_noise: str | None = None
-    ori_noise: float | None = None
+    ori_noise: float | list[float] | str | None = None  # degrees, one or six (tag order); "off"
     smoothing: str | None = None
     calibration: str | None = None
     reset_pose: str = "tpose"
