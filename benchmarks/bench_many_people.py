@@ -28,11 +28,14 @@ def main() -> int:
     ap.add_argument("--people", type=int, default=4)
     ap.add_argument("--seconds", type=float, default=20.0, help="per way")
     ap.add_argument("--model", default=None)
+    ap.add_argument("--ori-noise", default=None, metavar="DEG|off",
+                    help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
     tags = [synthesize(m, noise="uip", seed=k) for k in range(a.people)]
-    model = PoseModel.load(a.model)
+    ori = None if a.ori_noise is None else a.ori_noise if a.ori_noise == "off" else float(a.ori_noise)
+    model = PoseModel.load(a.model, ori_noise=ori)
     ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
             "separate": [model.create_stream(seed=k) for k in range(a.people)]}
     ticks = {w: [] for w in ways}
@@ -59,7 +62,8 @@ def main() -> int:
             frame[w] += 1
         ticks[w].append(block)
     res = {"command": "taskset -c 0,1 python benchmarks/bench_many_people.py " + " ".join(sys.argv[1:]),
-           "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people, "ticks_per_way": 60 * n_blocks}
+           "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people, "ticks_per_way": 60 * n_blocks,
+           "ori_noise_deg": None if ways["push_many"][0].ori_noise is None else np.degrees(ways["push_many"][0].ori_noise).round(3).tolist()}
     for w, blocks in ticks.items():
         arr = np.array(blocks)
         p50 = np.median(arr, 1)

@@ -1,0 +1,82 @@
+"""Must the MAP step (distances + orientations) run at every guided DDIM step? A measurement, not a test.
+
+    python benchmarks/exp_map_last_step.py $(cat docs/validation_clips.txt) --index-csv ../shared/data/mocap/index.csv \
+        --noise realistic --json docs/eval/experiments/map_last_step_realistic.json
+
+``all``: the default, the MAP step at each of DDIM-5's three guided steps; ``last``: the distance Gauss–Newton
+step (the distances-only guidance) at the first two and the MAP step at the last only, which would spend one
+MAP correction per frame instead of three in the fused graph (BENCHMARKS.md, streaming). Both through the
+Poser's per-step loop (``fused=False``) with the packaged model and its manifest's guidance settings;
+frame-weighted means over the clips.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from udp_edge import Poser  # noqa: E402
+from udp_edge.diffusion import ddim_step  # noqa: E402
+from udp_edge.map_guidance import map_step  # noqa: E402
+from udp_edge.metrics import pose_metrics, segment_orientation_deg  # noqa: E402
+from udp_edge.motion import index_fps, load_motion  # noqa: E402
+from udp_edge.synthesis import synthesize  # noqa: E402
+
+
+class _Variant(Poser):
+    """The Poser's DDIM loop; ``last_only``: the MAP step at the last guided step only."""
+
+    last_only = False
+
+    def _sample_steps(self, noise, cond, dist, m, ori=None):
+        st, model, sch = self._st, self.model, self.model.schedule
+        x = noise[:, 0]
+        K = len(self.timesteps)
+        guided = [k for k, t in enumerate(self.timesteps) if self.guidance > 0 and t <= self.guidance_start]
+        for k, t in enumerate(self.timesteps):
+            x0, st.den_h[k], st.den_c[k] = model.run_denoiser(x[None], cond[None], [t], st.den_h[k], st.den_c[k])
+            x0 = x0[0].astype(np.float64)
+            if k in guided and (not self.last_only or k == guided[-1]):
+                x0 = map_step(x0, dist, m, ori, self._pair_sigma, self.ori_noise, self.ori_prior,
+                              self.skeleton.offsets, self.placement, fraction=self.guidance)
+            elif k in guided:
+                x0 = x0 + self.guidance * self._guidance(x0, dist, m)
+            x = ddim_step(sch, x, x0, int(t), int(self.timesteps[k + 1]) if k + 1 < K else -1)
+        return x
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("clips", nargs="+")
+    ap.add_argument("--index-csv", default=None)
+    ap.add_argument("--noise", default="realistic", help="clean | uip | realistic (synthesized sensors, seed 0)")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args(argv)
+    out = {"command": " ".join(sys.argv), "noise": a.noise, "clips": len(a.clips)}
+    for name, last in (("all", False), ("last", True)):
+        rows, n = [], []
+        for c in a.clips:
+            mo = load_motion(c, source_fps=index_fps(c, a.index_csv) if a.index_csv else None)
+            s = synthesize(mo, noise=None if a.noise == "clean" else a.noise, seed=0)
+            p = _Variant.load(fused=False)
+            p.last_only = last
+            o = p.estimate(s.acc, s.ori, s.dist, s.mask)
+            r = pose_metrics(o.local_rot, o.translation, mo.local_rot, mo.root_pos)
+            rows.append([r["JPE_cm"], r["SIP_deg"], r["jitter_km_s3"], segment_orientation_deg(o.local_rot, s.ori)])
+            n.append(len(mo.local_rot))
+        w = np.array(n, float) / sum(n)
+        out[name] = dict(zip(["JPE_cm", "SIP_deg", "jitter_km_s3", "segment_ori_err_deg"], (w @ np.array(rows)).round(3).tolist()))
+        print(name, out[name], flush=True)
+    if a.json:
+        Path(a.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
