@@ -465,7 +465,7 @@ def test_manifest_guidance_defaults_are_read(tmp_path):
     dst = tmp_path / "m"
     shutil.copytree(src, dst)
     man = json.loads((dst / "manifest.json").read_text())
-    assert man["guidance"]["ori_noise"] == 3.0 and man["guidance"]["ori_prior_deg"] == 5.0  # the packaged defaults
+    assert man["guidance"]["ori_noise"] == 3.0 and man["guidance"]["ori_prior_deg"] == 10.0  # the packaged defaults
     del man["guidance"]["ori_noise"], man["guidance"]["ori_prior_deg"]
     man["guidance"].update(ddim_fraction=0.7, prior_std=0.08, t_start=30, uwb_noise="clean")
     (dst / "manifest.json").write_text(json.dumps(man))
