@@ -288,8 +288,10 @@ def test_estimate_batch_equals_one_recording_at_a_time(model, seq, smoothing, pa
     got = p.estimate_batch(recs)
     assert [len(g) for g in got] == [len(seq), len(short), 97]
     # The packaged model's default MAP step (orientations too) solves a stiffer 33 x 33 system, which carries
-    # the float32 rounding of products at batch 3 vs 1 further: 0.55 mm after 180 frames (measured).
-    tol = 1e-3 if packaged else 1e-4
+    # the float32 rounding of products at batch 3 vs 1 further: after 180 frames 0.55 mm with a prior of 5° per
+    # joint, 1.04 mm with the manifest's 10° (less damping; measured). A recording mixed up with another
+    # would be centimetres off.
+    tol = 2e-3 if packaged else 1e-4
     for g, r in zip(got, recs):
         q = Poser(model, steps=5, seed=7, smoothing=smoothing)
         ref = q.estimate(*r)
