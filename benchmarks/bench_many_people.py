@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
+from udp_edge.cli import _ori_noise_arg  # noqa: E402
 from udp_edge.pose_model import PoseModel  # noqa: E402
 
 
@@ -28,14 +29,13 @@ def main() -> int:
     ap.add_argument("--people", type=int, default=4)
     ap.add_argument("--seconds", type=float, default=20.0, help="per way")
     ap.add_argument("--model", default=None)
-    ap.add_argument("--ori-noise", default=None, metavar="DEG|off",
+    ap.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
                     help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
     tags = [synthesize(m, noise="uip", seed=k) for k in range(a.people)]
-    ori = None if a.ori_noise is None else a.ori_noise if a.ori_noise == "off" else float(a.ori_noise)
-    model = PoseModel.load(a.model, ori_noise=ori)
+    model = PoseModel.load(a.model, ori_noise=a.ori_noise)
     ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
             "separate": [model.create_stream(seed=k) for k in range(a.people)]}
     ticks = {w: [] for w in ways}

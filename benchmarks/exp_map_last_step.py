@@ -21,12 +21,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from root_from_pelvis import synthesized_clips  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.diffusion import ddim_step  # noqa: E402
 from udp_edge.map_guidance import map_step  # noqa: E402
 from udp_edge.metrics import pose_metrics, segment_orientation_deg  # noqa: E402
-from udp_edge.motion import index_fps, load_motion  # noqa: E402
-from udp_edge.synthesis import synthesize  # noqa: E402
 
 
 class _Variant(Poser):
@@ -59,11 +58,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     out = {"command": " ".join(sys.argv), "noise": a.noise, "clips": len(a.clips)}
+    motions, sensors = synthesized_clips(a.clips, a.index_csv, a.noise)  # loaded once for both variants
     for name, last in (("all", False), ("last", True)):
         rows, n = [], []
-        for c in a.clips:
-            mo = load_motion(c, source_fps=index_fps(c, a.index_csv) if a.index_csv else None)
-            s = synthesize(mo, noise=None if a.noise == "clean" else a.noise, seed=0)
+        for mo, s in zip(motions, sensors):
             p = _Variant.load(fused=False)
             p.last_only = last
             o = p.estimate(s.acc, s.ori, s.dist, s.mask)

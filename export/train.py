@@ -48,7 +48,7 @@ def losses(net: nn.Module, cfg: ModelConfig, t: dict, alpha_bar: torch.Tensor, v
     n_rot = w.sum().clamp_min(1.0)
     l_simple = ((err[..., :144] ** 2 * w).sum() + (err[..., 144:] ** 2).sum()) / (n_rot + err[..., 144:].numel())
     l_6d = (err[..., :144].abs() * w).sum() / n_rot
-    l_tran = ((x0_hat[..., 144:] - x0[..., 144:]) ** 2).mean()
+    l_tran = (err[..., 144:] ** 2).mean()
     sp = lambda x: 60.0 * (x[:, 1:, 144:] - x[:, :-1, 144:]).norm(dim=-1)  # noqa: E731
     l_vel = ((sp(x0_hat) - sp(x0)) ** 2).mean()
     total = 5.0 * l_simple + 1.0 * l_6d + 5.0 * l_tran + vel_weight * l_vel

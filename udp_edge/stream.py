@@ -8,6 +8,7 @@ separate sink: one that fails (disk full, closed pipe) is reported once and the 
 from __future__ import annotations
 
 import math
+import queue
 import signal
 import sys
 import threading
@@ -200,10 +201,8 @@ class ControlServer(_OscListener):
 
     ADDRESSES = tuple(f"/udp_edge/reset/{k}" for k in ResetQueue.KINDS)
 
-    def __init__(self, host: str, port: int, resets):
-        import queue
-
-        self.resets = [resets] if isinstance(resets, ResetQueue) else list(resets)
+    def __init__(self, host: str, port: int, resets: list):
+        self.resets = list(resets)
         self.refused = queue.SimpleQueue()  # lines for the stream to say (it owns stderr's status line)
         handlers = {f"/udp_edge/reset/{k}": (lambda addr, *a, k=k: self._on(addr, k, a)) for k in ResetQueue.KINDS}
         super().__init__(host, port, handlers, "udp-edge-control")
@@ -626,6 +625,7 @@ def run_streams(configs: list) -> int:
     code = 0
     sig = _Signals()
     last_pub = [0.0] * len(people)
+    suit_of = {id(p): k for k, p in enumerate(people)}  # a person's 0-based suit, without a search per pose
 
     def emit(p: _Person, pose):
         sig.hold()
@@ -636,7 +636,7 @@ def run_streams(configs: list) -> int:
             sig.release()
         p.status.update(pose)
         now = time.monotonic()
-        k = people.index(p)
+        k = suit_of[id(p)]
         if web is not None and now - last_pub[k] >= 1.0 / 30:  # the page draws at up to 30 Hz
             last_pub[k] = now
             web.publish(pose.joints, p.status.figures(), suit=k + 1)
