@@ -193,13 +193,16 @@ def test_unplugged_pty_stops_poses_warns_once_and_exits_on_idle(tiny_run, tmp_pa
 
 # ----------------------------------------------------------------------------- 4. floods
 
-def _send_paced(sock, addr, events, speed=1.0):
+def _send_paced(sock, addr, events, speed=1.0, span=None):
+    """Send each event at its time; ``span`` (a list) gets the wall seconds the sending took."""
     t0 = time.monotonic()
     for t, b in events:
         w = t / speed - (time.monotonic() - t0)
         if w > 0:
             time.sleep(w)
         sock.sendto(b, addr)
+    if span is not None:
+        span.append(time.monotonic() - t0)
 
 
 def test_twice_the_normal_rate_loses_nothing(motion):
@@ -207,7 +210,8 @@ def test_twice_the_normal_rate_loses_nothing(motion):
     ing = Ingest(src)
     events = simulate_bytes(motion, SimConfig(seconds=3.0, seed=11, rate_imu=200.0, rate_uwb=40.0))
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    th = threading.Thread(target=_send_paced, args=(tx, src.address, events))
+    span = []
+    th = threading.Thread(target=_send_paced, args=(tx, src.address, events), kwargs={"span": span})
     th.start()
     frames, end = 0, time.monotonic() + 3.0 + 1.5
     while time.monotonic() < end:
@@ -218,7 +222,10 @@ def test_twice_the_normal_rate_loses_nothing(motion):
     ing.close()
     assert src.counts_drops and ing.stats.kernel_drops == 0
     assert src.datagrams == len(events) and ing.decoder.stats.packets == len(events)
-    assert ing.decoder.stats.lost() == 0 and 170 <= frames <= 185
+    # 3 s of data at 60 Hz: at least 170 frames; at most one per 1/60 s of the host time the sending took
+    # (a busy 2-core CI VM stretched it to 3.1 s once, 186 frames) and a frame or two of clock-fit slack.
+    # A grid that invents or repeats frames gives far more.
+    assert ing.decoder.stats.lost() == 0 and 170 <= frames <= span[0] * 60 + 3, (frames, span)
 
 
 def test_kernel_drops_are_counted_exactly():
