@@ -87,6 +87,24 @@ def test_clock_offset_and_drift_are_estimated(tmp_path, motion):
             assert 0.0015 <= c.to_host(tag_t) - h <= 0.003, (k, h, c.to_host(tag_t) - h)
 
 
+def test_clock_fit_leaves_out_a_window_of_late_arrivals():
+    """A receiver held off the CPU reads one window's packets 0.3 s late: the fit stays on the others
+    (a least-squares line through all minima would tilt by ~60 ms/s and move the grid)."""
+    from udp_edge.assembler import lower_envelope_fit
+
+    t = np.arange(10) * 0.5 + 100.0
+    delay = 0.002 + 1e-4 * (t - t[0])  # 100 ppm of drift
+    late = delay.copy()
+    late[7] += 0.3
+    for pts in (delay, late):
+        a, b = lower_envelope_fit(list(zip(t, pts)))
+        assert abs(b - 1e-4) < 1e-6 and np.abs(a + b * t - delay).max() < 1e-5, (a, b)
+    b_lsq = np.polyfit(t, late, 1)[0]
+    assert abs(b_lsq - 1e-4) > 0.01  # what the plain fit would do
+    a, b = lower_envelope_fit([(100.0, 0.002), (100.5, 0.0021)])  # two windows: the lower one, no slope yet
+    assert (a, b) == (0.002, 0.0)
+
+
 def _pump(write, events, stop_at=None):
     t0 = time.monotonic()
     for i, (t, b) in enumerate(events):

@@ -228,6 +228,32 @@ def test_twice_the_normal_rate_loses_nothing(motion):
     assert ing.decoder.stats.lost() == 0 and 170 <= frames <= span[0] * 60 + 3, (frames, span)
 
 
+def test_a_reader_held_up_keeps_the_kernels_arrival_times(motion):
+    """A consumer that reads only every 0.4 s (a Poser far too slow for the rate) gets each datagram's kernel
+    receive time, not the time of its read: every tag's clock fit still sees the transport's delay (the
+    minimum per window within 20 ms of each other), and the grid the 2 s of input it was sent. Stamped
+    with the read time, the window minima would spread over the 0.4 s the datagrams waited."""
+    src = UdpSource("127.0.0.1", 0)
+    ing = Ingest(src)
+    assert src.kernel_stamps
+    events = simulate_bytes(motion, SimConfig(seconds=2.0, seed=5))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    span = []
+    th = threading.Thread(target=_send_paced, args=(tx, src.address, events), kwargs={"span": span})
+    th.start()
+    frames, end = 0, time.monotonic() + 2.0 + 1.5
+    while time.monotonic() < end:
+        frames += len(ing.poll())
+        time.sleep(0.4)
+    th.join()
+    ing.close()
+    assert ing.decoder.stats.lost() == 0 and src.datagrams == len(events)
+    for tag, clk in ing.assembler.clocks.items():
+        mins = [d for _, d in clk.mins]
+        assert len(mins) >= 3 and max(mins) - min(mins) < 0.02, (tag, mins)
+    assert 115 <= frames <= span[0] * 60 + 3, (frames, span)
+
+
 def test_kernel_drops_are_counted_exactly():
     src = UdpSource("127.0.0.1", 0, rcvbuf=64 * 1024)
     pkt = pc.encode(pc.Imu(0, 0, 0, (1.0, 0, 0, 0), (0, 0, 0)))

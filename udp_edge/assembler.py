@@ -1,8 +1,9 @@
 """Asynchronous tag packets -> synchronous 60 Hz :class:`~udp_edge.poser.SensorFrame` s.
 
 * **Clocks**: each tag's 32-bit µs timestamp is unwrapped and mapped to host time by an online fit of
-  ``host = offset + (1 + drift) · tag`` through the *lower envelope* of arrival − tag time (transport delay
-  only ever adds), over 0.5 s windows. A jump of more than ``reconnect_s`` re-starts the fit (a rebooted
+  ``host = offset + (1 + drift) · tag`` under the *lower envelope* of arrival − tag time (transport delay
+  only ever adds): a line through the minimum of each 0.5 s window, leaving out windows of late arrivals
+  from a busy host (:func:`lower_envelope_fit`). A jump of more than ``reconnect_s`` re-starts the fit (a rebooted
   or reconnected tag).
 * **IMU**: samples are interpolated onto the frame grid (slerp for orientation, linear for acceleration);
   past the newest sample the last one is held for up to ``stale_imu_s``, then the tag is invalid.
@@ -45,6 +46,33 @@ class AssembledFrame:
     t: float  # host time, s
 
 
+def lower_envelope_fit(pts) -> tuple[float, float]:
+    """``(offset, slope)`` of the delay line ``offset + slope · tag_t`` through window minima ``[(tag_t, delay)]``.
+
+    Robust to whole windows of late arrivals (a receiver held off the CPU for half a second reads a backlog
+    at once, so every delay in that window is large, and a least-squares line tilts toward it): a Theil–Sen
+    line (median of the pairwise slopes) finds the windows that sit well above it (more than 1 ms plus
+    three robust deviations: late, since transport delay only ever adds), and the least-squares line through
+    the others is the fit (more precise than Theil–Sen's over a few windows)."""
+    t = np.array([p[0] for p in pts])
+    y = np.array([p[1] for p in pts])
+    if len(t) < 3:
+        return float(y.min()), 0.0
+    t = t - t[-1]  # well-conditioned products over long sessions
+    i, j = np.triu_indices(len(t), 1)
+    dt = t[j] - t[i]
+    ok = dt > 0
+    b = float(np.median((y[j] - y[i])[ok] / dt[ok])) if ok.any() else 0.0
+    e = y - b * t
+    e = e - np.median(e)
+    keep = e <= 1e-3 + 3 * 1.4826 * np.median(np.abs(e))
+    if keep.sum() >= 3:
+        b, a = np.polyfit(t[keep], y[keep], 1)
+    else:
+        a = float(np.median(y - b * t))
+    return float(a - b * pts[-1][0]), float(b)
+
+
 class TagClock:
     """Online tag -> host clock model (offset + drift) from (tag time, arrival time) pairs."""
 
@@ -78,14 +106,9 @@ class TagClock:
             self._wstart, self._wmin = tag_t, (tag_t, d)
         elif d < self._wmin[1]:
             self._wmin = (tag_t, d)
-        pts = list(self.mins) + [self._wmin]
-        if len(pts) >= 3:
-            t = np.array([p[0] for p in pts])
-            y = np.array([p[1] for p in pts])
-            b, a = np.polyfit(t - t[-1], y, 1)
-            self._fit = (a - b * t[-1], b)
-        else:
-            self._fit = (min(p[1] for p in pts), 0.0)
+        elif self.ready:
+            return  # the window minima, and so the fit, are unchanged
+        self._fit = lower_envelope_fit(list(self.mins) + [self._wmin])
         self.ready = True
 
     def _delay(self, tag_t: float) -> float:

@@ -6,7 +6,8 @@ capture) raise :class:`IngestError` with a one-line message. A serial port that 
 
 Every source has ``read() -> [(bytes, sender)]`` (what arrived now; empty after a short wait) and
 ``close()``, and is a context manager. Arrival times are the ingest's own monotonic clock since it
-started, in ns; a ``--record`` capture stores exactly those, so its replay gives the same frames.
+started, in ns: the kernel's receive time of each UDP datagram (``SO_TIMESTAMPNS``), the time of the read
+for a serial port; a ``--record`` capture stores exactly those, so its replay gives the same frames.
 
 Live problems are counted in :class:`IngestStats` and announced once each in :attr:`Ingest.events`
 (one line per event, for the status output): the input going silent (the frame grid pauses after
@@ -36,6 +37,7 @@ from .recording import CaptureReader, CaptureWriter
 
 SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: drops counted per socket, sent as ancillary data
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)  # Linux: past rmem_max, needs CAP_NET_ADMIN
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: each datagram's kernel receive time (CLOCK_REALTIME)
 
 
 class IngestError(RuntimeError):
@@ -60,6 +62,11 @@ class Source:
     @property
     def done(self) -> bool:
         return False
+
+    def read_stamped(self) -> list[tuple[bytes, object, int | None]]:
+        """``read()`` with each chunk's arrival as ``time.monotonic_ns()`` where the source knows it (UDP: the
+        kernel's receive time), else None (the time of the read stands for it)."""
+        return [(data, sender, None) for data, sender in self.read()]
 
     def refresh_drops(self) -> int:
         return self.kernel_drops
@@ -185,11 +192,18 @@ class UdpSource(Source):
             self.counts_drops = True
         except OSError:
             self.counts_drops = False
+        # Arrival times from the kernel: a reader held up (a slow Poser frame, a busy CPU) reads a backlog
+        # late, and stamping it with the read time would bend every tag's clock fit and the frame grid.
+        try:
+            self.sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self.kernel_stamps = True
+        except OSError:
+            self.kernel_stamps = False
         self.sock.setblocking(False)
         self._poll = select.poll()
         self._poll.register(self.sock, select.POLLIN)
         self.timeout_ms, self.drain = int(timeout * 1000), drain
-        self._cmsg = socket.CMSG_SPACE(4)
+        self._cmsg = socket.CMSG_SPACE(4) + socket.CMSG_SPACE(16)
         self._inode = str(os.fstat(self.sock.fileno()).st_ino)
         self._cmsg_drops = 0
         self._proc_drops, self._proc_read = 0, -1.0
@@ -216,6 +230,9 @@ class UdpSource(Source):
         return self.sock.getsockname()
 
     def read(self) -> list[tuple[bytes, tuple]]:
+        return [(data, sender) for data, sender, _ in self.read_stamped()]
+
+    def read_stamped(self) -> list[tuple[bytes, tuple, int | None]]:
         out = []
         if not self._poll.poll(self.timeout_ms):
             return out
@@ -224,11 +241,23 @@ class UdpSource(Source):
                 data, anc, _, sender = self.sock.recvmsg(65536, self._cmsg)
             except (BlockingIOError, InterruptedError):
                 break
+            stamp = None
             for level, kind, value in anc:
-                if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(value) >= 4:
+                if level != socket.SOL_SOCKET:
+                    continue
+                if kind == SO_RXQ_OVFL and len(value) >= 4:
                     self._cmsg_drops = struct.unpack("I", value[:4])[0]
-            out.append((data, sender))
+                elif kind == SO_TIMESTAMPNS and len(value) >= 16:
+                    sec, nsec = struct.unpack("qq", value[:16])
+                    stamp = sec * 1_000_000_000 + nsec
+            out.append((data, sender, stamp))
         self.datagrams += len(out)
+        if out and any(st is not None for _, _, st in out):
+            # CLOCK_REALTIME stamps -> the monotonic clock, through both clocks read now; never later than
+            # now, nor (a wall-clock step) more than 2 s before this read
+            mono, real = time.monotonic_ns(), time.time_ns()
+            out = [(d, snd, None if st is None else min(mono, max(mono - 2_000_000_000, mono - (real - st))))
+                   for d, snd, st in out]
         return out
 
     def close(self):
@@ -420,10 +449,10 @@ class Ingest:
             out = self.assembler.frames()
             self._watch(recs[-1][0])
             return out
-        chunks = self.source.read()
+        chunks = self.source.read_stamped()
         now_ns = time.monotonic_ns() - self._mono0
-        for data, sender in chunks:
-            self._consume(data, now_ns, sender)
+        for data, sender, stamp in chunks:
+            self._consume(data, now_ns if stamp is None else max(0, stamp - self._mono0), sender)  # queued before start: 0
         self.update_drops()
         out = self.assembler.frames() if chunks else self.assembler.pause_if_idle(now_ns * 1e-9)
         self._watch(now_ns * 1e-9)
