@@ -69,9 +69,10 @@ LSTM_WEIGHTS = ("int8", "fp32")
 
 def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fused_steps=(5,),
                  lstm_weights: str = "int8", estimator_int8_min_bytes: int = ESTIMATOR_INT8_MIN_BYTES,
-                 ori_noise: float | None = 3.0, ori_prior_deg: float = 10.0) -> dict:
-    """Write the graphs and ``manifest.json`` of ``model`` to ``out``. ``ori_noise`` / ``ori_prior_deg``: the
-    manifest's orientation-aware guidance default (None: distances only unless a Poser asks)."""
+                 ori_noise: float | None = 3.0, ori_prior_deg: float = 10.0, refine_iters: int = 2) -> dict:
+    """Write the graphs and ``manifest.json`` of ``model`` to ``out``. ``ori_noise`` / ``ori_prior_deg`` /
+    ``refine_iters``: the manifest's orientation-aware guidance default and the Gauss–Newton iterations
+    refining each output pose (None: distances only unless a Poser asks)."""
     if lstm_weights not in LSTM_WEIGHTS:
         raise ValueError(f"lstm_weights: expected one of {LSTM_WEIGHTS}, got {lstm_weights!r}")
     out = Path(out)
@@ -118,11 +119,13 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
         "schedule": Schedule.linear_alpha_bar(cfg.diffusion_steps).to_dict(),
         # DDIM: full MAP Gauss-Newton step (fraction 1) damped by the assumed UWB noise (UIP-DB table) over
         # the x0 prior std; with the tags' orientations too (ori_noise degrees per tag, prior ori_prior_deg
-        # per joint: the fused 'map' sampler). ori_noise tuned on the validation split, the prior on the
-        # unseen-category split, both with realistic sensor noise (MODEL_CARD.md).
+        # per joint: the fused 'map' sampler; refine_iters Gauss-Newton iterations on each output pose).
+        # ori_noise tuned on the validation split, the prior and refine_iters on the unseen-category split,
+        # all with realistic sensor noise (MODEL_CARD.md).
         "guidance": {"lambda": cfg.guidance_lambda, "ddim_fraction": 1.0, "t_start": cfg.guidance_t_start,
                      "prior_std": 0.05, "uwb_noise": "uip",
-                     **({} if ori_noise is None else {"ori_noise": float(ori_noise), "ori_prior_deg": float(ori_prior_deg)})},
+                     **({} if ori_noise is None else {"ori_noise": float(ori_noise), "ori_prior_deg": float(ori_prior_deg),
+                                                      "refine_iters": int(refine_iters)})},
         "normalization": {"acc_unit_m_s2": 9.81, "uwb_unit": "m", "layout": "see udp_edge.features"},
         "placement": DEFAULT_PLACEMENT.to_dict(),
         "skeleton": Skeleton.neutral().to_dict(),

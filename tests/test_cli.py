@@ -71,7 +71,19 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     j = tmp_path / "per_tag.json"
     r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--json", str(j))  # one per tag, as Poser.load takes
     assert r.returncode == 0, r.stderr[-2000:]
-    assert json.loads(j.read_text())["settings"]["ori_noise"] == [3.0, 3.0, 3.0, 3.0, 1.0, 2.0]
+    per_tag = json.loads(j.read_text())
+    assert per_tag["settings"]["ori_noise"] == [3.0, 3.0, 3.0, 3.0, 1.0, 2.0]
+    assert per_tag["settings"]["refine_iters"] == 2  # the packaged model's output refinement
+    j0 = tmp_path / "no_refine.json"
+    r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--refine", "0", "--json", str(j0))
+    assert r.returncode == 0, r.stderr[-2000:]
+    unrefined = json.loads(j0.read_text())
+    assert unrefined["settings"]["refine_iters"] == 0
+    assert per_tag["overall"]["segment_ori_err_deg"] < 0.7 * unrefined["overall"]["segment_ori_err_deg"]
+    for bad in ("-1", "11", "2.5"):
+        r = cli("evaluate", clip, "--refine", bad)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
+            f"argument --refine: expected a whole number of iterations 0..10, got '{bad}'"), r.stderr
 
 
 def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from udp_edge.features import motion_to_vector, vector_to_motion
-from udp_edge.map_guidance import inverse_right_jacobian, jacobian, map_step, residuals
+from udp_edge.map_guidance import ANCESTORS, inverse_right_jacobian, jacobian, map_step, refine, residuals
 from udp_edge.procedural import generate
 from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from udp_edge.synthesis import synthesize
@@ -138,3 +138,69 @@ def test_ddpm_guidance_uses_the_orientations_too():
     on = Poser.load(ori_noise=2.0, **kw).estimate(s.acc, s.ori, s.dist, s.mask)
     e_off, e_on = segment_orientation_deg(off.local_rot, s.ori), segment_orientation_deg(on.local_rot, s.ori)
     assert e_on < 8.0 and e_on < 0.4 * e_off, (e_off, e_on)
+
+
+def _map_cost(L, trans, dist, mask, ori, L0, sd, so, sp):
+    """The MAP objective refine minimises: weighted residuals plus the prior on the correction from L0."""
+    rd, ro, _ = residuals(L, trans, dist, mask, ori)
+    d = matrix_to_axis_angle(np.swapaxes(L0, -1, -2) @ L)
+    return (rd**2).sum(-1) / sd**2 + (ro**2).sum((-1, -2)) / so**2 + (d**2).sum((-1, -2)) / sp**2
+
+
+def test_refine_converges_to_the_map_pose_near_the_sample(case):
+    """A pose 12° per joint off clean measurements: each iteration lowers the MAP objective (per frame), two
+    put the segments within 0.5° of the tags on average and the distances within 1 cm, more change nothing (converged:
+    the prior is on the total correction, so iterating does not walk away from the sample), joints no tag
+    depends on are not moved, and 0 iterations return the input."""
+    local, trans, dist, mask, ori = case
+    rng = np.random.default_rng(3)
+    noisy = local @ axis_angle_to_matrix(rng.normal(0, np.deg2rad(12) / np.sqrt(3), local.shape[:2] + (3,)))
+    sd, so, sp = 0.005, np.deg2rad(1.0), np.deg2rad(10.0)
+    costs = [_map_cost(noisy, trans, dist, mask, ori, noisy, sd, so, sp)]
+    for k in (1, 2, 3):
+        costs.append(_map_cost(refine(noisy, trans, dist, mask, ori, sd, so, sp, k), trans, dist, mask, ori, noisy, sd, so, sp))
+    costs = np.array(costs)  # (4, frames)
+    assert np.all(costs[1] < 0.1 * costs[0]) and np.all(costs[2] <= costs[1] * (1 + 1e-9)), costs
+    L2 = refine(noisy, trans, dist, mask, ori, sd, so, sp, 2)
+    rd, ro, _ = residuals(L2, trans, dist, mask, ori)
+    deg = np.degrees(np.linalg.norm(ro, axis=-1))
+    assert deg.mean() < 0.5 and deg.max() < 1.5 and np.abs(rd).max() < 0.01, deg  # the MAP pose: not exact
+    L6 = refine(noisy, trans, dist, mask, ori, sd, so, sp, 6)
+    assert np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(L6, -1, -2) @ refine(noisy, trans, dist, mask, ori, sd, so, sp, 8)), axis=-1)).max() < 0.02
+    free = ~ANCESTORS[[18, 19, 4, 5, 15, 0]].any(0)  # toes, ankles, hands, wrists: no tag below them
+    assert free.sum() >= 6
+    np.testing.assert_array_equal(L6[:, free], noisy[:, free])
+    np.testing.assert_array_equal(refine(noisy, trans, dist, mask, ori, sd, so, sp, 0), noisy)
+    # the prior holds: with a tight one the pose barely moves
+    moved = [np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(noisy, -1, -2) @ L), axis=-1)).max()
+             for L in (refine(noisy, trans, dist, mask, ori, sd, so, np.deg2rad(0.1), 3), L6)]
+    assert moved[0] < 0.2 * moved[1] and moved[1] > 10, moved
+
+
+def test_poser_refines_its_output_and_nothing_else():
+    """``refine_iters``: each emitted pose is map_guidance.refine of the pose sampled without it (the model's
+    history is left as sampled, so the samples are the same), for push and estimate alike; the segments
+    come 3× closer to the tags (clean, σ_o 2°: 3.4° → 1.0° on the sample clip)."""
+    from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion
+    from udp_edge.metrics import segment_orientation_deg
+
+    m = load_motion(SAMPLE_MOTION).slice(0, 150)
+    s = synthesize(m, noise=None)
+    p0 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=0)
+    p2 = Poser.load(uwb_noise="clean", ori_noise=2.0)
+    assert p2.refine_iters == p2.model.manifest["guidance"]["refine_iters"] == 2 and p0.refine_iters == 0
+    assert Poser.load(ori_noise="off").refine_iters == 0  # distances only (chosen for speed): off unless asked
+    a = p0.estimate(s.acc, s.ori, s.dist, s.mask)
+    b = p2.estimate(s.acc, s.ori, s.dist, s.mask)
+    want = refine(a.local_rot, a.translation, s.dist, s.mask, s.ori, p2._pair_sigma, p2.ori_noise, p2.ori_prior, 2,
+                  p2.skeleton.offsets, p2.placement)
+    assert np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(want, -1, -2) @ b.local_rot), axis=-1)).max() < 0.05
+    np.testing.assert_allclose(b.translation, a.translation, atol=1e-6)
+    e0, e2 = segment_orientation_deg(a.local_rot, s.ori), segment_orientation_deg(b.local_rot, s.ori)
+    assert e2 < 1.5 and e2 < 0.4 * e0, (e0, e2)
+    q = Poser.load(uwb_noise="clean", ori_noise=2.0)
+    pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
+    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), b.joints[:40], atol=1e-5)
+    for bad in (-1, 11, 1.5, True):
+        with pytest.raises(ValueError, match="refine_iters"):
+            Poser.load(ori_noise=2.0, refine_iters=bad)

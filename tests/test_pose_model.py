@@ -85,10 +85,11 @@ def test_push_many_errors(tiny_run, people):
 def test_push_many_with_bad_readings_and_orientation_guidance_equals_separate_streams(tiny_run, people):
     """The batched per-frame path (_inputs_frames) gates readings and hands each stream its own measured
     orientations: with a missing acceleration in one person's frames, an impossible orientation in
-    another's, and orientation-aware guidance, every pose is that person's own Poser's."""
-    model = PoseModel.load(tiny_run["model_dir"], steps=5, ori_noise=3.0)
+    another's, orientation-aware guidance and the output refinement, every pose is that person's own Poser's."""
+    model = PoseModel.load(tiny_run["model_dir"], steps=5, ori_noise=3.0, refine_iters=2)
     streams = [model.create_stream(seed=k) for k in range(3)]
-    alone = [Poser.load(tiny_run["model_dir"], steps=5, ori_noise=3.0, seed=k) for k in range(3)]
+    alone = [Poser.load(tiny_run["model_dir"], steps=5, ori_noise=3.0, refine_iters=2, seed=k) for k in range(3)]
+    assert streams[0].refine_iters == 2  # the output refinement, batched over the streams
     rejected = []
     for i in range(50):
         frames = [_frame(s, i) for s in people[:3]]

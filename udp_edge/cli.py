@@ -64,6 +64,17 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _refine_arg(text: str) -> int:
+    """``--refine N``: 0..10 iterations."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= 10:
+        raise argparse.ArgumentTypeError(f"expected a whole number of iterations 0..10, got {text!r}")
+    return n
+
+
 def _ori_noise_arg(text: str):
     """``--ori-noise DEG | D1,...,D6 | off`` -> degrees (a float, or a list of 6 in tag order) or ``'off'``."""
     if text == "off":
@@ -123,7 +134,7 @@ def _cmd_evaluate(args) -> int:
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
-                       ori_noise=args.ori_noise)
+                       ori_noise=args.ori_noise, refine_iters=args.refine_iters)
     clips = {}
     # clips are named by their file name, or by the path as given where two share one (salsa/04, indian/04)
     base = [Path(x).name for x in args.motion]
@@ -164,7 +175,8 @@ def _cmd_evaluate(args) -> int:
             "steps": args.steps, "guidance": poser.guidance, "uwb_noise": args.uwb_noise,
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
-            "ori_noise": None if poser.ori_noise is None else np.degrees(poser.ori_noise).round(6).tolist(), "files": {n: x for x, n in names.items()},
+            "ori_noise": None if poser.ori_noise is None else np.degrees(poser.ori_noise).round(6).tolist(),
+            "refine_iters": poser.refine_iters, "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 
@@ -410,6 +422,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (or one per tag, "
                    "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's); the model's fused 'map' "
                    "sampler where it has one, else the per-step loop")
+    s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
+                   help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
+                   "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")
@@ -451,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
                    help="orientation-aware guidance: trust the tags' orientations to DEG degrees (or one per tag, "
                    "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's)")
+    s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
+                   help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
+                   "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')

@@ -106,4 +106,32 @@ def map_step(x0: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray
     return out
 
 
-__all__ = ["map_step", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]
+def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray, sigma_d,
+           sigma_o, sigma_p: float, iters: int = 2, offsets: np.ndarray = REST_OFFSETS,
+           placement: Placement = DEFAULT_PLACEMENT) -> np.ndarray:
+    """The MAP pose near a sampled one: ``iters`` Gauss–Newton iterations over the distances and segment
+    orientations (as :func:`map_step`), with the prior ``δ ~ N(0, σ_p²)`` on the *total* correction from the
+    sampled ``local_rot (..., 24, 3, 3)`` (so iterating converges to the MAP pose instead of drifting from
+    the sample step by step). Returns the refined local rotations; the translation is not moved.
+
+    Each iteration linearises at the current pose ``R = R₀ exp(d)`` and solves for the new total correction
+    ``x = −σ_p² Jᵀ (σ_p² J Jᵀ + W⁻¹)⁻¹ (r − J d)`` (the minimiser of ``|r + J(x − d)|²_W + |x|²/σ_p²``), then
+    sets ``R = R₀ exp(x)``. The sampler's guidance takes one damped step of this per guided diffusion step;
+    the denoiser's x̂₀ then moves on, so the pose it ends with still sits off the measurements (on motion
+    unlike the training set, segments ~4° from the tags, MODEL_CARD.md); refining the output closes that."""
+    R0 = np.asarray(local_rot, np.float64)
+    lead = R0.shape[:-3]
+    var = np.concatenate([np.broadcast_to(np.square(np.asarray(sigma_d, float)), (15,)),
+                          np.repeat(np.broadcast_to(np.square(np.asarray(sigma_o, float)), (NUM_SENSORS,)), 3)])
+    R, x = R0, np.zeros(lead + (NUM_JOINTS * 3,))
+    for _ in range(int(iters)):
+        r, J = jacobian(R, trans, dist, mask, ori, offsets, placement)
+        b = r - np.einsum("...ri,...i->...r", J, x)  # x: the current total correction, log(R₀ᵀ R)
+        A = sigma_p**2 * J @ np.swapaxes(J, -1, -2) + np.diag(var)
+        y = np.linalg.solve(A, b[..., None])[..., 0]
+        x = -sigma_p**2 * np.einsum("...ri,...r->...i", J, y)
+        R = R0 @ axis_angle_to_matrix(x.reshape(lead + (NUM_JOINTS, 3)))
+    return R
+
+
+__all__ = ["map_step", "refine", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]

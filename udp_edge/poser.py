@@ -39,7 +39,7 @@ from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
-from .map_guidance import map_step
+from .map_guidance import map_step, refine
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -102,7 +102,7 @@ class Poser:
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
-                 ori_prior_deg: float | None = None):
+                 ori_prior_deg: float | None = None, refine_iters: int | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -135,6 +135,13 @@ class Poser:
         if not (np.isfinite(prior_deg) and prior_deg > 0):
             raise ValueError(f"ori_prior_deg: expected degrees > 0, got {ori_prior_deg!r}")
         self.ori_prior = float(np.deg2rad(prior_deg))
+        # The output's MAP refinement (map_guidance.refine): the manifest's iterations with orientation-aware
+        # guidance; distances-only streams (chosen for speed) refine only when asked to.
+        if refine_iters is None:
+            refine_iters = g.get("refine_iters", 0) if self.ori_noise is not None else 0
+        if not (isinstance(refine_iters, (int, np.integer)) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 10):
+            raise ValueError(f"refine_iters: expected a whole number of iterations 0..10, got {refine_iters!r}")
+        self.refine_iters = int(refine_iters)
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
         # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
@@ -179,7 +186,8 @@ class Poser:
              guidance_start: int | None = None, uwb_noise=None, prior_std: float | None = None, seed: int = 0,
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
-             frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None) -> "Poser":
+             frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None,
+             refine_iters: int | None = None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -217,12 +225,17 @@ class Poser:
         ``guidance.ori_noise`` (distances only where it has none); ``'off'``: distances only.
         ``ori_prior_deg``: the MAP step's prior std per joint rotation around the denoiser's x̂₀ (degrees;
         default the manifest's ``guidance.ori_prior_deg``, else 10): smaller trusts the denoiser more.
+        ``refine_iters``: Gauss–Newton iterations of the output's MAP refinement
+        (:func:`udp_edge.map_guidance.refine`: each pose moved to agree with its frame's distances and
+        orientations, within the same prior around the sampled pose; the model's own history is left as
+        sampled). None: the manifest's ``guidance.refine_iters`` with orientation-aware guidance, 0 with
+        distances only; 0: off. Costs ~0.3 ms per iteration and frame (numpy; BENCHMARKS.md).
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
                    prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
-                   ori_prior_deg=ori_prior_deg)
+                   ori_prior_deg=ori_prior_deg, refine_iters=refine_iters)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -542,10 +555,15 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     for b, p in enumerate(posers):
         trans[b * S:(b + 1) * S] -= _seam(p._st, trans[b * S:(b + 1) * S], p.H)
     trans = trans + np.repeat(np.stack([p._st.origin for p in posers]), S, 0)
+    m = np.concatenate([c.m for c in chunks])
+    if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
+        ori = np.concatenate([np.full((S, NUM_SENSORS, 3, 3), np.nan) if c.ori is None else c.ori for c in chunks])
+        local = refine(local, trans, np.concatenate([c.lay.dist for c in chunks]), m, ori, p0._pair_sigma,
+                       1.0 if p0.ori_noise is None else p0.ori_noise, p0.ori_prior, p0.refine_iters,
+                       p0.skeleton.offsets, p0.placement)
     seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
     sensors = seq.sensors
     dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
-    m = np.concatenate([c.m for c in chunks])
     n_valid = m.sum((1, 2))
     resid_sum = np.where(m, np.abs(dh - np.concatenate([c.lay.dist for c in chunks])), 0.0).sum((1, 2))
     resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)

@@ -23,12 +23,18 @@ def _normalize(v: np.ndarray, axis: int = -1, eps: float = _EPS) -> np.ndarray:
     return v / np.maximum(n, eps)
 
 
+# [v]x = v @ _SKEW reshaped: one product instead of stacking nine arrays (the MAP refinement's Jacobian
+# builds ~150 of these per frame); exact, as every entry is one component times ±1
+_SKEW = np.zeros((3, 3, 3))
+for _k, (_i, _j) in enumerate(((2, 1), (0, 2), (1, 0))):
+    _SKEW[_k, _i, _j], _SKEW[_k, _j, _i] = 1.0, -1.0
+_SKEW = _SKEW.reshape(3, 9)
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """Cross-product matrix ``[v]x`` of ``(..., 3)`` vectors -> ``(..., 3, 3)``."""
     v = np.asarray(v, dtype=np.float64)
-    z = np.zeros(v.shape[:-1])
-    x, y, w = v[..., 0], v[..., 1], v[..., 2]
-    return np.stack([np.stack([z, -w, y], -1), np.stack([w, z, -x], -1), np.stack([-y, x, z], -1)], -2)
+    return (v @ _SKEW).reshape(v.shape[:-1] + (3, 3))
 
 
 def axis_angle_to_matrix(aa: np.ndarray) -> np.ndarray:
