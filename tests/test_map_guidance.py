@@ -187,8 +187,9 @@ def test_poser_refines_its_output_and_nothing_else():
     m = load_motion(SAMPLE_MOTION).slice(0, 150)
     s = synthesize(m, noise=None)
     p0 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=0)
-    p2 = Poser.load(uwb_noise="clean", ori_noise=2.0)
-    assert p2.refine_iters == p2.model.manifest["guidance"]["refine_iters"] == 2 and p0.refine_iters == 0
+    p2 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2)
+    assert Poser.load(ori_noise=2.0).refine_iters == p2.model.manifest["guidance"]["refine_iters"] == 2  # the default
+    assert p0.refine_iters == 0
     assert Poser.load(ori_noise="off").refine_iters == 0  # distances only (chosen for speed): off unless asked
     a = p0.estimate(s.acc, s.ori, s.dist, s.mask)
     b = p2.estimate(s.acc, s.ori, s.dist, s.mask)
@@ -198,7 +199,7 @@ def test_poser_refines_its_output_and_nothing_else():
     np.testing.assert_allclose(b.translation, a.translation, atol=1e-6)
     e0, e2 = segment_orientation_deg(a.local_rot, s.ori), segment_orientation_deg(b.local_rot, s.ori)
     assert e2 < 1.5 and e2 < 0.4 * e0, (e0, e2)
-    q = Poser.load(uwb_noise="clean", ori_noise=2.0)
+    q = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2)
     pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
     np.testing.assert_allclose(np.stack([x.joints for x in pushed]), b.joints[:40], atol=1e-5)
     for bad in (-1, 11, 1.5, True):
