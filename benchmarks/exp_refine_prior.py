@@ -10,7 +10,6 @@ Frame-weighted JPE, SIP, jitter and segment-orientation error over the clips.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -20,23 +19,16 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from root_from_pelvis import synthesized_clips  # noqa: E402
+from root_from_pelvis import sweep_parser, synthesized_clips  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.map_guidance import refine  # noqa: E402
 from udp_edge.metrics import pose_metrics, segment_orientation_deg  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("clips", nargs="+")
-    ap.add_argument("--index-csv", default=None)
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--noise", default="realistic")
-    ap.add_argument("--ori-noise", type=float, default=3.0)
-    ap.add_argument("--priors", default="3,5,10")
+    ap = sweep_parser(__doc__, workers=2)
+    ap.add_argument("--priors", default="3,5,10", help="comma-separated degrees of the refinement's prior")
     ap.add_argument("--iters", type=int, default=2)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     motions, sens = synthesized_clips(a.clips, a.index_csv, a.noise)
     p = Poser.load(a.model, ori_noise=a.ori_noise, uwb_noise=a.noise, refine_iters=0)

@@ -9,7 +9,6 @@ evaluate`` does; frame-weighted metrics over the clips, one line per prior and r
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -17,22 +16,15 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from root_from_pelvis import synthesized_clips  # noqa: E402
+from root_from_pelvis import sweep_parser, synthesized_clips  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.metrics import combine, pose_metrics, segment_orientation_deg  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("clips", nargs="+")
-    ap.add_argument("--index-csv", default=None)
-    ap.add_argument("--model", default=None, help="model directory (default: the packaged model)")
-    ap.add_argument("--noise", default="realistic")
-    ap.add_argument("--ori-noise", type=float, default=3.0)
+    ap = sweep_parser(__doc__)
     ap.add_argument("--priors", default="2,3,5,10,20", help="comma-separated degrees")
     ap.add_argument("--refine", default=None, help="comma-separated refine_iters (default: the model's)")
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     ms, ss = synthesized_clips(a.clips, a.index_csv, a.noise)
     rows = {}

@@ -39,6 +39,20 @@ def synthesized_clips(clips, index_csv, noise: str, seed: int = 0):
     return motions, [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
 
 
+def sweep_parser(doc: str, workers: int = 1) -> argparse.ArgumentParser:
+    """The options the guidance sweeps share: clips, ``--index-csv``, ``--model``, ``--noise`` (synthesized and
+    expected), ``--ori-noise`` (degrees), ``--workers``, ``--json``; each adds its own."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("clips", nargs="+")
+    ap.add_argument("--index-csv", default=None)
+    ap.add_argument("--model", default=None, help="model directory (default: the packaged model)")
+    ap.add_argument("--noise", default="realistic")
+    ap.add_argument("--ori-noise", type=float, default=3.0)
+    ap.add_argument("--workers", type=int, default=workers)
+    ap.add_argument("--json", default=None)
+    return ap
+
+
 def _held(ori: np.ndarray) -> np.ndarray:
     """``ori (T, 3, 3)`` with NaN frames replaced by the last valid one (identity before the first)."""
     return forward_fill(ori, np.broadcast_to(np.all(np.isfinite(ori), (-1, -2))[:, None, None], ori.shape), np.eye(3))

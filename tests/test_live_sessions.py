@@ -205,14 +205,21 @@ def _send_paced(sock, addr, events, speed=1.0, span=None):
         span.append(time.monotonic() - t0)
 
 
-def test_twice_the_normal_rate_loses_nothing(motion):
+def _paced_flood(motion, cfg: SimConfig):
+    """A UDP ingest on loopback and a thread sending ``cfg``'s simulated packets to it at their times ->
+    ``(source, ingest, events, thread, span)``; ``span`` gets the sender's wall seconds when it is done."""
     src = UdpSource("127.0.0.1", 0)
     ing = Ingest(src)
-    events = simulate_bytes(motion, SimConfig(seconds=3.0, seed=11, rate_imu=200.0, rate_uwb=40.0))
+    events = simulate_bytes(motion, cfg)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     span = []
     th = threading.Thread(target=_send_paced, args=(tx, src.address, events), kwargs={"span": span})
     th.start()
+    return src, ing, events, th, span
+
+
+def test_twice_the_normal_rate_loses_nothing(motion):
+    src, ing, events, th, span = _paced_flood(motion, SimConfig(seconds=3.0, seed=11, rate_imu=200.0, rate_uwb=40.0))
     frames, end = 0, time.monotonic() + 3.0 + 1.5
     while time.monotonic() < end:
         got = ing.poll()
@@ -223,8 +230,8 @@ def test_twice_the_normal_rate_loses_nothing(motion):
     assert src.counts_drops and ing.stats.kernel_drops == 0
     assert src.datagrams == len(events) and ing.decoder.stats.packets == len(events)
     # 3 s of data at 60 Hz: at least 170 frames; at most one per 1/60 s of the host time the sending took
-    # (a busy 2-core CI VM stretched it to 3.1 s once, 186 frames) and a frame or two of clock-fit slack.
-    # A grid that invents or repeats frames gives far more.
+    # and a frame or two of clock-fit slack (read-time stamps on a busy 2-core VM gave 186-228 frames: the
+    # arrival times now come from the kernel). A grid that invents or repeats frames gives far more.
     assert ing.decoder.stats.lost() == 0 and 170 <= frames <= span[0] * 60 + 3, (frames, span)
 
 
@@ -233,14 +240,8 @@ def test_a_reader_held_up_keeps_the_kernels_arrival_times(motion):
     receive time, not the time of its read: every tag's clock fit still sees the transport's delay (the
     minimum per window within 20 ms of each other), and the grid the 2 s of input it was sent. Stamped
     with the read time, the window minima would spread over the 0.4 s the datagrams waited."""
-    src = UdpSource("127.0.0.1", 0)
-    ing = Ingest(src)
+    src, ing, events, th, span = _paced_flood(motion, SimConfig(seconds=2.0, seed=5))
     assert src.kernel_stamps
-    events = simulate_bytes(motion, SimConfig(seconds=2.0, seed=5))
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    span = []
-    th = threading.Thread(target=_send_paced, args=(tx, src.address, events), kwargs={"span": span})
-    th.start()
     frames, end = 0, time.monotonic() + 2.0 + 1.5
     while time.monotonic() < end:
         frames += len(ing.poll())

@@ -65,14 +65,23 @@ def _cmd_demo(args) -> int:
 
 
 def _refine_arg(text: str) -> int:
-    """``--refine N``: 0..10 iterations."""
+    """``--refine N``: 0..MAX_REFINE_ITERS iterations."""
+    from .map_guidance import MAX_REFINE_ITERS
+
     try:
         n = int(text)
     except ValueError:
         n = -1
-    if not 0 <= n <= 10:
-        raise argparse.ArgumentTypeError(f"expected a whole number of iterations 0..10, got {text!r}")
+    if not 0 <= n <= MAX_REFINE_ITERS:
+        raise argparse.ArgumentTypeError(f"expected a whole number of iterations 0..{MAX_REFINE_ITERS}, got {text!r}")
     return n
+
+
+def _add_refine_arg(s) -> None:
+    """``--refine N`` for the subcommands that build a Poser (evaluate, stream)."""
+    s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
+                   help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
+                   "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
 
 
 def _ori_noise_arg(text: str):
@@ -422,9 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="orientation-aware guidance: the tags' orientations are trusted to DEG degrees (or one per tag, "
                    "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's); the model's fused 'map' "
                    "sampler where it has one, else the per-step loop")
-    s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
-                   help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
-                   "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
+    _add_refine_arg(s)
     s.add_argument("--headset", nargs="?", const="0.5,1", default=None, metavar="CM,DEG",
                    help="anchor to a synthetic VR headset: the true head joint position and head rotation plus "
                    "Gaussian noise of CM (position) and DEG (rotation); default 0.5,1 when given without a value")
@@ -466,9 +473,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
                    help="orientation-aware guidance: trust the tags' orientations to DEG degrees (or one per tag, "
                    "lw,rw,lk,rk,head,root; 'off': distances only; default: the model's)")
-    s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
-                   help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
-                   "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
+    _add_refine_arg(s)
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')

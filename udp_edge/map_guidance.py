@@ -106,6 +106,9 @@ def map_step(x0: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray
     return out
 
 
+MAX_REFINE_ITERS = 10  # more is never needed: the MAP pose converges in 2-3 (MODEL_CARD.md)
+
+
 def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray, sigma_d,
            sigma_o, sigma_p: float, iters: int = 2, offsets: np.ndarray = REST_OFFSETS,
            placement: Placement = DEFAULT_PLACEMENT) -> np.ndarray:
@@ -134,4 +137,4 @@ def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.
     return R
 
 
-__all__ = ["map_step", "refine", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]
+__all__ = ["map_step", "refine", "MAX_REFINE_ITERS", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]

@@ -39,7 +39,7 @@ from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
-from .map_guidance import map_step, refine
+from .map_guidance import MAX_REFINE_ITERS, map_step, refine
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -139,8 +139,9 @@ class Poser:
         # guidance; distances-only streams (chosen for speed) refine only when asked to.
         if refine_iters is None:
             refine_iters = g.get("refine_iters", 0) if self.ori_noise is not None else 0
-        if not (isinstance(refine_iters, (int, np.integer)) and not isinstance(refine_iters, bool) and 0 <= refine_iters <= 10):
-            raise ValueError(f"refine_iters: expected a whole number of iterations 0..10, got {refine_iters!r}")
+        if not (isinstance(refine_iters, (int, np.integer)) and not isinstance(refine_iters, bool)
+                and 0 <= refine_iters <= MAX_REFINE_ITERS):
+            raise ValueError(f"refine_iters: expected a whole number of iterations 0..{MAX_REFINE_ITERS}, got {refine_iters!r}")
         self.refine_iters = int(refine_iters)
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
@@ -229,7 +230,8 @@ class Poser:
         (:func:`udp_edge.map_guidance.refine`: each pose moved to agree with its frame's distances and
         orientations, within the same prior around the sampled pose; the model's own history is left as
         sampled). None: the manifest's ``guidance.refine_iters`` with orientation-aware guidance, 0 with
-        distances only; 0: off. Costs ~0.3 ms per iteration and frame (numpy; BENCHMARKS.md).
+        distances only; 0: off. Numpy, ≈ 0.6 ms per iteration and frame on a good 2-core machine (the default
+        2: +3.1 ms per frame on a VM 2.5× slower, BENCHMARKS.md).
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
@@ -556,16 +558,16 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
         trans[b * S:(b + 1) * S] -= _seam(p._st, trans[b * S:(b + 1) * S], p.H)
     trans = trans + np.repeat(np.stack([p._st.origin for p in posers]), S, 0)
     m = np.concatenate([c.m for c in chunks])
+    dist = np.concatenate([c.lay.dist for c in chunks])
     if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
-        ori = np.concatenate([np.full((S, NUM_SENSORS, 3, 3), np.nan) if c.ori is None else c.ori for c in chunks])
-        local = refine(local, trans, np.concatenate([c.lay.dist for c in chunks]), m, ori, p0._pair_sigma,
+        local = refine(local, trans, dist, m, np.concatenate([c.ori for c in chunks]), p0._pair_sigma,
                        1.0 if p0.ori_noise is None else p0.ori_noise, p0.ori_prior, p0.refine_iters,
                        p0.skeleton.offsets, p0.placement)
     seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
     sensors = seq.sensors
     dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
     n_valid = m.sum((1, 2))
-    resid_sum = np.where(m, np.abs(dh - np.concatenate([c.lay.dist for c in chunks])), 0.0).sum((1, 2))
+    resid_sum = np.where(m, np.abs(dh - dist), 0.0).sum((1, 2))
     resid_m = np.where(n_valid > 0, resid_sum / np.maximum(n_valid, 1), np.nan)
     out = []
     for b, (p, c) in enumerate(zip(posers, chunks)):

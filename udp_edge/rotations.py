@@ -24,11 +24,11 @@ def _normalize(v: np.ndarray, axis: int = -1, eps: float = _EPS) -> np.ndarray:
 
 
 # [v]x = v @ _SKEW reshaped: one product instead of stacking nine arrays (the MAP refinement's Jacobian
-# builds ~150 of these per frame); exact, as every entry is one component times ±1
-_SKEW = np.zeros((3, 3, 3))
-for _k, (_i, _j) in enumerate(((2, 1), (0, 2), (1, 0))):
-    _SKEW[_k, _i, _j], _SKEW[_k, _j, _i] = 1.0, -1.0
-_SKEW = _SKEW.reshape(3, 9)
+# builds ~150 of these per frame); exact, as every entry is one component times ±1. Row k: the row-major
+# 3 × 3 pattern of component k in [[0, −z, y], [z, 0, −x], [−y, x, 0]].
+_SKEW = np.array([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                  [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                  [0, -1, 0, 1, 0, 0, 0, 0, 0]], float)
 
 
 def skew(v: np.ndarray) -> np.ndarray:
