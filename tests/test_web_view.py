@@ -35,7 +35,7 @@ def live(tmp_path_factory):
                               until="live view on")
     try:
         url = re.search(r"(http://127\.0\.0\.1:\d+/)", line).group(1)
-        time.sleep(2.0)  # poses flowing
+        _wait_frames(url, proc)
         yield url, proc, tmp
     finally:
         if proc.poll() is None:
@@ -48,6 +48,15 @@ def _chromium(*args, timeout=60):
     r = subprocess.run([CHROMIUM, *FLAGS, *args], capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stderr[-2000:]
     return r.stdout
+
+
+def _wait_frames(url, proc, suit=1, frames=60, timeout=60.0):
+    """Until the suit's figures count more than ``frames`` poses (a second of them). A fixed wait was the
+    machine's speed, not the page's: two suits at 1x on a busy 2-core CI VM had 46 after 2 s."""
+    deadline = time.monotonic() + timeout
+    while json.loads(_get(f"{url}status.json?suit={suit}")[2]).get("frames", 0) <= frames:  # "status": null before a pose
+        assert time.monotonic() < deadline and proc.poll() is None, f"suit {suit} never reached {frames} frames"
+        time.sleep(0.2)
 
 
 def _get(url):
@@ -167,7 +176,7 @@ def test_two_suits_share_the_page_and_the_control_port(tmp_path):
         line = proc.stderr.readline()
         ctl = int(re.search(r"resets on OSC 127\.0\.0\.1:(\d+)", line).group(1))
         assert "an int argument 1..2 picks the suit" in line
-        time.sleep(2.0)
+        _wait_frames(url, proc, suit=2)
         dom = _chromium(f"--user-data-dir={tmp_path / 'ud'}", "--virtual-time-budget=3000", "--dump-dom", f"{url}?suit=2")
         assert re.search(r'<body data-seq="\d+" data-suit="2"', dom), dom[:300]
         seq = int(re.search(r'data-seq="(\d+)"', dom).group(1))
