@@ -65,7 +65,11 @@ def _get(url):
 
 
 def _fmt(v, d):
-    return "-" if v is None else f"{v:.{d}f}"
+    """The page's ``Number(v).toFixed(d)``: the double's exact value rounded half up (Python's format rounds an
+    exact tie such as 135.25 to even, 135.2, where the page shows 135.3)."""
+    from decimal import ROUND_HALF_UP, Decimal
+
+    return "-" if v is None else str(Decimal(v).quantize(Decimal(1).scaleb(-d), rounding=ROUND_HALF_UP))
 
 
 def test_page_in_chromium_shows_the_figures_of_status_json(live, tmp_path):
