@@ -12,6 +12,8 @@ Graphs (dynamic batch and sequence length, LSTM states as inputs and outputs):
   with Gauss–Newton guidance of ``export/sampler_graph.py``; ``sampler_ddim<K>_map.onnx`` the same with the
   MAP step over distances and segment orientations (``ori``, ``omask``, ``ori_damping`` inputs too), which
   a Poser with ``ori_noise`` runs
+* ``map_refine.onnx``: one Gauss–Newton iteration of the output refinement (``export/refine_graph.py``;
+  weight-free, so ``python -m export.refine_graph MODEL_DIR`` adds it to a model exported before it)
 
 Two precisions (``--lstm-weights int8``, the default): next to the float32 graphs, which take whole
 sequences per call (fastest for batched offline work), ``sampler_ddim<K>_int8.onnx`` has 8-bit LSTM
@@ -40,6 +42,8 @@ from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
 from .graph_io import export_graph
 from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
+from .refine_graph import GRAPH as REFINE_GRAPH
+from .refine_graph import export_refine
 from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, GUIDANCE, estimator_lstm_bytes, export_estimator_step, export_sampler
 
 OPSET = 17
@@ -105,6 +109,9 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
                 samplers.append({"graph": name, **export_sampler(den, out / name, k, cfg.guidance_t_start,
                                                                  cfg.diffusion_steps, OPSET, w, guidance)})
                 graphs.append(name)
+    # the output refinement's step graph (weight-free): map_guidance.refine in one call per iteration
+    extra["refine"] = export_refine(out / REFINE_GRAPH, OPSET)
+    graphs.append(REFINE_GRAPH)
     if lstm_weights == "int8" and estimator_lstm_bytes(est) >= estimator_int8_min_bytes:
         export_estimator_step(est, out / "rotation_estimator_int8.onnx", OPSET)
         extra["estimator_int8"] = {"graph": "rotation_estimator_int8.onnx", "frames_per_call": 1}

@@ -278,9 +278,17 @@ class MapCorrection(nn.Module):
         """``x0 (B, S, 147)``, ``dist/pmask/damping (B, S, 15)`` (PAIRS order; damping σ²/σ_p²), ``ori (B, S, 6, 3, 3)``
         measured segment orientations (anything where ``omask (B, S, 6)`` is 0), ``ori_damping (6,)``,
         ``scale (B,)``, ``fraction (1,)`` -> the corrected x̂₀ ``(B, S, 147)``."""
+        flat = x0.reshape(-1, 147)
+        Jm, r = self.linearise(flat, dist, pmask, ori, omask, scale)
+        mu = damping.reshape(-1, len(PAIRS)) @ self.pad_pairs + ori_damping @ self.pad_tags  # (N, 33)
+        delta = -fraction * self.solve(Jm, r, mu) @ self.spread  # (N, 72)
+        return self.rotate(flat, delta).reshape(x0.shape)
+
+    def linearise(self, flat, dist, pmask, ori, omask, scale):
+        """Residuals ``r (N, 33)`` (15 distances, then 6 × 3 orientations) of the poses ``flat (N, 147)`` and
+        their Jacobian ``Jm (N, 33, J·3)`` over the chain joints' corrections (inputs as :meth:`forward`'s)."""
         jac = self.jac
         J, E = len(jac.order), len(PAIRS)
-        flat = x0.reshape(-1, 147)
         _, M, ps, dh, u, w = jac.chain_pose(flat)
         Gt = M.reshape(-1, J, 4, 4)[..., :3, :3]  # Gᵀ of the chain joints
         sm = (scale[:, None, None] * pmask).reshape(-1, E)
@@ -294,15 +302,21 @@ class MapCorrection(nn.Module):
         Jr = self._inv_right_jacobian(ro)
         Jo = (Jr @ Gs_t)[:, :, None] @ Gt.transpose(-1, -2)[:, None]  # (N, 6, J, 3, 3): J_r⁻¹ G_sᵀ G_k
         Jo = (Jo * self.anc * om[:, :, None, None, None]).transpose(2, 3).reshape(-1, 18, J * 3)
-        Jm = torch.cat([Jd, Jo], 1)  # (N, 33, J·3)
-        r = torch.cat([rd, ro.reshape(-1, 18)], 1)
-        mu = damping.reshape(-1, E) @ self.pad_pairs + ori_damping @ self.pad_tags  # (N, 33)
-        A = (Jm @ Jm.transpose(-1, -2)).double() + mu.double()[..., None] * torch.eye(E + 18, dtype=torch.float64)
-        y = (torch.linalg.inv(A) @ r.double()[..., None]).to(x0.dtype)
-        delta = -fraction * (y.transpose(-1, -2) @ Jm)[:, 0] @ self.spread  # (N, 72)
+        return torch.cat([Jd, Jo], 1), torch.cat([rd, ro.reshape(-1, 18)], 1)  # (N, 33, J·3), (N, 33)
+
+    @staticmethod
+    def solve(Jm, b, mu):
+        """``Jᵀ (J Jᵀ + diag μ)⁻¹ b`` ``(N, J·3)`` for ``Jm (N, 33, J·3)``, ``b, μ (N, 33)``; the solve in float64."""
+        A = (Jm @ Jm.transpose(-1, -2)).double() + mu.double()[..., None] * torch.eye(Jm.shape[1], dtype=torch.float64)
+        y = (torch.linalg.inv(A) @ b.double()[..., None]).to(Jm.dtype)
+        return (y.transpose(-1, -2) @ Jm)[:, 0]
+
+    def rotate(self, flat, delta):
+        """``flat (N, 147)`` with every joint's rotation ``R ← R exp([δ]×)`` for ``delta (N, 72)``, its 6D
+        re-orthonormalised, the translation untouched."""
         R = rotation_6d_to_matrix(flat[:, :144].reshape(-1, 24, 6)) @ self._exp(delta.reshape(-1, 24, 3))
         d6 = torch.cat([R[..., :, 0], R[..., :, 1]], -1).reshape(-1, 144)
-        return torch.cat([d6, flat[:, 144:]], -1).reshape(x0.shape)
+        return torch.cat([d6, flat[:, 144:]], -1)
 
 
 CELL_WEIGHT = "lstm_cell_w"  # initializer-name prefix of the cell products that get 8-bit weights
@@ -438,6 +452,13 @@ def _inverse_symbolic(g, x):
     return out
 
 
+def register_inverse(opset: int) -> None:
+    """Export ``torch.linalg.inv`` as onnxruntime's ``com.microsoft::Inverse`` (float64 capable)."""
+    from torch.onnx import register_custom_op_symbolic
+
+    register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
+
+
 GUIDANCE = ("distance", "map")  # the fused samplers' guidance: distances only, or MAP over distances + orientations
 
 
@@ -447,9 +468,7 @@ def export_sampler(den: Denoiser, path, steps: int, t_start: int, T: int, opset:
 
     ``guidance='map'``: the MAP step over distances and orientations (:class:`MapCorrection`), with the
     inputs ``ori``, ``omask`` and ``ori_damping`` after the distance graph's ("udp-edge-sampler-map/1")."""
-    from torch.onnx import register_custom_op_symbolic
-
-    register_custom_op_symbolic("aten::linalg_inv", _inverse_symbolic, opset)
+    register_inverse(opset)
     per_frame = lstm_weights == "int8"
     g = GuidedDDIM(den, steps, t_start, T, per_frame=per_frame, guidance=guidance).eval()
     B, S, K = 2, 1 if per_frame else 3, steps

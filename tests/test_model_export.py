@@ -396,6 +396,59 @@ def test_map_correction_mirrors_the_numpy_map_step(rng):
     np.testing.assert_allclose(got, want, atol=5e-5)
 
 
+def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
+    """map_refine.onnx, called once per iteration = udp_edge.map_guidance.refine (numpy, the reference) for
+    1 and 3 iterations: a body scale, a missing pair, a missing tag, per-pair and per-tag noise, poses ~20°
+    off the measurements; the export lists it, and a model exported before it gets it from the CLI."""
+    import shutil
+
+    from udp_edge.features import motion_to_vector, vector_to_motion
+    from udp_edge.map_guidance import refine
+    from udp_edge.placement import PAIRS, Placement
+    from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+    m = posed_models["fp32"]
+    assert m.manifest["refine"]["graph"] == "map_refine.onnx" and "map_refine.onnx" in verify(m.model_dir)
+    assert m.refiner is not None
+    N, scale = 10, 0.93
+    truth = axis_angle_to_matrix(rng.normal(0, 0.4, (N, 24, 3)))
+    sampled = truth @ axis_angle_to_matrix(rng.normal(0, 0.2, (N, 24, 3)))
+    x0 = motion_to_vector(sampled, rng.normal(0, 0.5, (N, 3)))
+    place = Placement(DEFAULT_PLACEMENT.joints, DEFAULT_PLACEMENT.offsets * scale)
+    G, Jt = forward_kinematics(truth, np.zeros((N, 3)), REST_OFFSETS * scale)
+    p = place.sensor_positions(G, Jt)
+    d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1) + rng.normal(0, 0.01, (N, 6, 6))
+    d = (d + np.swapaxes(d, 1, 2)) / 2
+    mask = np.ones((N, 6, 6), bool)
+    mask[:, 1, 4] = mask[:, 4, 1] = False
+    ori = place.sensor_orientations(G) @ axis_angle_to_matrix(rng.normal(0, 0.03, (N, 6, 3)))
+    ori[3, 0] = np.nan
+    sd, so, sp = rng.uniform(0.005, 0.05, 15), np.radians([2.0, 2.0, 3.0, 3.0, 2.0, 1.0]), np.radians(10.0)
+    pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
+    dp = np.where(pm, d[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)
+    for iters in (1, 3):
+        want = refine(sampled, x0[:, 144:], d, mask, ori, sd, so, sp, iters, REST_OFFSETS * scale, place)
+        got = m.run_refine(x0, dp, pm, sd**2 / sp**2, ori, so**2 / sp**2, np.full(N, scale), iters)
+        np.testing.assert_allclose(got[:, 144:], x0[:, 144:], atol=1e-6)  # translation as given (float32)
+        moved = np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(sampled, -1, -2) @ want), axis=-1)).max()
+        err = np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(want, -1, -2) @ vector_to_motion(got)[0]), axis=-1))
+        assert moved > 10.0 and err.max() < 0.01, (iters, moved, err.max())
+    # a model exported before the graph existed: the CLI writes it and lists it, the model then loads it
+    old = posed_models["fp32"].model_dir.parent / "no_refine"
+    shutil.copytree(m.model_dir, old)
+    man = json.loads((old / "manifest.json").read_text())
+    del man["refine"], man["graphs"]["map_refine.onnx"]
+    (old / "manifest.json").write_text(json.dumps(man))
+    (old / "map_refine.onnx").unlink()
+    assert OrtModel.load(old, threads=1).refiner is None
+    r = subprocess.run([sys.executable, "-m", "export.refine_graph", str(old)], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "map_refine.onnx" in verify(old) and OrtModel.load(old, threads=1).refiner is not None
+    r = subprocess.run([sys.executable, "-m", "export.refine_graph", str(old / "nowhere")], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"error: {old / 'nowhere'}: no manifest.json (expected an exported model folder)"], r.stderr
+
+
 def test_map_sampler_graph_matches_the_step_loop(posed_models, rng):
     """The fused 'map' graph = K calls of denoiser.onnx with numpy map_step guidance in between (float32),
     and the Poser's fused and loop paths with ori_noise give the same poses."""

@@ -21,6 +21,7 @@ from .diffusion import Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
 PRECISIONS = ("int8", "fp32")
+REFINE_INPUTS = "udp-edge-refine/1"  # export/refine_graph.py
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 
 
@@ -116,8 +117,9 @@ def verify(model_dir, manifest: dict | None = None) -> dict:
     manifest = manifest or read_manifest(model_dir)
     out = {}
     extra = [x["graph"] for x in manifest.get("samplers", [])]
-    if "estimator_int8" in manifest:
-        extra.append(manifest["estimator_int8"]["graph"])
+    for key in ("estimator_int8", "refine"):
+        if key in manifest:
+            extra.append(manifest[key]["graph"])
     for g in list(GRAPHS) + extra:
         path = model_dir / g
         if not path.is_file():
@@ -144,6 +146,7 @@ class OrtModel:
     samplers: list = field(default_factory=list)  # [(manifest entry, session)] of the chosen precision
     precision: str = "fp32"
     estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
+    refiner: object = None  # the output refinement's step graph (manifest "refine"), if the model ships one
 
     @classmethod
     def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
@@ -167,8 +170,10 @@ class OrtModel:
             precision = "fp32"  # a float32-only export
         samplers = [(e, sess(e["graph"])) for e in entries if e.get("lstm_weights", "fp32") == precision]
         est = manifest["estimator_int8"]["graph"] if precision == "int8" and "estimator_int8" in manifest else GRAPHS[0]
+        ref = manifest.get("refine", {})
+        refiner = sess(ref["graph"]) if ref.get("inputs") == REFINE_INPUTS else None
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(est), sess(GRAPHS[1]),
-                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0])
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0], refiner)
 
     def fused_sampler(self, timesteps, t_start: int, guidance: str = "distance"):
         """The fused sampler session for exactly these DDIM ``timesteps``, guidance start and ``guidance``
@@ -218,6 +223,24 @@ class OrtModel:
             feed["ori_damping"] = np.asarray(ori_damping, np.float32)
             per_frame += ("ori", "omask")
         return _run_frames(session, feed, per_frame)
+
+
+    def run_refine(self, x0, dist, pmask, damping, ori, ori_damping, scale, iters: int) -> np.ndarray:
+        """``iters`` iterations of the output refinement's graph (:func:`udp_edge.map_guidance.refine`) on the
+        sampled poses ``x0 (N,147)``: ``dist/pmask (N,15)`` in PAIRS order, ``damping (15,)`` σ_d²/σ_p²,
+        ``ori (N,6,3,3)`` (NaN: missing tag), ``ori_damping (6,)`` σ_o²/σ_p², ``scale (N,)`` -> the refined
+        poses ``(N,147)`` (float64; translation as given)."""
+        N = len(x0)
+        ok = np.all(np.isfinite(ori), (-1, -2))
+        feed = {"x0": x0.astype(np.float32), "xc": np.zeros((N, int(self.manifest["refine"]["correction_dims"])), np.float32),
+                "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
+                "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
+                "ori": np.where(ok[..., None, None], ori, np.eye(3)).astype(np.float32), "omask": ok.astype(np.float32),
+                "ori_damping": np.asarray(ori_damping, np.float32), "scale": np.asarray(scale, np.float32)}
+        x = feed["x0"]
+        for _ in range(int(iters)):
+            x, feed["xc"] = self.refiner.run(None, feed)
+        return x.astype(np.float64)
 
 
 def _run_frames(session, feed: dict, per_frame: tuple):

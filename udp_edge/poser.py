@@ -151,9 +151,13 @@ class Poser:
         use_fused = fused and sampler == "ddim"
         self._fused = (model.fused_sampler(self.timesteps, self.guidance_start,
                                            "distance" if self.ori_noise is None else "map") if use_fused else None)
-        if self.ori_noise is not None:  # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step)
-            self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
-            self._ori_damping = np.square(self.ori_noise) / self.ori_prior**2
+        # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step); a refinement without
+        # orientation-aware guidance trusts the tags' orientations to 1 rad (map_guidance.refine's default)
+        self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
+        self._ori_damping = np.square(1.0 if self.ori_noise is None else self.ori_noise) / self.ori_prior**2
+        # The refinement's graph where the model ships one (the sampler's graph path; the per-step loop and
+        # DDPM keep the numpy reference, which the graph mirrors: tests/test_model_export.py)
+        self._refiner = model.refiner if use_fused else None
         self.seed = int(seed)
         self._set_scale(scale)
         self.H = int(cfg["history"])
@@ -560,9 +564,14 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     m = np.concatenate([c.m for c in chunks])
     dist = np.concatenate([c.lay.dist for c in chunks])
     if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
-        local = refine(local, trans, dist, m, np.concatenate([c.ori for c in chunks]), p0._pair_sigma,
-                       1.0 if p0.ori_noise is None else p0.ori_noise, p0.ori_prior, p0.refine_iters,
-                       p0.skeleton.offsets, p0.placement)
+        ori = np.concatenate([c.ori for c in chunks])
+        if p0._refiner is not None:
+            x = p0.model.run_refine(X, np.concatenate([c.dp for c in chunks]), np.concatenate([c.pm for c in chunks]),
+                                    p0._map_damping, ori, p0._ori_damping, np.full(len(X), p0.scale), p0.refine_iters)
+            local = vector_to_motion(x)[0]
+        else:
+            local = refine(local, trans, dist, m, ori, p0._pair_sigma, 1.0 if p0.ori_noise is None else p0.ori_noise,
+                           p0.ori_prior, p0.refine_iters, p0.skeleton.offsets, p0.placement)
     seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
     sensors = seq.sensors
     dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
