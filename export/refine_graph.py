@@ -25,7 +25,6 @@ from pathlib import Path
 import torch
 from torch import nn
 
-
 from .graph_io import export_graph
 from .sampler_graph import INVERSE_DOMAIN, DistanceJacobian, MapCorrection, register_inverse
 
