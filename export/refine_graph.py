@@ -10,10 +10,11 @@ neutral body and the default placement, scaled at run time by ``scale``), so it 
 exported by this project, the shipped default included.
 
 Inputs / outputs (N poses; pairs in ``udp_edge.placement.PAIRS`` order, J = 16 chain joints):
-``x0 (N,147)`` the sampled poses, ``xc (N,J·3)`` the current total correction (zeros at the first
-iteration), ``dist/pmask/damping (N,15)`` (damping σ_d²/σ_p²), ``ori (N,6,3,3)`` and ``omask (N,6)``,
-``ori_damping (6,)`` (σ_o²/σ_p²), ``scale (N,)`` -> ``x (N,147)`` the poses at the new total correction
-(translation as given) and that correction ``xc (N,J·3)``, to feed the next iteration.
+``x0 (N,147)`` the sampled poses, ``xc (N,J·3)`` the current total correction (the prior's mean at the
+first iteration), ``mean (N,J·3)`` the prior's mean, ``dist/pmask/damping (N,15)`` (damping σ_d²/σ²),
+``ori (N,6,3,3)`` and ``omask (N,6)``, ``ori_damping (6,)`` (σ_o²/σ²), ``scale (N,)`` -> ``x (N,147)`` the
+poses at the new total correction (translation as given) and that correction ``xc (N,J·3)``, to feed the
+next iteration. Chain joint i of the correction is the manifest entry's ``joints[i]``.
 """
 from __future__ import annotations
 
@@ -29,26 +30,27 @@ from .graph_io import export_graph
 from .sampler_graph import INVERSE_DOMAIN, DistanceJacobian, MapCorrection, register_inverse
 
 GRAPH = "map_refine.onnx"
-INPUTS = "udp-edge-refine/1"
+INPUTS = "udp-edge-refine/2"
 
 
 class RefineStep(nn.Module):
     """One iteration of :func:`udp_edge.map_guidance.refine` over the chain joints (the reference's other
     columns are zero, so their correction stays 0): linearise at ``R₀ exp(x_c)``, then the new total
-    correction ``x = −Jᵀ (J Jᵀ + diag μ)⁻¹ (r − J x_c)`` (the reference's ``−σ_p² Jᵀ (σ_p² J Jᵀ + W⁻¹)⁻¹ (r − J d)``)."""
+    correction ``x = m − Jᵀ (J Jᵀ + diag μ)⁻¹ (r − J (x_c − m))`` about the prior's mean ``m`` (the
+    reference's ``μ − σ² Jᵀ (σ² J Jᵀ + W⁻¹)⁻¹ (r − J (d − μ))``; ``m = 0`` without a stream's previous one)."""
 
     def __init__(self):
         super().__init__()
         self.map = MapCorrection(DistanceJacobian())
 
-    def forward(self, x0, xc, dist, pmask, damping, ori, omask, ori_damping, scale):
+    def forward(self, x0, xc, mean, dist, pmask, damping, ori, omask, ori_damping, scale):
         m = self.map
         lin = m.rotate(x0, xc @ m.spread)
         # one frame per pose: MapCorrection.linearise takes (B, S, ·) inputs with a body scale per B
         Jm, r = m.linearise(lin, dist[:, None], pmask[:, None], ori[:, None], omask[:, None], scale)
-        b = r - (Jm @ xc[..., None])[..., 0]
+        b = r - (Jm @ (xc - mean)[..., None])[..., 0]
         mu = damping @ m.pad_pairs + ori_damping @ m.pad_tags  # (N, 33)
-        x = -m.solve(Jm, b, mu)
+        x = mean - m.solve(Jm, b, mu)
         return m.rotate(x0, x @ m.spread), x
 
 
@@ -61,15 +63,15 @@ def export_refine(path, opset: int) -> dict:
     """Write the refinement step graph to ``path``; returns the manifest's ``refine`` entry."""
     register_inverse(opset)
     N = 2
-    args = (torch.randn(N, 147), torch.zeros(N, chain_dims()), torch.rand(N, 15) + 0.3, torch.ones(N, 15),
+    args = (torch.randn(N, 147), torch.zeros(N, chain_dims()), torch.zeros(N, chain_dims()), torch.rand(N, 15) + 0.3, torch.ones(N, 15),
             torch.full((N, 15), 1e-3), torch.eye(3).repeat(N, 6, 1, 1), torch.ones(N, 6), torch.full((6,), 0.04),
             torch.ones(N))
-    names = ["x0", "xc", "dist", "pmask", "damping", "ori", "omask", "ori_damping", "scale"]
+    names = ["x0", "xc", "mean", "dist", "pmask", "damping", "ori", "omask", "ori_damping", "scale"]
     n = {0: "batch"}
     dynamic = {k: n for k in names if k != "ori_damping"} | {"x": n, "xc_out": n}
     export_graph(RefineStep().eval(), args, path, names, ["x", "xc_out"], dynamic, opset,
                  custom_opsets={INVERSE_DOMAIN: 1})
-    return {"graph": Path(path).name, "inputs": INPUTS, "correction_dims": chain_dims()}
+    return {"graph": Path(path).name, "inputs": INPUTS, "joints": [int(j) for j in DistanceJacobian().order]}
 
 
 def add_to_model(model_dir) -> dict:

@@ -73,7 +73,9 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     per_tag = json.loads(j.read_text())
     assert per_tag["settings"]["ori_noise"] == [3.0, 3.0, 3.0, 3.0, 1.0, 2.0]
-    assert per_tag["settings"]["refine_iters"] == 2  # the packaged model's output refinement
+    # the packaged model's output refinement: one iteration, its priors on the previous one and the sample
+    assert (per_tag["settings"]["refine_iters"], per_tag["settings"]["refine_temporal_deg"],
+            per_tag["settings"]["refine_prior_deg"]) == (1, 4.0, 15.0)
     j0 = tmp_path / "no_refine.json"
     r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--refine", "0", "--json", str(j0))
     assert r.returncode == 0, r.stderr[-2000:]
@@ -84,6 +86,16 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
         r = cli("evaluate", clip, "--refine", bad)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
             f"argument --refine: expected a whole number of iterations 0..10, got '{bad}'"), r.stderr
+    for opt, bad, want in (("--refine-temporal", "-2", "expected degrees >= 0 or 'off'"),
+                           ("--refine-temporal", "soon", "expected degrees >= 0 or 'off'"),
+                           ("--refine-prior", "0", "expected degrees > 0")):
+        r = cli("evaluate", clip, opt, bad)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
+            f"argument {opt}: {want}, got '{bad}'"), r.stderr
+    jt = tmp_path / "frame_by_frame.json"
+    r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--refine-temporal", "off", "--refine-prior", "10", "--json", str(jt))
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert [json.loads(jt.read_text())["settings"][k] for k in ("refine_temporal_deg", "refine_prior_deg")] == [None, 10.0]
 
 
 def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):

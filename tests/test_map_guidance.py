@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from udp_edge.features import motion_to_vector, vector_to_motion
-from udp_edge.map_guidance import ANCESTORS, inverse_right_jacobian, jacobian, map_step, refine, residuals
+from udp_edge.map_guidance import ANCESTORS, combined_prior, inverse_right_jacobian, jacobian, map_step, refine, residuals
 from udp_edge.procedural import generate
 from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 from udp_edge.synthesis import synthesize
@@ -179,29 +179,92 @@ def test_refine_converges_to_the_map_pose_near_the_sample(case):
 
 def test_poser_refines_its_output_and_nothing_else():
     """``refine_iters``: each emitted pose is map_guidance.refine of the pose sampled without it (the model's
-    history is left as sampled, so the samples are the same), for push and estimate alike; the segments
-    come 3× closer to the tags (clean, σ_o 2°: 3.4° → 1.0° on the sample clip)."""
+    history is left as sampled, so the samples are the same), for push and estimate alike, in the model's
+    graph as in numpy; the segments come 3× closer to the tags (clean, σ_o 2°: 3.4° → 1.0° on the sample
+    clip). Frame by frame (``refine_temporal_deg='off'``) every pose is refined on its own; with the
+    temporal prior (the default) frame after frame from the stream's previous correction."""
     from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion
     from udp_edge.metrics import segment_orientation_deg
 
     m = load_motion(SAMPLE_MOTION).slice(0, 150)
     s = synthesize(m, noise=None)
     p0 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=0)
-    p2 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2)
-    assert Poser.load(ori_noise=2.0).refine_iters == p2.model.manifest["guidance"]["refine_iters"] == 2  # the default
-    assert p0.refine_iters == 0
+    p2 = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2, refine_temporal_deg="off")
+    g = p2.model.manifest["guidance"]
+    default = Poser.load(ori_noise=2.0)
+    assert (default.refine_iters, np.degrees(default.refine_sigma_t), np.degrees(default.refine_prior)) == pytest.approx(
+        (g["refine_iters"], g["refine_temporal_deg"], g["refine_prior_deg"])) == (1, 4.0, 15.0)  # the defaults
+    assert p0.refine_iters == 0 and p2.refine_sigma_t is None and p2._refiner is not None  # the graph runs it
     assert Poser.load(ori_noise="off").refine_iters == 0  # distances only (chosen for speed): off unless asked
     a = p0.estimate(s.acc, s.ori, s.dist, s.mask)
     b = p2.estimate(s.acc, s.ori, s.dist, s.mask)
-    want = refine(a.local_rot, a.translation, s.dist, s.mask, s.ori, p2._pair_sigma, p2.ori_noise, p2.ori_prior, 2,
-                  p2.skeleton.offsets, p2.placement)
-    assert np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(want, -1, -2) @ b.local_rot), axis=-1)).max() < 0.05
+    args = (p2._pair_sigma, p2.ori_noise, p2.refine_prior)
+    want = refine(a.local_rot, a.translation, s.dist, s.mask, s.ori, *args, 2, p2.skeleton.offsets, p2.placement)
+    assert _deg(want, b.local_rot).max() < 0.05
     np.testing.assert_allclose(b.translation, a.translation, atol=1e-6)
     e0, e2 = segment_orientation_deg(a.local_rot, s.ori), segment_orientation_deg(b.local_rot, s.ori)
     assert e2 < 1.5 and e2 < 0.4 * e0, (e0, e2)
-    q = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2)
+    q = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_iters=2, refine_temporal_deg="off")
     pushed = [q.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
     np.testing.assert_allclose(np.stack([x.joints for x in pushed]), b.joints[:40], atol=1e-5)
+    # the temporal prior: the numpy reference frame after frame, from the previous frame's correction
+    pt = Poser.load(uwb_noise="clean", ori_noise=2.0, refine_temporal_deg=4.0, refine_iters=1)
+    c = pt.estimate(s.acc, s.ori, s.dist, s.mask)
+    prev, seq = np.zeros(72), []
+    for t in range(len(s.acc)):
+        R, prev = refine(a.local_rot[t], a.translation[t], s.dist[t], s.mask[t], s.ori[t], *args, 1, pt.skeleton.offsets,
+                         pt.placement, prev=prev, sigma_t=np.deg2rad(4.0), return_correction=True)
+        seq.append(R)
+    assert _deg(np.stack(seq), c.local_rot).max() < 0.05
+    assert _deg(c.local_rot, b.local_rot).max() > 0.5  # not the frame-by-frame poses
+    pt.reset()
+    pushed = [pt.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
+    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), c.joints[:40], atol=1e-5)
     for bad in (-1, 11, 1.5, True):
         with pytest.raises(ValueError, match="refine_iters"):
             Poser.load(ori_noise=2.0, refine_iters=bad)
+    for bad in (-1.0, "soon", True, float("nan")):
+        with pytest.raises(ValueError, match="refine_temporal_deg"):
+            Poser.load(ori_noise=2.0, refine_temporal_deg=bad)
+    for bad in (0.0, -5.0, "wide"):
+        with pytest.raises(ValueError, match="refine_prior_deg"):
+            Poser.load(ori_noise=2.0, refine_prior_deg=bad)
+
+
+def _deg(A, B) -> np.ndarray:
+    """Angles (degrees) between rotation matrices ``(..., 3, 3)``."""
+    return np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(A, -1, -2) @ B), axis=-1))
+
+
+def test_temporal_prior_averages_noise_and_follows_a_steady_offset():
+    """The refinement's prior on the previous correction (``prev``, ``sigma_t``), as one combined prior
+    ``N(w · prev, σ²)`` (``combined_prior``): a constant 8° offset of the sampled poses from clean
+    measurements is still removed frame after frame, while under white noise on the measured orientations
+    the refined poses jitter less than refined frame by frame."""
+    s2, w = combined_prior(np.deg2rad(15.0), np.deg2rad(4.0))
+    assert 1 / s2 == pytest.approx(1 / np.deg2rad(15.0) ** 2 + 1 / np.deg2rad(4.0) ** 2) and w == pytest.approx(s2 / np.deg2rad(4.0) ** 2)
+    assert combined_prior(0.2, None) == (pytest.approx(0.04), 0.0)
+    m = generate("mix", seconds=1.5, seed=5)
+    s = synthesize(m, noise=None)
+    rng = np.random.default_rng(5)
+    T = len(m.local_rot)
+    sampled = m.local_rot @ axis_angle_to_matrix(rng.normal(0, np.deg2rad(8) / np.sqrt(3), (1, 24, 3)))  # the same error each frame
+    noisy_ori = s.ori @ axis_angle_to_matrix(rng.normal(0, np.deg2rad(3), (T, 6, 3)))
+    sd, so, sp, st = 0.005, np.deg2rad(2.0), np.deg2rad(15.0), np.deg2rad(4.0)
+    out = {}
+    for name, meas in (("clean", s.ori), ("noisy", noisy_ori)):
+        for temporal in (False, True):
+            prev, Rs = np.zeros(72), []
+            for t in range(T):
+                R, prev = refine(sampled[t], m.root_pos[t], s.dist[t], s.mask[t], meas[t], sd, so, sp, 1,
+                                 prev=prev if temporal else None, sigma_t=st, return_correction=True)
+                Rs.append(R)
+            out[name, temporal] = np.stack(Rs)
+    h = slice(T // 2, None)
+    for temporal in (False, True):  # clean: the segments end up at the tags either way
+        _, ro, _ = residuals(out["clean", temporal][h], m.root_pos[h], s.dist[h], s.mask[h], s.ori[h])
+        assert np.degrees(np.linalg.norm(ro, axis=-1)).mean() < 1.0, temporal
+    # noisy: the frame-to-frame change beyond the motion's own
+    step = {k: _deg(out["noisy", k][1:], out["noisy", k][:-1]).mean() - _deg(m.local_rot[1:], m.local_rot[:-1]).mean()
+            for k in (False, True)}
+    assert step[True] < 0.6 * step[False], step

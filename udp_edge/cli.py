@@ -77,11 +77,41 @@ def _refine_arg(text: str) -> int:
     return n
 
 
+def _temporal_arg(text: str):
+    """``--refine-temporal DEG | off`` -> degrees (0 for off)."""
+    if text == "off":
+        return 0.0
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (np.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"expected degrees >= 0 or 'off', got {text!r}")
+    return v
+
+
+def _positive_deg_arg(text: str) -> float:
+    """Degrees > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (np.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected degrees > 0, got {text!r}")
+    return v
+
+
 def _add_refine_arg(s) -> None:
-    """``--refine N`` for the subcommands that build a Poser (evaluate, stream)."""
+    """``--refine N`` and ``--refine-temporal DEG`` for the subcommands that build a Poser (evaluate, stream)."""
     s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
                    help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
                    "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
+    s.add_argument("--refine-temporal", dest="refine_temporal_deg", type=_temporal_arg, default=None, metavar="DEG",
+                   help="keep each refinement within DEG degrees per joint of the stream's previous one, so it "
+                   "follows the measurements over time instead of each frame's noise ('off' or 0: frame by "
+                   "frame; default: the model's)")
+    s.add_argument("--refine-prior", dest="refine_prior_deg", type=_positive_deg_arg, default=None, metavar="DEG",
+                   help="the refinement's prior std per joint around the sampled pose, degrees (default: the model's)")
 
 
 def _ori_noise_arg(text: str):
@@ -143,7 +173,8 @@ def _cmd_evaluate(args) -> int:
                        seed=args.seed, sampler="ddpm" if args.steps == 50 and args.ddpm else "ddim",
                        uwb_noise=args.uwb_noise if args.guidance_noise is None else args.guidance_noise,
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
-                       ori_noise=args.ori_noise, refine_iters=args.refine_iters)
+                       ori_noise=args.ori_noise, refine_iters=args.refine_iters,
+                       refine_temporal_deg=args.refine_temporal_deg, refine_prior_deg=args.refine_prior_deg)
     clips = {}
     # clips are named by their file name, or by the path as given where two share one (salsa/04, indian/04)
     base = [Path(x).name for x in args.motion]
@@ -185,7 +216,10 @@ def _cmd_evaluate(args) -> int:
             "guidance_noise": str(poser.uwb_noise), "prior_std": poser.prior_std, "smoothing": args.smoothing,
             "seed": args.seed, "precision": poser.model.precision, "headset": args.headset,
             "ori_noise": None if poser.ori_noise is None else np.degrees(poser.ori_noise).round(6).tolist(),
-            "refine_iters": poser.refine_iters, "files": {n: x for x, n in names.items()},
+            "refine_iters": poser.refine_iters,
+            "refine_temporal_deg": None if poser.refine_sigma_t is None else round(float(np.degrees(poser.refine_sigma_t)), 6),
+            "refine_prior_deg": round(float(np.degrees(poser.refine_prior)), 6),
+            "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0
 

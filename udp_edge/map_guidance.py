@@ -106,12 +106,22 @@ def map_step(x0: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray
     return out
 
 
+def combined_prior(sigma_p: float, sigma_t: float | None) -> tuple[float, float]:
+    """The refinement's priors ``N(0, σ_p²) · N(prev, σ_t²)`` on a correction as one ``N(w · prev, σ²)``:
+    ``(σ², w)`` with ``1/σ² = 1/σ_p² + 1/σ_t²`` and ``w = σ²/σ_t²``; ``(σ_p², 0)`` without ``σ_t``."""
+    if sigma_t is None:
+        return float(sigma_p) ** 2, 0.0
+    s2 = 1.0 / (1.0 / sigma_p**2 + 1.0 / sigma_t**2)
+    return s2, s2 / sigma_t**2
+
+
 MAX_REFINE_ITERS = 10  # more is never needed: the MAP pose converges in 2-3 (MODEL_CARD.md)
 
 
 def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray, sigma_d,
            sigma_o, sigma_p: float, iters: int = 2, offsets: np.ndarray = REST_OFFSETS,
-           placement: Placement = DEFAULT_PLACEMENT) -> np.ndarray:
+           placement: Placement = DEFAULT_PLACEMENT, prev: np.ndarray | None = None, sigma_t: float | None = None,
+           return_correction: bool = False):
     """The MAP pose near a sampled one: ``iters`` Gauss–Newton iterations over the distances and segment
     orientations (as :func:`map_step`), with the prior ``δ ~ N(0, σ_p²)`` on the *total* correction from the
     sampled ``local_rot (..., 24, 3, 3)`` (so iterating converges to the MAP pose instead of drifting from
@@ -121,20 +131,29 @@ def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.
     ``x = −σ_p² Jᵀ (σ_p² J Jᵀ + W⁻¹)⁻¹ (r − J d)`` (the minimiser of ``|r + J(x − d)|²_W + |x|²/σ_p²``), then
     sets ``R = R₀ exp(x)``. The sampler's guidance takes one damped step of this per guided diffusion step;
     the denoiser's x̂₀ then moves on, so the pose it ends with still sits off the measurements (on motion
-    unlike the training set, segments ~4° from the tags, MODEL_CARD.md); refining the output closes that."""
+    unlike the training set, segments ~4° from the tags, MODEL_CARD.md); refining the output closes that.
+
+    ``prev (..., 72)`` and ``sigma_t`` (rad) add a second prior ``x ~ N(prev, σ_t²)`` (a stream's previous
+    correction: the correction then follows the measurements over time instead of each frame's noise);
+    the two priors make one, ``N(μ, σ²)`` with ``1/σ² = 1/σ_p² + 1/σ_t²``, ``μ = σ² prev / σ_t²``, and the
+    iteration solves for ``x − μ``. ``return_correction``: also return the total correction ``x (..., 72)``."""
     R0 = np.asarray(local_rot, np.float64)
     lead = R0.shape[:-3]
     var = np.concatenate([np.broadcast_to(np.square(np.asarray(sigma_d, float)), (15,)),
                           np.repeat(np.broadcast_to(np.square(np.asarray(sigma_o, float)), (NUM_SENSORS,)), 3)])
-    R, x = R0, np.zeros(lead + (NUM_JOINTS * 3,))
+    s2, w = combined_prior(sigma_p, None if prev is None else sigma_t)
+    mu = np.zeros(lead + (NUM_JOINTS * 3,)) if w == 0.0 else w * np.broadcast_to(prev, lead + (NUM_JOINTS * 3,))
+    # start from the prior's mean: with a stream's previous correction, the first linearisation is then
+    # close to where the iterations end
+    R, x = (R0, mu) if w == 0.0 else (R0 @ axis_angle_to_matrix(mu.reshape(lead + (NUM_JOINTS, 3))), mu)
     for _ in range(int(iters)):
         r, J = jacobian(R, trans, dist, mask, ori, offsets, placement)
-        b = r - np.einsum("...ri,...i->...r", J, x)  # x: the current total correction, log(R₀ᵀ R)
-        A = sigma_p**2 * J @ np.swapaxes(J, -1, -2) + np.diag(var)
+        b = r - np.einsum("...ri,...i->...r", J, x - mu)  # x: the current total correction, log(R₀ᵀ R)
+        A = s2 * J @ np.swapaxes(J, -1, -2) + np.diag(var)
         y = np.linalg.solve(A, b[..., None])[..., 0]
-        x = -sigma_p**2 * np.einsum("...ri,...r->...i", J, y)
+        x = mu - s2 * np.einsum("...ri,...r->...i", J, y)
         R = R0 @ axis_angle_to_matrix(x.reshape(lead + (NUM_JOINTS, 3)))
-    return R
+    return (R, x) if return_correction else R
 
 
-__all__ = ["map_step", "refine", "MAX_REFINE_ITERS", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]
+__all__ = ["map_step", "refine", "combined_prior", "MAX_REFINE_ITERS", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]

@@ -21,7 +21,7 @@ from .diffusion import Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
 PRECISIONS = ("int8", "fp32")
-REFINE_INPUTS = "udp-edge-refine/1"  # export/refine_graph.py
+REFINE_INPUTS = "udp-edge-refine/2"  # export/refine_graph.py
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
 
 
@@ -225,14 +225,17 @@ class OrtModel:
         return _run_frames(session, feed, per_frame)
 
 
-    def run_refine(self, x0, dist, pmask, damping, ori, ori_damping, scale, iters: int) -> np.ndarray:
+    def run_refine(self, x0, dist, pmask, damping, ori, ori_damping, scale, iters: int, mean=None):
         """``iters`` iterations of the output refinement's graph (:func:`udp_edge.map_guidance.refine`) on the
-        sampled poses ``x0 (N,147)``: ``dist/pmask (N,15)`` in PAIRS order, ``damping (15,)`` σ_d²/σ_p²,
-        ``ori (N,6,3,3)`` (NaN: missing tag), ``ori_damping (6,)`` σ_o²/σ_p², ``scale (N,)`` -> the refined
-        poses ``(N,147)`` (float64; translation as given)."""
+        sampled poses ``x0 (N,147)``: ``dist/pmask (N,15)`` in PAIRS order, ``damping (15,)`` σ_d²/σ²,
+        ``ori (N,6,3,3)`` (NaN: missing tag), ``ori_damping (6,)`` σ_o²/σ², ``scale (N,)``, the prior's mean
+        ``mean (N,72)`` (None: 0) -> the refined poses ``(N,147)`` (float64; translation as given) and their
+        total correction ``(N,72)`` (:func:`~udp_edge.map_guidance.refine`'s ``x``)."""
         N = len(x0)
         ok = np.all(np.isfinite(ori), (-1, -2))
-        feed = {"x0": x0.astype(np.float32), "xc": np.zeros((N, int(self.manifest["refine"]["correction_dims"])), np.float32),
+        cols = (3 * np.asarray(self.manifest["refine"]["joints"])[:, None] + np.arange(3)).reshape(-1)  # chain -> 72
+        m = np.zeros((N, len(cols)), np.float32) if mean is None else np.asarray(mean, np.float32)[:, cols]
+        feed = {"x0": x0.astype(np.float32), "xc": m, "mean": m,
                 "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "ori": np.where(ok[..., None, None], ori, np.eye(3)).astype(np.float32), "omask": ok.astype(np.float32),
@@ -240,7 +243,9 @@ class OrtModel:
         x = feed["x0"]
         for _ in range(int(iters)):
             x, feed["xc"] = self.refiner.run(None, feed)
-        return x.astype(np.float64)
+        corr = np.zeros((N, 72))
+        corr[:, cols] = feed["xc"]
+        return x.astype(np.float64), corr
 
 
 def _run_frames(session, feed: dict, per_frame: tuple):

@@ -39,7 +39,7 @@ from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
-from .map_guidance import MAX_REFINE_ITERS, map_step, refine
+from .map_guidance import MAX_REFINE_ITERS, combined_prior, map_step, refine
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -93,6 +93,7 @@ class _Stream:
         self.meas_ori = None  # (S, 6, 3, 3) the current chunk's measured orientations (NaN: invalid tag)
         self.ar = False  # the current segment continues from history
         self.seam: np.ndarray | None = None  # (3,) this segment's first-frame translation offset (see _seam)
+        self.refine_x: np.ndarray | None = None  # (72,) the last pose's refinement correction (refine_temporal_deg)
 
 
 class Poser:
@@ -102,7 +103,8 @@ class Poser:
                  guidance_start: int | None = None, seed: int = 0, scale: float = 1.0, gap_s: float = 0.5,
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
-                 ori_prior_deg: float | None = None, refine_iters: int | None = None):
+                 ori_prior_deg: float | None = None, refine_iters: int | None = None, refine_temporal_deg=None,
+                 refine_prior_deg: float | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -143,6 +145,21 @@ class Poser:
                 and 0 <= refine_iters <= MAX_REFINE_ITERS):
             raise ValueError(f"refine_iters: expected a whole number of iterations 0..{MAX_REFINE_ITERS}, got {refine_iters!r}")
         self.refine_iters = int(refine_iters)
+        # A stream's refinement keeps its previous correction as a second prior (map_guidance.refine's
+        # sigma_t): the manifest's guidance.refine_temporal_deg, 'off' / 0: each frame on its own.
+        temporal = g.get("refine_temporal_deg") if refine_temporal_deg is None else refine_temporal_deg
+        if temporal is None or (isinstance(temporal, str) and temporal == "off"):
+            temporal = 0.0
+        t = float(temporal) if isinstance(temporal, (int, float, np.number)) and not isinstance(temporal, bool) else np.nan
+        if not (np.isfinite(t) and t >= 0):
+            raise ValueError(f"refine_temporal_deg: expected degrees > 0, 0 or 'off', got {refine_temporal_deg!r}")
+        self.refine_sigma_t = float(np.deg2rad(t)) if t > 0 else None
+        # the refinement's prior around the sampled pose: the manifest's guidance.refine_prior_deg, else the
+        # sampler's (ori_prior_deg)
+        rp = g.get("refine_prior_deg", prior_deg) if refine_prior_deg is None else refine_prior_deg
+        if isinstance(rp, bool) or not isinstance(rp, (int, float, np.number)) or not (np.isfinite(rp) and rp > 0):
+            raise ValueError(f"refine_prior_deg: expected degrees > 0, got {refine_prior_deg!r}")
+        self.refine_prior = float(np.deg2rad(rp))
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
         # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
@@ -151,10 +168,9 @@ class Poser:
         use_fused = fused and sampler == "ddim"
         self._fused = (model.fused_sampler(self.timesteps, self.guidance_start,
                                            "distance" if self.ori_noise is None else "map") if use_fused else None)
-        # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step); a refinement without
-        # orientation-aware guidance trusts the tags' orientations to 1 rad (map_guidance.refine's default)
-        self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
-        self._ori_damping = np.square(1.0 if self.ori_noise is None else self.ori_noise) / self.ori_prior**2
+        if self.ori_noise is not None:  # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step)
+            self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
+            self._ori_damping = np.square(self.ori_noise) / self.ori_prior**2
         # The refinement's graph where the model ships one (the sampler's graph path; the per-step loop and
         # DDPM keep the numpy reference, which the graph mirrors: tests/test_model_export.py)
         self._refiner = model.refiner if use_fused else None
@@ -192,7 +208,7 @@ class Poser:
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
              frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None,
-             refine_iters: int | None = None) -> "Poser":
+             refine_iters: int | None = None, refine_temporal_deg=None, refine_prior_deg: float | None = None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -234,14 +250,21 @@ class Poser:
         (:func:`udp_edge.map_guidance.refine`: each pose moved to agree with its frame's distances and
         orientations, within the same prior around the sampled pose; the model's own history is left as
         sampled). None: the manifest's ``guidance.refine_iters`` with orientation-aware guidance, 0 with
-        distances only; 0: off. Numpy, ≈ 0.6 ms per iteration and frame on a good 2-core machine (the default
-        2: +3.1 ms per frame on a VM 2.5× slower, BENCHMARKS.md).
+        distances only; 0: off. It runs in the model's ``map_refine.onnx`` graph where it ships one (the
+        packaged model does), else in numpy (BENCHMARKS.md has the cost of each).
+        ``refine_temporal_deg``: a stream's refinement also keeps near its previous frame's correction, within
+        this many degrees per joint (:func:`udp_edge.map_guidance.refine`'s ``sigma_t``): the correction then
+        follows the measurements over time instead of each frame's noise. None: the manifest's
+        ``guidance.refine_temporal_deg`` (off where it has none); 0 or ``'off'``: each frame on its own.
+        ``refine_prior_deg``: the refinement's prior std per joint around the sampled pose (degrees; None: the
+        manifest's ``guidance.refine_prior_deg``, else ``ori_prior_deg``).
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
                    prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
-                   ori_prior_deg=ori_prior_deg, refine_iters=refine_iters)
+                   ori_prior_deg=ori_prior_deg, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
+                   refine_prior_deg=refine_prior_deg)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -564,14 +587,7 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     m = np.concatenate([c.m for c in chunks])
     dist = np.concatenate([c.lay.dist for c in chunks])
     if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
-        ori = np.concatenate([c.ori for c in chunks])
-        if p0._refiner is not None:
-            x = p0.model.run_refine(X, np.concatenate([c.dp for c in chunks]), np.concatenate([c.pm for c in chunks]),
-                                    p0._map_damping, ori, p0._ori_damping, np.full(len(X), p0.scale), p0.refine_iters)
-            local = vector_to_motion(x)[0]
-        else:
-            local = refine(local, trans, dist, m, ori, p0._pair_sigma, 1.0 if p0.ori_noise is None else p0.ori_noise,
-                           p0.ori_prior, p0.refine_iters, p0.skeleton.offsets, p0.placement)
+        local = _refine_streams(posers, chunks, X, local, trans, dist, m)
     seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
     sensors = seq.sensors
     dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
@@ -601,6 +617,41 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
                          q, p.fps)
         o.frame = np.arange(st.frame - S, st.frame)
         out.append(o)
+    return out
+
+
+def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.ndarray:
+    """The refined local rotations ``(B·S, 24, 3, 3)`` of the streams' sampled poses ``X (B·S, 147)``
+    (:func:`udp_edge.map_guidance.refine`, in the model's graph where it ships one): all frames at once,
+    or with ``refine_temporal_deg`` frame after frame, each prior centred on the stream's previous
+    correction (the streams of a frame in one call)."""
+    p0 = posers[0]
+    B, S = len(posers), len(X) // len(posers)
+    ori = np.concatenate([c.ori for c in chunks])
+    sigma_o = 1.0 if p0.ori_noise is None else p0.ori_noise
+    s2, w = combined_prior(p0.refine_prior, p0.refine_sigma_t)
+    if p0._refiner is not None:
+        dp, pm = np.concatenate([c.dp for c in chunks]), np.concatenate([c.pm for c in chunks])
+        damp, odamp = np.square(p0._pair_sigma) / s2, np.square(sigma_o) / s2
+
+        def one(rows, prev):
+            x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, np.full(len(rows), p0.scale),
+                                          p0.refine_iters, None if prev is None else w * prev)
+            return vector_to_motion(x)[0], corr
+    else:
+        def one(rows, prev):
+            return refine(local[rows], trans[rows], dist[rows], m[rows], ori[rows], p0._pair_sigma, sigma_o, p0.refine_prior,
+                          p0.refine_iters, p0.skeleton.offsets, p0.placement, prev=prev, sigma_t=p0.refine_sigma_t,
+                          return_correction=True)
+    if p0.refine_sigma_t is None:
+        return one(np.arange(len(X)), None)[0]
+    out = np.empty_like(local)
+    for f in range(S):  # sequential by nature: each frame's prior is the previous frame's correction
+        rows = np.arange(B) * S + f
+        prev = np.stack([np.zeros(72) if p._st.refine_x is None else p._st.refine_x for p in posers])
+        out[rows], corr = one(rows, prev)
+        for p, c in zip(posers, corr):
+            p._st.refine_x = c
     return out
 
 

@@ -357,7 +357,9 @@ class StreamConfig(TagInput):
     ``smpl``/``mixamo``), ``vmc`` and ``vrchat`` (``HOST:PORT``), ``record`` (raw capture; an existing file
     needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
     ``uwb_noise``, ``ori_noise`` (orientation-aware guidance, degrees), ``refine_iters`` (the output's MAP
-    refinement; None: the model's), ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
+    refinement; None: the model's), ``refine_temporal_deg`` (its prior on the stream's previous correction),
+    ``refine_prior_deg`` (its prior around the sampled pose),
+    ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
     Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT`` and from the
     live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). VR headset anchoring from a VMC
     ``/VMC/Ext/Hmd/Pos`` sender on ``hmd_vmc`` (``hmd_offset``: ``X,Y,Z`` m from the headset to the head joint,
@@ -381,6 +383,8 @@ class StreamConfig(TagInput):
     uwb_noise: str | None = None
     ori_noise: float | list[float] | str | None = None  # degrees, one or six (tag order); "off"
     refine_iters: int | None = None  # Gauss-Newton iterations refining each pose; None: the model's
+    refine_temporal_deg: float | None = None  # the refinement's prior on the previous one (0: off); None: the model's
+    refine_prior_deg: float | None = None  # the refinement's prior around the sampled pose; None: the model's
     smoothing: str | None = None
     calibration: str | None = None
     reset_pose: str = "tpose"
@@ -546,7 +550,8 @@ def _load_people(configs: list) -> list:
     from .pose_model import PoseModel
 
     c0 = configs[0]
-    shared = ("model", "steps", "guidance", "smoothing", "uwb_noise", "ori_noise", "refine_iters")
+    shared = ("model", "steps", "guidance", "smoothing", "uwb_noise", "ori_noise", "refine_iters", "refine_temporal_deg",
+              "refine_prior_deg")
     for c in configs[1:]:
         for k in shared:
             if getattr(c, k) != getattr(c0, k):
@@ -562,11 +567,13 @@ def _load_people(configs: list) -> list:
         if len(configs) == 1:
             streams.append(Poser.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing,
                                       uwb_noise=c.uwb_noise, calibration=live_cal, ori_noise=c.ori_noise,
-                                      refine_iters=c.refine_iters))
+                                      refine_iters=c.refine_iters, refine_temporal_deg=c.refine_temporal_deg,
+                                      refine_prior_deg=c.refine_prior_deg))
             continue
         if model is None:
             model = PoseModel.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing, uwb_noise=c.uwb_noise,
-                                   ori_noise=c.ori_noise, refine_iters=c.refine_iters)
+                                   ori_noise=c.ori_noise, refine_iters=c.refine_iters,
+                                   refine_temporal_deg=c.refine_temporal_deg, refine_prior_deg=c.refine_prior_deg)
         s = model.create_stream(seed=0, scale=cal.scale if cal else None)
         s.calibration = live_cal
         streams.append(s)
