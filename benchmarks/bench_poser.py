@@ -42,10 +42,12 @@ WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=1, prefetch=True, ori_noise=None, refine_iters=None):
+                  frame_threads=1, prefetch=True, ori_noise=None, refine_iters=None, refine_temporal_deg=None,
+                  refine_prior_deg=None):
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
                       fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch,
-                      ori_noise=ori_noise, refine_iters=refine_iters)
+                      ori_noise=ori_noise, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
+                      refine_prior_deg=refine_prior_deg)
 
 
 class Pass(np.ndarray):
@@ -161,9 +163,11 @@ SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
                 "ddim5_guided_2thread_frames": {"frame_threads": 2},
                 "ddim5_guided_1thread_fp32": {"threads": 1, "precision": "fp32"},
                 # the manifest's guidance is the first row (the packaged model: the MAP step over distances and
-                # orientations, fused 'map' graph, and the output's refinement); without the refinement,
-                # distances only, and the MAP step in the per-step loop
+                # orientations, fused 'map' graph, and the output's refinement); without the refinement, the
+                # refinement of the afternoon (2 iterations frame by frame), distances only, and the MAP step in
+                # the per-step loop
                 "ddim5_guided_unrefined": {"refine_iters": 0},
+                "ddim5_guided_frame_by_frame": {"refine_iters": 2, "refine_temporal_deg": "off", "refine_prior_deg": 10.0},
                 "ddim5_guided_distances": {"ori_noise": "off"}, "ddim5_guided_map_loop": {"ori_noise": 3.0, "fused": False}}
 
 

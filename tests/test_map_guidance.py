@@ -220,6 +220,14 @@ def test_poser_refines_its_output_and_nothing_else():
     pt.reset()
     pushed = [pt.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
     np.testing.assert_allclose(np.stack([x.joints for x in pushed]), c.joints[:40], atol=1e-5)
+    # distances-only guidance asked to refine: the tags' orientations trusted to 1 rad, in the graph as in numpy
+    d1 = Poser.load(uwb_noise="clean", ori_noise="off", refine_iters=1, refine_temporal_deg="off")
+    d0 = Poser.load(uwb_noise="clean", ori_noise="off", refine_iters=0)
+    assert d1._refiner is not None
+    u = d0.estimate(s.acc, s.ori, s.dist, s.mask)
+    want = refine(u.local_rot, u.translation, s.dist, s.mask, s.ori, d1._pair_sigma, 1.0, d1.refine_prior, 1,
+                  d1.skeleton.offsets, d1.placement)
+    assert _deg(want, d1.estimate(s.acc, s.ori, s.dist, s.mask).local_rot).max() < 0.05
     for bad in (-1, 11, 1.5, True):
         with pytest.raises(ValueError, match="refine_iters"):
             Poser.load(ori_noise=2.0, refine_iters=bad)

@@ -492,7 +492,7 @@ def test_manifest_guidance_defaults_are_read(tmp_path):
 
 def test_ddpm_guidance_pulls_toward_the_distances():
     """The ancestral sampler's λ-guidance shifts each step's mean: the guided poses fit the measured distances
-    better than the unguided ones (same seed, same noise)."""
+    better than the unguided ones (same seed, same noise; the output refinement off, which would pull both)."""
     from udp_edge import SAMPLE_MOTION, load_motion
     from udp_edge.metrics import uwb_residual_cm
     from udp_edge.synthesis import synthesize
@@ -500,7 +500,7 @@ def test_ddpm_guidance_pulls_toward_the_distances():
     s = synthesize(load_motion(SAMPLE_MOTION).slice(0, 30), noise=None)
     res = {}
     for g in (None, 0.0):
-        p = Poser.load(sampler="ddpm", steps=50, guidance=g, uwb_noise="clean")
+        p = Poser.load(sampler="ddpm", steps=50, guidance=g, uwb_noise="clean", refine_iters=0)
         out = p.estimate(s.acc, s.ori, s.dist, s.mask)
         res[g] = uwb_residual_cm(out.sensors, s.dist, s.mask)
     assert res[None] < 0.8 * res[0.0], res

@@ -166,10 +166,13 @@ def test_two_suits_share_the_page_and_the_control_port(tmp_path):
     from pythonosc.udp_client import SimpleUDPClient
 
     caps = []
-    for k, secs in enumerate(("12", "10")):
+    # suit 2's radio loses 5 % of its packets: the two suits' packet counts differ from the first second on
+    # (lossless, two replays at the same speed count the same packets at the same moment)
+    for k, (secs, loss) in enumerate((("12", "0"), ("10", "0.05"))):
         cap = tmp_path / f"s{k}.udpcap"
         r = subprocess.run([sys.executable, "-m", "udp_edge", "simulate", str(SAMPLE), "--to", f"file:{cap}",
-                            "--seconds", secs, "--seed", str(k + 3)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+                            "--seconds", secs, "--seed", str(k + 3), "--loss", loss], cwd=ROOT, capture_output=True,
+                           text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         caps.append(cap)
     proc, line = start_stream("--replay", caps[0], "--replay", caps[1], "--replay-speed", "1", "--web", "127.0.0.1:0",
