@@ -19,10 +19,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from root_from_pelvis import sweep_parser, synthesized_clips  # noqa: E402
+from root_from_pelvis import sweep_parser, synthesized_clips, weighted_scores  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.map_guidance import refine  # noqa: E402
-from udp_edge.metrics import pose_metrics, segment_orientation_deg  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -35,17 +34,12 @@ def main(argv=None) -> int:
     outs = p.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=a.workers)
     res = {"command": " ".join(sys.argv), "noise": a.noise, "model": a.model, "sampler_prior_deg": float(np.degrees(p.ori_prior)),
            "rows": {}}
-    w = np.array([len(m.local_rot) for m in motions], float)
-    w /= w.sum()
     for prior in [None] + [float(x) for x in a.priors.split(",")]:
-        rows = []
-        for m, s, o in zip(motions, sens, outs):
-            loc = o.local_rot if prior is None else refine(o.local_rot, o.translation, s.dist, s.mask, s.ori, p._pair_sigma,
-                                                            p.ori_noise, np.deg2rad(prior), a.iters, p.skeleton.offsets, p.placement)
-            r = pose_metrics(loc, o.translation, m.local_rot, m.root_pos)
-            rows.append([r["JPE_cm"], r["SIP_deg"], r["jitter_km_s3"], segment_orientation_deg(loc, s.ori)])
+        locs = [o.local_rot if prior is None else refine(o.local_rot, o.translation, s.dist, s.mask, s.ori, p._pair_sigma,
+                                                         p.ori_noise, np.deg2rad(prior), a.iters, p.skeleton.offsets, p.placement)
+                for s, o in zip(sens, outs)]
         key = "unrefined" if prior is None else f"prior_{prior:g}"
-        res["rows"][key] = dict(zip(["JPE_cm", "SIP_deg", "jitter_km_s3", "segment_ori_err_deg"], (w @ np.array(rows)).round(3).tolist()))
+        res["rows"][key] = weighted_scores(motions, sens, outs, locs)
         print(key, res["rows"][key], flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")

@@ -21,18 +21,16 @@ from tqdm import tqdm
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from root_from_pelvis import sweep_parser, synthesized_clips  # noqa: E402
+from root_from_pelvis import sweep_parser, synthesized_clips, weighted_scores  # noqa: E402
 from udp_edge import Poser  # noqa: E402
 from udp_edge.map_guidance import refine  # noqa: E402
-from udp_edge.metrics import pose_metrics, segment_orientation_deg  # noqa: E402
-
-KEYS = ["JPE_cm", "SIP_deg", "jitter_km_s3", "segment_ori_err_deg"]
 
 
-def refine_in_time(p: Poser, outs, sens, sigma_t: float | None, iters: int) -> list:
-    """Each clip's refined local rotations ``(T, 24, 3, 3)``; with ``sigma_t`` (rad) frame after frame, each
-    frame's prior centred on the clip's previous correction (the clips still running advanced as one batch)."""
-    args = (p._pair_sigma, p.ori_noise, p.ori_prior, iters, p.skeleton.offsets, p.placement)
+def refine_in_time(p: Poser, outs, sens, prior: float, sigma_t: float | None, iters: int) -> list:
+    """Each clip's refined local rotations ``(T, 24, 3, 3)`` with the refinement's prior ``prior`` (rad); with
+    ``sigma_t`` (rad) frame after frame, each frame's prior centred on the clip's previous correction (the
+    clips still running advanced as one batch)."""
+    args = (p._pair_sigma, p.ori_noise, prior, iters, p.skeleton.offsets, p.placement)
     if sigma_t is None:
         return [refine(o.local_rot, o.translation, s.dist, s.mask, s.ori, *args) for o, s in zip(outs, sens)]
     res = [np.empty_like(o.local_rot) for o in outs]
@@ -60,24 +58,15 @@ def main(argv=None) -> int:
     outs = p.estimate_batch([(s.acc, s.ori, s.dist, s.mask) for s in sens], workers=a.workers)
     res = {"command": " ".join(sys.argv), "noise": a.noise, "model": a.model, "ori_noise_deg": a.ori_noise,
            "sampler_prior_deg": float(np.degrees(p.ori_prior)), "rows": {}}
-    w = np.array([len(m.local_rot) for m in motions], float)
-    w /= w.sum()
-    sampler_prior = p.ori_prior
     runs = [("unrefined", None, None)] + [
-        (st, int(it), pr) for it in a.iters.split(",") for pr in (a.prior_deg or f"{np.degrees(sampler_prior):g}").split(",")
+        (st, int(it), pr) for it in a.iters.split(",") for pr in (a.prior_deg or f"{np.degrees(p.ori_prior):g}").split(",")
         for st in ["per_frame"] + [float(x) for x in a.sigma_t.split(",")]]
-    for st, it, pr in runs:
-        if pr is not None:  # the refinement's prior only (the clips were sampled with the manifest's)
-            p.ori_prior = float(np.deg2rad(float(pr)))
+    for st, it, pr in runs:  # pr: the refinement's prior only (the clips were sampled with the manifest's)
         locs = ([o.local_rot for o in outs] if st == "unrefined"
-                else refine_in_time(p, outs, sens, None if st == "per_frame" else np.deg2rad(st), it))
-        rows = []
-        for m, s, o, loc in zip(motions, sens, outs, locs):
-            r = pose_metrics(loc, o.translation, m.local_rot, m.root_pos)
-            rows.append([r["JPE_cm"], r["SIP_deg"], r["jitter_km_s3"], segment_orientation_deg(loc, s.ori)])
+                else refine_in_time(p, outs, sens, np.deg2rad(float(pr)), None if st == "per_frame" else np.deg2rad(st), it))
         key = st if isinstance(st, str) else f"sigma_t_{st:g}"
         key = key if pr is None else f"{key}_prior_{pr}_iters_{it}"
-        res["rows"][key] = dict(zip(KEYS, (w @ np.array(rows)).round(3).tolist()))
+        res["rows"][key] = weighted_scores(motions, sens, outs, locs)
         print(key, res["rows"][key], flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1) + "\n")

@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from udp_edge import Poser  # noqa: E402
 from udp_edge.layout import forward_fill  # noqa: E402
-from udp_edge.metrics import combine, pose_metrics  # noqa: E402
+from udp_edge.metrics import combine, pose_metrics, segment_orientation_deg  # noqa: E402
 from udp_edge.motion import index_fps, load_motion  # noqa: E402
 from udp_edge.placement import DEFAULT_PLACEMENT  # noqa: E402
 from udp_edge.rotations import angle_between_rotations  # noqa: E402
@@ -37,6 +37,20 @@ def synthesized_clips(clips, index_csv, noise: str, seed: int = 0):
     and ``seed``, as ``udp-edge evaluate`` makes them -> ``(motions, sensor sequences)``."""
     motions = [load_motion(c, source_fps=index_fps(c, index_csv) if index_csv else None) for c in clips]
     return motions, [synthesize(m, noise=None if noise == "clean" else noise, seed=seed) for m in motions]
+
+
+SCORE_KEYS = ["JPE_cm", "SIP_deg", "jitter_km_s3", "segment_ori_err_deg"]
+
+
+def weighted_scores(motions, sens, outs, locs) -> dict:
+    """JPE, SIP, jitter and segment-orientation error of each clip's local rotations ``locs`` (the outputs'
+    translations), weighted by the clips' frames -> ``{key: value}`` (rounded to 3 decimals)."""
+    w = np.array([len(m.local_rot) for m in motions], float)
+    rows = []
+    for m, s, o, loc in zip(motions, sens, outs, locs):
+        r = pose_metrics(loc, o.translation, m.local_rot, m.root_pos)
+        rows.append([r["JPE_cm"], r["SIP_deg"], r["jitter_km_s3"], segment_orientation_deg(loc, s.ori)])
+    return dict(zip(SCORE_KEYS, (w / w.sum() @ np.array(rows)).round(3).tolist()))
 
 
 def sweep_parser(doc: str, workers: int = 1) -> argparse.ArgumentParser:

@@ -6,7 +6,7 @@ import pytest
 from udp_edge.features import motion_to_vector, vector_to_motion
 from udp_edge.map_guidance import ANCESTORS, combined_prior, inverse_right_jacobian, jacobian, map_step, refine, residuals
 from udp_edge.procedural import generate
-from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix, matrix_to_axis_angle
 from udp_edge.synthesis import synthesize
 
 
@@ -241,7 +241,7 @@ def test_poser_refines_its_output_and_nothing_else():
 
 def _deg(A, B) -> np.ndarray:
     """Angles (degrees) between rotation matrices ``(..., 3, 3)``."""
-    return np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(A, -1, -2) @ B), axis=-1))
+    return np.degrees(angle_between_rotations(A, B))
 
 
 def test_temporal_prior_averages_noise_and_follows_a_steady_offset():

@@ -405,7 +405,7 @@ def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
     from udp_edge.features import motion_to_vector, vector_to_motion
     from udp_edge.map_guidance import combined_prior, refine
     from udp_edge.placement import PAIRS, Placement
-    from udp_edge.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+    from udp_edge.rotations import angle_between_rotations, axis_angle_to_matrix
 
     m = posed_models["fp32"]
     assert m.manifest["refine"]["graph"] == "map_refine.onnx" and "map_refine.onnx" in verify(m.model_dir)
@@ -427,7 +427,7 @@ def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
     pm = mask[:, PAIRS[:, 0], PAIRS[:, 1]]
     dp = np.where(pm, d[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)
     free = np.ones(72, bool)  # the joints no tag turns: their correction is 0 (numpy) or absent (the graph)
-    free[(3 * np.asarray(m.manifest["refine"]["joints"])[:, None] + np.arange(3)).reshape(-1)] = False
+    free[m.refine_cols] = False
     prev = np.where(free, 0.0, rng.normal(0, 0.05, (N, 72)))  # a stream's previous correction (temporal prior)
     for iters, st in ((1, None), (3, None), (1, np.radians(4.0)), (2, np.radians(4.0))):
         want, x = refine(sampled, x0[:, 144:], d, mask, ori, sd, so, sp, iters, REST_OFFSETS * scale, place,
@@ -436,8 +436,8 @@ def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
         got, corr = m.run_refine(x0, dp, pm, sd**2 / s2, ori, so**2 / s2, np.full(N, scale), iters,
                                  None if st is None else w * prev)
         np.testing.assert_allclose(got[:, 144:], x0[:, 144:], atol=1e-6)  # translation as given (float32)
-        moved = np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(sampled, -1, -2) @ want), axis=-1)).max()
-        err = np.degrees(np.linalg.norm(matrix_to_axis_angle(np.swapaxes(want, -1, -2) @ vector_to_motion(got)[0]), axis=-1))
+        moved = np.degrees(angle_between_rotations(sampled, want)).max()
+        err = np.degrees(angle_between_rotations(want, vector_to_motion(got)[0]))
         assert moved > 10.0 and err.max() < 0.01, (iters, st, moved, err.max())
         assert np.abs(x[:, free]).max() < 1e-12 and np.abs(corr[:, free]).max() == 0.0  # joints no tag turns
         np.testing.assert_allclose(corr, x, atol=2e-4)

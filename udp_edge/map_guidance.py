@@ -145,7 +145,8 @@ def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.
     mu = np.zeros(lead + (NUM_JOINTS * 3,)) if w == 0.0 else w * np.broadcast_to(prev, lead + (NUM_JOINTS * 3,))
     # start from the prior's mean: with a stream's previous correction, the first linearisation is then
     # close to where the iterations end
-    R, x = (R0, mu) if w == 0.0 else (R0 @ axis_angle_to_matrix(mu.reshape(lead + (NUM_JOINTS, 3))), mu)
+    x = mu
+    R = R0 if w == 0.0 else R0 @ axis_angle_to_matrix(mu.reshape(lead + (NUM_JOINTS, 3)))
     for _ in range(int(iters)):
         r, J = jacobian(R, trans, dist, mask, ori, offsets, placement)
         b = r - np.einsum("...ri,...i->...r", J, x - mu)  # x: the current total correction, log(R₀ᵀ R)

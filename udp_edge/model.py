@@ -147,6 +147,7 @@ class OrtModel:
     precision: str = "fp32"
     estimator_per_frame: bool = False  # the 8-bit one-frame Rotation Estimator graph is loaded
     refiner: object = None  # the output refinement's step graph (manifest "refine"), if the model ships one
+    refine_cols: np.ndarray | None = None  # (J·3,) the 72 correction entries its chain joints fill, in its order
 
     @classmethod
     def load(cls, model_dir=None, threads: int = 2, precision: str = "int8", frame_threads: int = 1) -> "OrtModel":
@@ -171,9 +172,12 @@ class OrtModel:
         samplers = [(e, sess(e["graph"])) for e in entries if e.get("lstm_weights", "fp32") == precision]
         est = manifest["estimator_int8"]["graph"] if precision == "int8" and "estimator_int8" in manifest else GRAPHS[0]
         ref = manifest.get("refine", {})
-        refiner = sess(ref["graph"]) if ref.get("inputs") == REFINE_INPUTS else None
+        refiner, cols = None, None
+        if ref.get("inputs") == REFINE_INPUTS:
+            refiner = sess(ref["graph"])
+            cols = (3 * np.asarray(ref["joints"], int)[:, None] + np.arange(3)).reshape(-1)
         return cls(manifest, Schedule.from_dict(manifest["schedule"]), sess(est), sess(GRAPHS[1]),
-                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0], refiner)
+                   sess(GRAPHS[2]), sess(GRAPHS[3]), model_dir, samplers, precision, est != GRAPHS[0], refiner, cols)
 
     def fused_sampler(self, timesteps, t_start: int, guidance: str = "distance"):
         """The fused sampler session for exactly these DDIM ``timesteps``, guidance start and ``guidance``
@@ -233,13 +237,14 @@ class OrtModel:
         total correction ``(N,72)`` (:func:`~udp_edge.map_guidance.refine`'s ``x``)."""
         N = len(x0)
         ok = np.all(np.isfinite(ori), (-1, -2))
-        cols = (3 * np.asarray(self.manifest["refine"]["joints"])[:, None] + np.arange(3)).reshape(-1)  # chain -> 72
+        cols = self.refine_cols
         m = np.zeros((N, len(cols)), np.float32) if mean is None else np.asarray(mean, np.float32)[:, cols]
         feed = {"x0": x0.astype(np.float32), "xc": m, "mean": m,
                 "dist": dist.astype(np.float32), "pmask": pmask.astype(np.float32),
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "ori": np.where(ok[..., None, None], ori, np.eye(3)).astype(np.float32), "omask": ok.astype(np.float32),
-                "ori_damping": np.asarray(ori_damping, np.float32), "scale": np.asarray(scale, np.float32)}
+                "ori_damping": np.broadcast_to(ori_damping, ok.shape[-1:]).astype(np.float32),
+                "scale": np.asarray(scale, np.float32)}
         x = feed["x0"]
         for _ in range(int(iters)):
             x, feed["xc"] = self.refiner.run(None, feed)

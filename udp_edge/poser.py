@@ -632,7 +632,7 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
     s2, w = combined_prior(p0.refine_prior, p0.refine_sigma_t)
     if p0._refiner is not None:
         dp, pm = np.concatenate([c.dp for c in chunks]), np.concatenate([c.pm for c in chunks])
-        damp, odamp = np.square(p0._pair_sigma) / s2, np.broadcast_to(np.square(sigma_o) / s2, (NUM_SENSORS,))
+        damp, odamp = np.square(p0._pair_sigma) / s2, np.square(sigma_o) / s2
 
         def one(rows, prev):
             x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, np.full(len(rows), p0.scale),
