@@ -52,7 +52,9 @@ def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
     rec, live_j, replay_j = tmp_path / "live.udpcap", tmp_path / "live.jsonl", tmp_path / "replay.jsonl"
     model = str(tiny_run["model_dir"])
     live = subprocess.Popen([*CLI, "stream", "--udp", f"127.0.0.1:{port}", "--model", model, "--record", str(rec),
-                             "--jsonl", str(live_j), "--exit-on-idle", "1.5", "--quiet"], cwd=ROOT,
+                             # 4 s: the simulator's own start (a Python process) can take over 1.5 s on a busy
+                             # 2-core CI machine, and the stream would end before the first packet
+                             "--jsonl", str(live_j), "--exit-on-idle", "4", "--quiet"], cwd=ROOT,
                             stderr=subprocess.PIPE, text=True)
     _wait_bound(port, live)
     time.sleep(0.5)  # the recording's session starts before the first packet, as in real use
