@@ -197,3 +197,26 @@ def test_two_suits_in_one_process_equal_two_processes(tiny_run, tmp_path):
     # a headset belongs to one suit: one --hmd-vmc port per suit (one port for two would be bound twice)
     r = cli("stream", "--replay", caps[0], "--replay", caps[1], "--hmd-vmc", "127.0.0.1:0", "--model", tiny_run["model_dir"])
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--hmd-vmc: given 1 time(s) for 2 input(s)" in r.stderr
+
+
+def test_stream_passes_the_refinement_settings(capture, tmp_path):
+    """``stream --refine-temporal / --refine-prior`` reach the packaged model's stream: the manifest's values
+    given explicitly give the default's poses, other values other poses, and a bad value argparse's usage and one error line."""
+    def poses(*flags):
+        j = tmp_path / f"r{len(list(tmp_path.iterdir()))}.jsonl"
+        r = cli("stream", "--replay", str(capture), "--jsonl", str(j), "--quiet", *flags)
+        assert r.returncode == 0, r.stderr
+        return np.array([x["local_rot_quat_wxyz"] for x in map(json.loads, j.read_text().splitlines())])
+
+    g = json.loads((ROOT / "udp_edge" / "models" / "default" / "manifest.json").read_text())["guidance"]
+    base = poses()
+    explicit = poses("--refine-temporal", str(g["refine_temporal_deg"]), "--refine-prior", str(g["refine_prior_deg"]))
+    np.testing.assert_array_equal(explicit, base)
+    for flags in (("--refine-temporal", "off"), ("--refine-prior", "5")):
+        other = poses(*flags)
+        assert other.shape == base.shape
+        # each setting moves the poses (by far more than the 1e-6 of the JSON's rounding)
+        assert np.abs(np.abs((other * base).sum(-1)) - 1).max() > 1e-5, flags
+    r = cli("stream", "--replay", str(capture), "--refine-prior", "0")
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+        "udp-edge stream: error: argument --refine-prior: expected degrees > 0, got '0'"), r.stderr
