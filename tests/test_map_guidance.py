@@ -244,6 +244,35 @@ def _deg(A, B) -> np.ndarray:
     return np.degrees(angle_between_rotations(A, B))
 
 
+def test_sampler_guidance_distance_leaves_the_orientations_to_the_refinement():
+    """``sampler_guidance='distance'``: the sampler's guided steps are the distances-only ones (its samples are
+    those of ``ori_noise='off'``, in the fused graph as in the per-step loop), and the refinement alone brings
+    the segments onto the tags (clean, σ_o 2°)."""
+    from udp_edge import SAMPLE_MOTION, Poser, SensorFrame, load_motion
+    from udp_edge.metrics import segment_orientation_deg
+
+    m = load_motion(SAMPLE_MOTION).slice(0, 150)
+    s = synthesize(m, noise=None)
+    off = Poser.load(uwb_noise="clean", ori_noise="off")
+    bare = Poser.load(uwb_noise="clean", ori_noise=2.0, sampler_guidance="distance", refine_iters=0)
+    assert (bare.sampler_guidance, off.sampler_guidance, Poser.load().sampler_guidance) == ("distance", "distance", "map")
+    a, b = off.estimate(s.acc, s.ori, s.dist, s.mask), bare.estimate(s.acc, s.ori, s.dist, s.mask)
+    np.testing.assert_array_equal(a.local_rot, b.local_rot)
+    loop = Poser.load(uwb_noise="clean", ori_noise=2.0, sampler_guidance="distance", refine_iters=0, fused=False)
+    assert loop._fused is None and _deg(loop.estimate(s.acc, s.ori, s.dist, s.mask).local_rot, a.local_rot).max() < 0.5
+    p = Poser.load(uwb_noise="clean", ori_noise=2.0, sampler_guidance="distance")
+    c = p.estimate(s.acc, s.ori, s.dist, s.mask)
+    np.testing.assert_array_equal(c.translation, a.translation)  # the refinement moves rotations only
+    e_off, e = segment_orientation_deg(a.local_rot, s.ori), segment_orientation_deg(c.local_rot, s.ori)
+    assert e < 0.3 * e_off, (e_off, e)
+    p.reset()
+    pushed = [p.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], i / 60)) for i in range(40)]
+    np.testing.assert_allclose(np.stack([x.joints for x in pushed]), c.joints[:40], atol=1e-5)
+    for bad in ("orientation", 1, ""):
+        with pytest.raises(ValueError, match="sampler_guidance"):
+            Poser.load(ori_noise=2.0, sampler_guidance=bad)
+
+
 def test_temporal_prior_averages_noise_and_follows_a_steady_offset():
     """The refinement's prior on the previous correction (``prev``, ``sigma_t``), as one combined prior
     ``N(w · prev, σ²)`` (``combined_prior``): a constant 8° offset of the sampled poses from clean

@@ -43,6 +43,7 @@ from .map_guidance import MAX_REFINE_ITERS, combined_prior, map_step, refine
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
+SAMPLER_GUIDANCE = ("map", "distance")  # what the sampler's guided steps pull toward (Poser.load's sampler_guidance)
 # Readings no tag on one body can give: treated as missing and counted in Quality.rejected_readings.
 MAX_PAIR_DISTANCE_M = 3.0  # two tags on one person (fingertip to toe of a 2.2 m body is < 2.6 m)
 # 100 g: far past the ±16-32 g range of any body-worn IMU (the wire format itself stops at ±65.5 m/s² per
@@ -104,7 +105,7 @@ class Poser:
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
                  ori_prior_deg: float | None = None, refine_iters: int | None = None, refine_temporal_deg=None,
-                 refine_prior_deg: float | None = None):
+                 refine_prior_deg: float | None = None, sampler_guidance: str | None = None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -160,6 +161,14 @@ class Poser:
         if isinstance(rp, bool) or not isinstance(rp, (int, float, np.number)) or not (np.isfinite(rp) and rp > 0):
             raise ValueError(f"refine_prior_deg: expected degrees > 0, got {refine_prior_deg!r}")
         self.refine_prior = float(np.deg2rad(rp))
+        # Where the orientations enter: 'map' (the sampler's guided steps take the MAP step over distances and
+        # orientations, and the refinement after), or 'distance' (the sampler's steps pull toward the distances
+        # only, the cheaper graph; the orientations enter through the refinement alone).
+        sg = g.get("sampler_guidance", "map") if sampler_guidance is None else sampler_guidance
+        if sg not in SAMPLER_GUIDANCE:
+            raise ValueError(f"sampler_guidance: expected one of {SAMPLER_GUIDANCE}, got {sampler_guidance!r}")
+        self.sampler_guidance = sg if self.ori_noise is not None else "distance"
+        self._map_sampler = self.sampler_guidance == "map"
         sig = _uwb_sigma(self.uwb_noise)
         iu = np.triu_indices(NUM_SENSORS, 1)
         # an exact-distance pair still gets 5 mm: the step is a MAP step, not an exact constraint
@@ -167,7 +176,7 @@ class Poser:
         # One onnxruntime call per frame when the model ships a fused graph for these DDIM steps.
         use_fused = fused and sampler == "ddim"
         self._fused = (model.fused_sampler(self.timesteps, self.guidance_start,
-                                           "distance" if self.ori_noise is None else "map") if use_fused else None)
+                                           "map" if self._map_sampler else "distance") if use_fused else None)
         if self.ori_noise is not None:  # the MAP step's damping σ²/σ_p² per residual (map_guidance.map_step)
             self._map_damping = np.square(self._pair_sigma) / self.ori_prior**2
             self._ori_damping = np.square(self.ori_noise) / self.ori_prior**2
@@ -208,7 +217,8 @@ class Poser:
              scale: float = 1.0, smoothing: str | None = None, gap_s: float = 0.5, fps: float = 60.0,
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
              frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None,
-             refine_iters: int | None = None, refine_temporal_deg=None, refine_prior_deg: float | None = None) -> "Poser":
+             refine_iters: int | None = None, refine_temporal_deg=None, refine_prior_deg: float | None = None,
+             sampler_guidance: str | None = None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -258,13 +268,17 @@ class Poser:
         ``guidance.refine_temporal_deg`` (off where it has none); 0 or ``'off'``: each frame on its own.
         ``refine_prior_deg``: the refinement's prior std per joint around the sampled pose (degrees; None: the
         manifest's ``guidance.refine_prior_deg``, else ``ori_prior_deg``).
+        ``sampler_guidance``: with orientation-aware guidance, what the sampler's guided steps pull toward:
+        ``'map'`` (distances and orientations, then the refinement) or ``'distance'`` (distances only, the
+        cheaper fused graph; the orientations then enter through the refinement alone). None: the manifest's
+        ``guidance.sampler_guidance``, else ``'map'``.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
                    prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
                    ori_prior_deg=ori_prior_deg, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
-                   refine_prior_deg=refine_prior_deg)
+                   refine_prior_deg=refine_prior_deg, sampler_guidance=sampler_guidance)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -541,7 +555,7 @@ class Poser:
             guided = self.guidance > 0 and t <= self.guidance_start
             t_prev = int(self.timesteps[k + 1]) if k + 1 < K else -1
             if self.sampler == "ddim":
-                if guided and self.ori_noise is not None:
+                if guided and self._map_sampler:
                     x0 = map_step(x0, dist, m, ori, self._pair_sigma, self.ori_noise, self.ori_prior,
                                   self.skeleton.offsets, self.placement, fraction=self.guidance)
                 elif guided:
@@ -549,7 +563,7 @@ class Poser:
                 x = ddim_step(sch, x, x0, int(t), t_prev)
             else:
                 shift = None
-                if guided and self.ori_noise is not None:
+                if guided and self._map_sampler:
                     # x̂₀ corrected by the MAP step (distances and orientations), as DDIM's: a gradient term
                     # added to λ-guidance instead (ε = Σ r_d² + Σ σ̄_d²/σ_o² |r_s|²) barely moved the segments
                     # (23.1° -> 21.1° on the sample clip) and raised SIP (9.5° -> 13.3°); MODEL_CARD.md
@@ -699,7 +713,7 @@ def _sampler_args(posers: list, chunks: list) -> tuple:
     args = (p0._fused, np.stack([ch.noise[:, 0] for ch in chunks]), np.stack([ch.cond for ch in chunks]),
             _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
             np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]))
-    if p0.ori_noise is None:
+    if not p0._map_sampler:
         return args + (p0.damping, p0.guidance, np.full(len(posers), p0.scale))
     return args + (p0._map_damping, p0.guidance, np.full(len(posers), p0.scale), np.stack([ch.ori for ch in chunks]),
                    p0._ori_damping)
