@@ -4,7 +4,7 @@
         --model runs/unseen_base/model --noise uip --ori-noise 3 --sigma-t 1,2,4 --json docs/eval/experiments/refine_temporal_<noise>.json
 
 The clips are estimated once without refinement (``refine_iters=0``), then each pose is refined by
-``map_guidance.refine`` (``--iters``, with each ``--prior-deg``): frame by frame on its own (the Poser's refinement today), and with
+``map_guidance.refine`` (``--iters``, with each ``--prior-deg``, within the model's trust region): frame by frame on its own (the Poser's refinement today), and with
 the second prior ``x ~ N(x_prev, σ_t²)`` on the previous frame's correction, for each ``σ_t`` (degrees)
 in turn, frames in time order (all clips advanced together). Frame-weighted JPE, SIP, jitter and
 segment-orientation error over the clips.
@@ -32,7 +32,8 @@ def refine_in_time(p: Poser, outs, sens, prior: float, sigma_t: float | None, it
     clips still running advanced as one batch)."""
     args = (p._pair_sigma, p.ori_noise, prior, iters, p.skeleton.offsets, p.placement)
     if sigma_t is None:
-        return [refine(o.local_rot, o.translation, s.dist, s.mask, s.ori, *args) for o, s in zip(outs, sens)]
+        return [refine(o.local_rot, o.translation, s.dist, s.mask, s.ori, *args, max_step=p.refine_max_step)
+                for o, s in zip(outs, sens)]
     res = [np.empty_like(o.local_rot) for o in outs]
     prev = [np.zeros(72) for _ in outs]
     for t in tqdm(range(max(len(o.local_rot) for o in outs)), desc=f"sigma_t {np.degrees(sigma_t):g} deg", leave=False):
@@ -40,7 +41,7 @@ def refine_in_time(p: Poser, outs, sens, prior: float, sigma_t: float | None, it
         R, x = refine(np.stack([outs[i].local_rot[t] for i in live]), np.stack([outs[i].translation[t] for i in live]),
                       np.stack([sens[i].dist[t] for i in live]), np.stack([sens[i].mask[t] for i in live]),
                       np.stack([sens[i].ori[t] for i in live]), *args, prev=np.stack([prev[i] for i in live]),
-                      sigma_t=sigma_t, return_correction=True)
+                      sigma_t=sigma_t, return_correction=True, max_step=p.refine_max_step)
         for k, i in enumerate(live):
             res[i][t], prev[i] = R[k], x[k]
     return res

@@ -12,7 +12,8 @@ exported by this project, the shipped default included.
 Inputs / outputs (N poses; pairs in ``udp_edge.placement.PAIRS`` order, J = 16 chain joints):
 ``x0 (N,147)`` the sampled poses, ``xc (N,J·3)`` the current total correction (the prior's mean at the
 first iteration), ``mean (N,J·3)`` the prior's mean, ``dist/pmask/damping (N,15)`` (damping σ_d²/σ²),
-``ori (N,6,3,3)`` and ``omask (N,6)``, ``ori_damping (6,)`` (σ_o²/σ²), ``scale (N,)`` -> ``x (N,147)`` the
+``ori (N,6,3,3)`` and ``omask (N,6)``, ``ori_damping (6,)`` (σ_o²/σ²), ``scale (N,)``, ``max_step (1,)`` (rad: the
+most any joint's correction may change in the iteration, :func:`udp_edge.map_guidance.step_scale`) -> ``x (N,147)`` the
 poses at the new total correction (translation as given) and that correction ``xc (N,J·3)``, to feed the
 next iteration. Chain joint i of the correction is the manifest entry's ``joints[i]``.
 """
@@ -30,7 +31,7 @@ from .graph_io import export_graph
 from .sampler_graph import INVERSE_DOMAIN, DistanceJacobian, MapCorrection, register_inverse
 
 GRAPH = "map_refine.onnx"
-INPUTS = "udp-edge-refine/2"
+INPUTS = "udp-edge-refine/3"
 
 
 class RefineStep(nn.Module):
@@ -43,7 +44,7 @@ class RefineStep(nn.Module):
         super().__init__()
         self.map = MapCorrection(DistanceJacobian())
 
-    def forward(self, x0, xc, mean, dist, pmask, damping, ori, omask, ori_damping, scale):
+    def forward(self, x0, xc, mean, dist, pmask, damping, ori, omask, ori_damping, scale, max_step):
         m = self.map
         lin = m.rotate(x0, xc @ m.spread)
         # one frame per pose: MapCorrection.linearise takes (B, S, ·) inputs with a body scale per B
@@ -51,6 +52,10 @@ class RefineStep(nn.Module):
         b = r - (Jm @ (xc - mean)[..., None])[..., 0]
         mu = damping @ m.pad_pairs + ori_damping @ m.pad_tags  # (N, 33)
         x = mean - m.solve(Jm, b, mu)
+        # the trust region of map_guidance.step_scale: the whole step shrunk so no joint turns past max_step
+        step = x - xc
+        big = torch.linalg.vector_norm(step.reshape(step.shape[0], -1, 3), dim=-1).amax(-1)
+        x = xc + torch.clamp(max_step / big.clamp_min(1e-12), max=1.0)[:, None] * step
         return m.rotate(x0, x @ m.spread), x
 
 
@@ -65,10 +70,10 @@ def export_refine(path, opset: int) -> dict:
     N = 2
     args = (torch.randn(N, 147), torch.zeros(N, chain_dims()), torch.zeros(N, chain_dims()), torch.rand(N, 15) + 0.3, torch.ones(N, 15),
             torch.full((N, 15), 1e-3), torch.eye(3).repeat(N, 6, 1, 1), torch.ones(N, 6), torch.full((6,), 0.04),
-            torch.ones(N))
-    names = ["x0", "xc", "mean", "dist", "pmask", "damping", "ori", "omask", "ori_damping", "scale"]
+            torch.ones(N), torch.full((1,), 0.35))
+    names = ["x0", "xc", "mean", "dist", "pmask", "damping", "ori", "omask", "ori_damping", "scale", "max_step"]
     n = {0: "batch"}
-    dynamic = {k: n for k in names if k != "ori_damping"} | {"x": n, "xc_out": n}
+    dynamic = {k: n for k in names if k not in ("ori_damping", "max_step")} | {"x": n, "xc_out": n}
     export_graph(RefineStep().eval(), args, path, names, ["x", "xc_out"], dynamic, opset,
                  custom_opsets={INVERSE_DOMAIN: 1})
     return {"graph": Path(path).name, "inputs": INPUTS, "joints": [int(j) for j in DistanceJacobian().order]}

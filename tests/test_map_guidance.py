@@ -199,7 +199,8 @@ def test_poser_refines_its_output_and_nothing_else():
     a = p0.estimate(s.acc, s.ori, s.dist, s.mask)
     b = p2.estimate(s.acc, s.ori, s.dist, s.mask)
     args = (p2._pair_sigma, p2.ori_noise, p2.refine_prior)
-    want = refine(a.local_rot, a.translation, s.dist, s.mask, s.ori, *args, 2, p2.skeleton.offsets, p2.placement)
+    want = refine(a.local_rot, a.translation, s.dist, s.mask, s.ori, *args, 2, p2.skeleton.offsets, p2.placement,
+                  max_step=p2.refine_max_step)
     assert _deg(want, b.local_rot).max() < 0.05
     np.testing.assert_allclose(b.translation, a.translation, atol=1e-6)
     e0, e2 = segment_orientation_deg(a.local_rot, s.ori), segment_orientation_deg(b.local_rot, s.ori)
@@ -213,7 +214,7 @@ def test_poser_refines_its_output_and_nothing_else():
     prev, seq = np.zeros(72), []
     for t in range(len(s.acc)):
         R, prev = refine(a.local_rot[t], a.translation[t], s.dist[t], s.mask[t], s.ori[t], *args, 1, pt.skeleton.offsets,
-                         pt.placement, prev=prev, sigma_t=np.deg2rad(4.0), return_correction=True)
+                         pt.placement, prev=prev, sigma_t=np.deg2rad(4.0), return_correction=True, max_step=pt.refine_max_step)
         seq.append(R)
     assert _deg(np.stack(seq), c.local_rot).max() < 0.05
     assert _deg(c.local_rot, b.local_rot).max() > 0.5  # not the frame-by-frame poses
@@ -226,7 +227,7 @@ def test_poser_refines_its_output_and_nothing_else():
     assert d1._refiner is not None
     u = d0.estimate(s.acc, s.ori, s.dist, s.mask)
     want = refine(u.local_rot, u.translation, s.dist, s.mask, s.ori, d1._pair_sigma, 1.0, d1.refine_prior, 1,
-                  d1.skeleton.offsets, d1.placement)
+                  d1.skeleton.offsets, d1.placement, max_step=d1.refine_max_step)
     assert _deg(want, d1.estimate(s.acc, s.ori, s.dist, s.mask).local_rot).max() < 0.05
     for bad in (-1, 11, 1.5, True):
         with pytest.raises(ValueError, match="refine_iters"):
@@ -271,6 +272,31 @@ def test_sampler_guidance_distance_leaves_the_orientations_to_the_refinement():
     for bad in ("orientation", 1, ""):
         with pytest.raises(ValueError, match="sampler_guidance"):
             Poser.load(ori_noise=2.0, sampler_guidance=bad)
+
+
+def test_refinement_trust_region_keeps_a_stream_off_a_wrong_pose():
+    """A real clip (CMU 49_06, DeepMimic rig, a validation take) whose seed-0 sample starts a segment far off
+    its clean tags: the refinement's full Gauss–Newton step there turned the forearms by 136° into a wrong pose
+    that the stream's memory then kept for the rest of the clip (JPE 15.4 cm against 3.0 cm with the other
+    seeds). With the trust region (the default, ≤ 20° per joint and iteration) the stream follows its tags."""
+    from conftest import MOCAP
+    from udp_edge import Poser
+    from udp_edge.metrics import pose_metrics
+    from udp_edge.motion import index_fps, load_motion
+
+    path = MOCAP / "jump_cmu_deepmimic" / "cmu46-56" / "49" / "49_06.txt.xz"
+    assert path.is_file(), f"{path} missing: the shared mocap data must sit at ../shared (see README)"
+    m = load_motion(path, source_fps=index_fps(path, MOCAP / "index.csv"))
+    s = synthesize(m, noise=None, seed=0)
+    p = Poser.load(uwb_noise="clean", seed=0)
+    assert np.degrees(p.refine_max_step) == pytest.approx(p.model.manifest["guidance"]["refine_max_step_deg"]) == 20.0
+    out = p.estimate(s.acc, s.ori, s.dist, s.mask)
+    jpe = pose_metrics(out.local_rot, out.translation, m.local_rot, m.root_pos)["JPE_cm"]
+    unrefined = Poser.load(uwb_noise="clean", seed=0, refine_iters=0).estimate(s.acc, s.ori, s.dist, s.mask)
+    jpe0 = pose_metrics(unrefined.local_rot, unrefined.translation, m.local_rot, m.root_pos)["JPE_cm"]
+    assert jpe < 0.8 * jpe0 and jpe < 4.0, (jpe, jpe0)  # refined: better than the sample, as on every other clip
+    with pytest.raises(ValueError, match="refine_max_step_deg"):
+        Poser.load(refine_max_step_deg=0.0)
 
 
 def test_temporal_prior_averages_noise_and_follows_a_steady_offset():

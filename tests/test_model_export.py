@@ -399,7 +399,8 @@ def test_map_correction_mirrors_the_numpy_map_step(rng):
 def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
     """map_refine.onnx, called once per iteration = udp_edge.map_guidance.refine (numpy, the reference) for
     1 and 3 iterations: a body scale, a missing pair, a missing tag, per-pair and per-tag noise, poses ~20°
-    off the measurements; the export lists it, and a model exported before it gets it from the CLI."""
+    off the measurements, with and without a trust region that binds; the export lists it, and a model
+    exported before it (or with the graph of before the trust region) gets it from the CLI."""
     import shutil
 
     from udp_edge.features import motion_to_vector, vector_to_motion
@@ -429,18 +430,27 @@ def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
     free = np.ones(72, bool)  # the joints no tag turns: their correction is 0 (numpy) or absent (the graph)
     free[m.refine_cols] = False
     prev = np.where(free, 0.0, rng.normal(0, 0.05, (N, 72)))  # a stream's previous correction (temporal prior)
-    for iters, st in ((1, None), (3, None), (1, np.radians(4.0)), (2, np.radians(4.0))):
+    limit = np.radians(3.0)  # a trust region that binds: these poses need steps of 10-20° per joint
+    for iters, st, ms in ((1, None, None), (3, None, None), (1, np.radians(4.0), None), (2, np.radians(4.0), None),
+                          (1, None, limit), (3, np.radians(4.0), limit)):
         want, x = refine(sampled, x0[:, 144:], d, mask, ori, sd, so, sp, iters, REST_OFFSETS * scale, place,
-                         prev=prev, sigma_t=st, return_correction=True)
+                         prev=prev, sigma_t=st, return_correction=True, max_step=ms)
         s2, w = combined_prior(sp, st)
         got, corr = m.run_refine(x0, dp, pm, sd**2 / s2, ori, so**2 / s2, np.full(N, scale), iters,
-                                 None if st is None else w * prev)
+                                 None if st is None else w * prev, ms)
         np.testing.assert_allclose(got[:, 144:], x0[:, 144:], atol=1e-6)  # translation as given (float32)
         moved = np.degrees(angle_between_rotations(sampled, want)).max()
         err = np.degrees(angle_between_rotations(want, vector_to_motion(got)[0]))
-        assert moved > 10.0 and err.max() < 0.01, (iters, st, moved, err.max())
+        assert (moved > 10.0 if ms is None else moved > 1.0) and err.max() < 0.01, (iters, st, moved, err.max())
         assert np.abs(x[:, free]).max() < 1e-12 and np.abs(corr[:, free]).max() == 0.0  # joints no tag turns
         np.testing.assert_allclose(corr, x, atol=2e-4)
+        if ms is not None:  # no joint's correction moved past the trust region in any iteration
+            start = w * prev if st is not None else np.zeros_like(prev)
+            step = np.linalg.norm((x - start).reshape(N, 24, 3), axis=-1).max()
+            assert step <= iters * ms * (1 + 1e-6), (np.degrees(step), iters)
+            unlimited = refine(sampled, x0[:, 144:], d, mask, ori, sd, so, sp, iters, REST_OFFSETS * scale, place,
+                               prev=prev, sigma_t=st)
+            assert np.degrees(angle_between_rotations(unlimited, want)).max() > 1.0  # it did bind
     # a model exported before the graph existed: the CLI writes it and lists it, the model then loads it
     old = posed_models["fp32"].model_dir.parent / "no_refine"
     shutil.copytree(m.model_dir, old)
@@ -452,6 +462,11 @@ def test_refine_graph_mirrors_the_numpy_refinement(posed_models, rng):
     r = subprocess.run([sys.executable, "-m", "export.refine_graph", str(old)], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "map_refine.onnx" in verify(old) and OrtModel.load(old, threads=1).refiner is not None
+    # a graph of the inputs before the trust region ("udp-edge-refine/2") is not run: numpy refines instead
+    man2 = json.loads((old / "manifest.json").read_text())
+    man2["refine"]["inputs"] = "udp-edge-refine/2"
+    (old / "manifest.json").write_text(json.dumps(man2))
+    assert OrtModel.load(old, threads=1).refiner is None
     r = subprocess.run([sys.executable, "-m", "export.refine_graph", str(old / "nowhere")], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"error: {old / 'nowhere'}: no manifest.json (expected an exported model folder)"], r.stderr

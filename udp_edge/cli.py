@@ -101,9 +101,16 @@ def _positive_deg_arg(text: str) -> float:
     return v
 
 
+def _max_step_arg(text: str):
+    """``--refine-max-step DEG | off`` -> degrees > 0 or ``'off'``."""
+    if text == "off":
+        return text
+    return _positive_deg_arg(text)
+
+
 def _add_refine_arg(s) -> None:
-    """``--refine N``, ``--refine-temporal DEG``, ``--refine-prior DEG`` and ``--sampler-guidance`` for the
-    subcommands that build a Poser (evaluate, stream)."""
+    """``--refine N``, ``--refine-temporal DEG``, ``--refine-prior DEG``, ``--refine-max-step DEG`` and
+    ``--sampler-guidance`` for the subcommands that build a Poser (evaluate, stream)."""
     s.add_argument("--refine", dest="refine_iters", type=_refine_arg, default=None, metavar="N",
                    help="Gauss-Newton iterations refining each output pose toward its frame's distances and "
                    "orientations (0: off; default: the model's with orientation-aware guidance, else 0)")
@@ -113,6 +120,9 @@ def _add_refine_arg(s) -> None:
                    "frame; default: the model's)")
     s.add_argument("--refine-prior", dest="refine_prior_deg", type=_positive_deg_arg, default=None, metavar="DEG",
                    help="the refinement's prior std per joint around the sampled pose, degrees (default: the model's)")
+    s.add_argument("--refine-max-step", dest="refine_max_step_deg", type=_max_step_arg, default=None, metavar="DEG",
+                   help="the refinement's trust region: the most any joint's correction may change per iteration, "
+                   "degrees ('off': no limit; default: the model's)")
     s.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
                    help="with orientation-aware guidance, what the sampler's guided steps pull toward: 'map' "
                    "(distances and orientations) or 'distance' (distances only, cheaper; orientations through the "
@@ -180,7 +190,7 @@ def _cmd_evaluate(args) -> int:
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
                        ori_noise=args.ori_noise, refine_iters=args.refine_iters,
                        refine_temporal_deg=args.refine_temporal_deg, refine_prior_deg=args.refine_prior_deg,
-                       sampler_guidance=args.sampler_guidance)
+                       sampler_guidance=args.sampler_guidance, refine_max_step_deg=args.refine_max_step_deg)
     clips = {}
     # clips are named by their file name, or by the path as given where two share one (salsa/04, indian/04)
     base = [Path(x).name for x in args.motion]
@@ -226,6 +236,7 @@ def _cmd_evaluate(args) -> int:
             "refine_temporal_deg": None if poser.refine_sigma_t is None else round(float(np.degrees(poser.refine_sigma_t)), 6),
             "refine_prior_deg": round(float(np.degrees(poser.refine_prior)), 6),
             "sampler_guidance": poser.sampler_guidance,
+            "refine_max_step_deg": None if poser.refine_max_step is None else round(float(np.degrees(poser.refine_max_step)), 6),
             "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0

@@ -116,12 +116,24 @@ def combined_prior(sigma_p: float, sigma_t: float | None) -> tuple[float, float]
 
 
 MAX_REFINE_ITERS = 10  # more is never needed: the MAP pose converges in 2-3 (MODEL_CARD.md)
+# The refinement's trust region (step_scale), degrees per joint and iteration: the normal corrections of a
+# frame stay below it; a frame far off its tags converges over the next frames instead of in one step of a
+# linearisation that no longer holds (MODEL_CARD.md has the sweep)
+REFINE_MAX_STEP_DEG = 20.0
+
+
+def step_scale(step: np.ndarray, max_step: float) -> np.ndarray:
+    """The factor ``(...,)`` in (0, 1] that shrinks a Gauss–Newton step ``(..., 72)`` (24 joints' rotation
+    vectors) so that no joint turns by more than ``max_step`` rad: the whole step is scaled, so it keeps its
+    direction (a trust region on the linearisation, which holds for small rotations only)."""
+    big = np.linalg.norm(step.reshape(step.shape[:-1] + (NUM_JOINTS, 3)), axis=-1).max(-1)
+    return np.minimum(1.0, max_step / np.maximum(big, 1e-12))
 
 
 def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray, sigma_d,
            sigma_o, sigma_p: float, iters: int = 2, offsets: np.ndarray = REST_OFFSETS,
            placement: Placement = DEFAULT_PLACEMENT, prev: np.ndarray | None = None, sigma_t: float | None = None,
-           return_correction: bool = False):
+           return_correction: bool = False, max_step: float | None = None):
     """The MAP pose near a sampled one: ``iters`` Gauss–Newton iterations over the distances and segment
     orientations (as :func:`map_step`), with the prior ``δ ~ N(0, σ_p²)`` on the *total* correction from the
     sampled ``local_rot (..., 24, 3, 3)`` (so iterating converges to the MAP pose instead of drifting from
@@ -136,7 +148,8 @@ def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.
     ``prev (..., 72)`` and ``sigma_t`` (rad) add a second prior ``x ~ N(prev, σ_t²)`` (a stream's previous
     correction: the correction then follows the measurements over time instead of each frame's noise);
     the two priors make one, ``N(μ, σ²)`` with ``1/σ² = 1/σ_p² + 1/σ_t²``, ``μ = σ² prev / σ_t²``, and the
-    iteration solves for ``x − μ``. ``return_correction``: also return the total correction ``x (..., 72)``."""
+    iteration solves for ``x − μ``. ``return_correction``: also return the total correction ``x (..., 72)``.
+    ``max_step`` (rad): the trust region of each iteration (:func:`step_scale`); None: the full step."""
     R0 = np.asarray(local_rot, np.float64)
     lead = R0.shape[:-3]
     var = np.concatenate([np.broadcast_to(np.square(np.asarray(sigma_d, float)), (15,)),
@@ -152,9 +165,12 @@ def refine(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.
         b = r - np.einsum("...ri,...i->...r", J, x - mu)  # x: the current total correction, log(R₀ᵀ R)
         A = s2 * J @ np.swapaxes(J, -1, -2) + np.diag(var)
         y = np.linalg.solve(A, b[..., None])[..., 0]
-        x = mu - s2 * np.einsum("...ri,...r->...i", J, y)
+        x_new = mu - s2 * np.einsum("...ri,...r->...i", J, y)
+        if max_step is not None:
+            x_new = x + step_scale(x_new - x, max_step)[..., None] * (x_new - x)
+        x = x_new
         R = R0 @ axis_angle_to_matrix(x.reshape(lead + (NUM_JOINTS, 3)))
     return (R, x) if return_correction else R
 
 
-__all__ = ["map_step", "refine", "combined_prior", "MAX_REFINE_ITERS", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]
+__all__ = ["map_step", "refine", "combined_prior", "step_scale", "MAX_REFINE_ITERS", "REFINE_MAX_STEP_DEG", "jacobian", "residuals", "inverse_right_jacobian", "ANCESTORS"]

@@ -21,8 +21,9 @@ from .diffusion import Schedule
 
 GRAPHS = ("rotation_estimator.onnx", "denoiser_prefix.onnx", "denoiser.onnx", "fk_jacobian.onnx")
 PRECISIONS = ("int8", "fp32")
-REFINE_INPUTS = "udp-edge-refine/2"  # export/refine_graph.py
+REFINE_INPUTS = "udp-edge-refine/3"  # export/refine_graph.py (/2: before its trust region; run in numpy)
 DEFAULT_MODEL_DIR = Path(__file__).parent / "models" / "default"
+NO_STEP_LIMIT = 1e6  # rad: the refinement graph's max_step when the step is not limited
 
 
 class _Session:
@@ -229,12 +230,13 @@ class OrtModel:
         return _run_frames(session, feed, per_frame)
 
 
-    def run_refine(self, x0, dist, pmask, damping, ori, ori_damping, scale, iters: int, mean=None):
+    def run_refine(self, x0, dist, pmask, damping, ori, ori_damping, scale, iters: int, mean=None, max_step=None):
         """``iters`` iterations of the output refinement's graph (:func:`udp_edge.map_guidance.refine`) on the
         sampled poses ``x0 (N,147)``: ``dist/pmask (N,15)`` in PAIRS order, ``damping (15,)`` σ_d²/σ²,
         ``ori (N,6,3,3)`` (NaN: missing tag), ``ori_damping (6,)`` σ_o²/σ², ``scale (N,)``, the prior's mean
-        ``mean (N,72)`` (None: 0) -> the refined poses ``(N,147)`` (float64; translation as given) and their
-        total correction ``(N,72)`` (:func:`~udp_edge.map_guidance.refine`'s ``x``)."""
+        ``mean (N,72)`` (None: 0), the trust region ``max_step`` (rad per iteration; None: none) -> the refined
+        poses ``(N,147)`` (float64; translation as given) and their total correction ``(N,72)``
+        (:func:`~udp_edge.map_guidance.refine`'s ``x``)."""
         N = len(x0)
         ok = np.all(np.isfinite(ori), (-1, -2))
         cols = self.refine_cols
@@ -244,7 +246,8 @@ class OrtModel:
                 "damping": np.broadcast_to(damping, pmask.shape).astype(np.float32),
                 "ori": np.where(ok[..., None, None], ori, np.eye(3)).astype(np.float32), "omask": ok.astype(np.float32),
                 "ori_damping": np.broadcast_to(ori_damping, ok.shape[-1:]).astype(np.float32),
-                "scale": np.asarray(scale, np.float32)}
+                "scale": np.asarray(scale, np.float32),
+                "max_step": np.array([NO_STEP_LIMIT if max_step is None else max_step], np.float32)}
         x = feed["x0"]
         for _ in range(int(iters)):
             x, feed["xc"] = self.refiner.run(None, feed)

@@ -39,7 +39,7 @@ from .skeleton import Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
-from .map_guidance import MAX_REFINE_ITERS, combined_prior, map_step, refine
+from .map_guidance import MAX_REFINE_ITERS, REFINE_MAX_STEP_DEG, combined_prior, map_step, refine
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -105,7 +105,8 @@ class Poser:
                  fps: float = 60.0, smoothing: str | None = None, fused: bool = True, uwb_noise=None,
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
                  ori_prior_deg: float | None = None, refine_iters: int | None = None, refine_temporal_deg=None,
-                 refine_prior_deg: float | None = None, sampler_guidance: str | None = None):
+                 refine_prior_deg: float | None = None, sampler_guidance: str | None = None,
+                 refine_max_step_deg=None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -161,6 +162,17 @@ class Poser:
         if isinstance(rp, bool) or not isinstance(rp, (int, float, np.number)) or not (np.isfinite(rp) and rp > 0):
             raise ValueError(f"refine_prior_deg: expected degrees > 0, got {refine_prior_deg!r}")
         self.refine_prior = float(np.deg2rad(rp))
+        # The refinement's trust region (map_guidance.step_scale): no joint's correction changes by more than
+        # this per iteration, where the linearisation holds. Without it a frame far off its tags (a segment
+        # start after a fast turn) took a 136° step into a wrong pose that the stream's memory then kept
+        # (MODEL_CARD.md). The manifest's guidance.refine_max_step_deg, else REFINE_MAX_STEP_DEG; 'off': none.
+        ms = g.get("refine_max_step_deg", REFINE_MAX_STEP_DEG) if refine_max_step_deg is None else refine_max_step_deg
+        if isinstance(ms, str) and ms == "off":
+            self.refine_max_step = None
+        elif isinstance(ms, bool) or not isinstance(ms, (int, float, np.number)) or not (np.isfinite(ms) and ms > 0):
+            raise ValueError(f"refine_max_step_deg: expected degrees > 0 or 'off', got {refine_max_step_deg!r}")
+        else:
+            self.refine_max_step = float(np.deg2rad(ms))
         # Where the orientations enter: 'map' (the sampler's guided steps take the MAP step over distances and
         # orientations, and the refinement after), or 'distance' (the sampler's steps pull toward the distances
         # only, the cheaper graph; the orientations enter through the refinement alone).
@@ -218,7 +230,7 @@ class Poser:
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
              frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None,
              refine_iters: int | None = None, refine_temporal_deg=None, refine_prior_deg: float | None = None,
-             sampler_guidance: str | None = None) -> "Poser":
+             sampler_guidance: str | None = None, refine_max_step_deg=None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -272,13 +284,17 @@ class Poser:
         ``'map'`` (distances and orientations, then the refinement) or ``'distance'`` (distances only, the
         cheaper fused graph; the orientations then enter through the refinement alone). None: the manifest's
         ``guidance.sampler_guidance``, else ``'map'``.
+        ``refine_max_step_deg``: the refinement's trust region, the most any joint's correction may change in
+        one iteration (degrees; None: the manifest's ``guidance.refine_max_step_deg``, else
+        :data:`~udp_edge.map_guidance.REFINE_MAX_STEP_DEG`; ``'off'``: no limit).
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
                    scale=scale, gap_s=gap_s, fps=fps, smoothing=smoothing, fused=fused, uwb_noise=uwb_noise,
                    prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
                    ori_prior_deg=ori_prior_deg, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
-                   refine_prior_deg=refine_prior_deg, sampler_guidance=sampler_guidance)
+                   refine_prior_deg=refine_prior_deg, sampler_guidance=sampler_guidance,
+                   refine_max_step_deg=refine_max_step_deg)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -650,13 +666,13 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
 
         def one(rows, prev):
             x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, np.full(len(rows), p0.scale),
-                                          p0.refine_iters, None if prev is None else w * prev)
+                                          p0.refine_iters, None if prev is None else w * prev, p0.refine_max_step)
             return vector_to_motion(x)[0], corr
     else:
         def one(rows, prev):
             return refine(local[rows], trans[rows], dist[rows], m[rows], ori[rows], p0._pair_sigma, sigma_o, p0.refine_prior,
                           p0.refine_iters, p0.skeleton.offsets, p0.placement, prev=prev, sigma_t=p0.refine_sigma_t,
-                          return_correction=True)
+                          return_correction=True, max_step=p0.refine_max_step)
     if p0.refine_sigma_t is None:
         return one(np.arange(len(X)), None)[0]
     out = np.empty_like(local)

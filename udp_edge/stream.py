@@ -358,8 +358,8 @@ class StreamConfig(TagInput):
     needs ``overwrite`` or ``append``). Model: ``model`` (None: packaged), ``steps``, ``guidance``,
     ``uwb_noise``, ``ori_noise`` (orientation-aware guidance, degrees), ``refine_iters`` (the output's MAP
     refinement; None: the model's), ``refine_temporal_deg`` (its prior on the stream's previous correction),
-    ``refine_prior_deg`` (its prior around the sampled pose), ``sampler_guidance`` (``'map'`` / ``'distance'``:
-    what the sampler's guided steps pull toward),
+    ``refine_prior_deg`` (its prior around the sampled pose), ``refine_max_step_deg`` (its trust region per
+    iteration), ``sampler_guidance`` (``'map'`` / ``'distance'``: what the sampler's guided steps pull toward),
     ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
     Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT`` and from the
     live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). VR headset anchoring from a VMC
@@ -387,6 +387,7 @@ class StreamConfig(TagInput):
     refine_temporal_deg: float | None = None  # the refinement's prior on the previous one (0: off); None: the model's
     refine_prior_deg: float | None = None  # the refinement's prior around the sampled pose; None: the model's
     sampler_guidance: str | None = None  # 'map' / 'distance': what the sampler's guided steps pull toward; None: the model's
+    refine_max_step_deg: float | str | None = None  # the refinement's trust region per iteration ('off': none); None: the model's
     smoothing: str | None = None
     calibration: str | None = None
     reset_pose: str = "tpose"
@@ -553,7 +554,7 @@ def _load_people(configs: list) -> list:
 
     c0 = configs[0]
     shared = ("model", "steps", "guidance", "smoothing", "uwb_noise", "ori_noise", "refine_iters", "refine_temporal_deg",
-              "refine_prior_deg", "sampler_guidance")
+              "refine_prior_deg", "sampler_guidance", "refine_max_step_deg")
     for c in configs[1:]:
         for k in shared:
             if getattr(c, k) != getattr(c0, k):
@@ -570,13 +571,14 @@ def _load_people(configs: list) -> list:
             streams.append(Poser.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing,
                                       uwb_noise=c.uwb_noise, calibration=live_cal, ori_noise=c.ori_noise,
                                       refine_iters=c.refine_iters, refine_temporal_deg=c.refine_temporal_deg,
-                                      refine_prior_deg=c.refine_prior_deg, sampler_guidance=c.sampler_guidance))
+                                      refine_prior_deg=c.refine_prior_deg, sampler_guidance=c.sampler_guidance,
+                                      refine_max_step_deg=c.refine_max_step_deg))
             continue
         if model is None:
             model = PoseModel.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing, uwb_noise=c.uwb_noise,
                                    ori_noise=c.ori_noise, refine_iters=c.refine_iters,
                                    refine_temporal_deg=c.refine_temporal_deg, refine_prior_deg=c.refine_prior_deg,
-                                   sampler_guidance=c.sampler_guidance)
+                                   sampler_guidance=c.sampler_guidance, refine_max_step_deg=c.refine_max_step_deg)
         s = model.create_stream(seed=0, scale=cal.scale if cal else None)
         s.calibration = live_cal
         streams.append(s)
