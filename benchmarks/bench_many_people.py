@@ -31,11 +31,13 @@ def main() -> int:
     ap.add_argument("--model", default=None)
     ap.add_argument("--ori-noise", type=_ori_noise_arg, default=None, metavar="DEG|D1,..,D6|off",
                     help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
+    ap.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
+                    help="what the sampler's guided steps pull toward (default: the model's)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
     tags = [synthesize(m, noise="uip", seed=k) for k in range(a.people)]
-    model = PoseModel.load(a.model, ori_noise=a.ori_noise)
+    model = PoseModel.load(a.model, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance)
     ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
             "separate": [model.create_stream(seed=k) for k in range(a.people)]}
     ticks = {w: [] for w in ways}
@@ -63,7 +65,8 @@ def main() -> int:
         ticks[w].append(block)
     res = {"command": "taskset -c 0,1 python benchmarks/bench_many_people.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people, "ticks_per_way": 60 * n_blocks,
-           "ori_noise_deg": None if ways["push_many"][0].ori_noise is None else np.degrees(ways["push_many"][0].ori_noise).round(3).tolist()}
+           "ori_noise_deg": None if ways["push_many"][0].ori_noise is None else np.degrees(ways["push_many"][0].ori_noise).round(3).tolist(),
+           "sampler_guidance": ways["push_many"][0].sampler_guidance}
     for w, blocks in ticks.items():
         arr = np.array(blocks)
         p50 = np.median(arr, 1)

@@ -42,12 +42,11 @@ WARMUP = 5  # first frames of each streaming pass left out of its statistics
 
 
 def _stream_poser(model_dir, steps=5, sampler="ddim", guided=True, threads=2, fused=True, precision="int8",
-                  frame_threads=1, prefetch=True, ori_noise=None, refine_iters=None, refine_temporal_deg=None,
-                  refine_prior_deg=None):
+                  frame_threads=1, prefetch=True, ori_noise=None, **settings):
+    """A streaming Poser; ``settings``: Poser.load's other guidance settings (refine_*, sampler_guidance)."""
     return Poser.load(model_dir, steps=steps, sampler=sampler, guidance=None if guided else 0.0, threads=threads,
                       fused=fused, precision=precision, frame_threads=min(frame_threads, threads), prefetch=prefetch,
-                      ori_noise=ori_noise, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
-                      refine_prior_deg=refine_prior_deg)
+                      ori_noise=ori_noise, **settings)
 
 
 class Pass(np.ndarray):
@@ -168,7 +167,11 @@ SIDE_BY_SIDE = {"ddim5_guided": {}, "ddim5_guided_1thread": {"threads": 1},
                 # the per-step loop
                 "ddim5_guided_unrefined": {"refine_iters": 0},
                 "ddim5_guided_frame_by_frame": {"refine_iters": 2, "refine_temporal_deg": "off", "refine_prior_deg": 10.0},
-                "ddim5_guided_distances": {"ori_noise": "off"}, "ddim5_guided_map_loop": {"ori_noise": 3.0, "fused": False}}
+                "ddim5_guided_distances": {"ori_noise": "off"}, "ddim5_guided_map_loop": {"ori_noise": 3.0, "fused": False},
+                # the orientations through the refinement alone (the distances-only sampler graph), and the
+                # refinement without its trust region
+                "ddim5_guided_distance_sampler": {"sampler_guidance": "distance"},
+                "ddim5_guided_no_trust_region": {"refine_max_step_deg": "off"}}
 
 
 def offline(model_dir, seq, steps, sampler, guided, repeats=3, fused=True, precision="int8"):

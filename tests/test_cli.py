@@ -88,7 +88,8 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
             f"argument --refine: expected a whole number of iterations 0..10, got '{bad}'"), r.stderr
     for opt, bad, want in (("--refine-temporal", "-2", "expected degrees >= 0 or 'off'"),
                            ("--refine-temporal", "soon", "expected degrees >= 0 or 'off'"),
-                           ("--refine-prior", "0", "expected degrees > 0")):
+                           ("--refine-prior", "0", "expected degrees > 0"),
+                           ("--refine-max-step", "-5", "expected degrees > 0")):
         r = cli("evaluate", clip, opt, bad)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].endswith(
             f"argument {opt}: {want}, got '{bad}'"), r.stderr
@@ -96,6 +97,16 @@ def test_evaluate_realistic_sensor_noise(tmp_path):
     r = cli("evaluate", clip, "--ori-noise", "3,3,3,3,1,2", "--refine-temporal", "off", "--refine-prior", "10", "--json", str(jt))
     assert r.returncode == 0, r.stderr[-2000:]
     assert [json.loads(jt.read_text())["settings"][k] for k in ("refine_temporal_deg", "refine_prior_deg")] == [None, 10.0]
+    # the trust region and where the orientations enter: the manifest's by default, the flags' when given
+    assert (per_tag["settings"]["refine_max_step_deg"], per_tag["settings"]["sampler_guidance"]) == (20.0, "map")
+    jm = tmp_path / "distance_sampler.json"
+    r = cli("evaluate", clip, "--refine-max-step", "off", "--sampler-guidance", "distance", "--json", str(jm))
+    assert r.returncode == 0, r.stderr[-2000:]
+    other = json.loads(jm.read_text())
+    assert (other["settings"]["refine_max_step_deg"], other["settings"]["sampler_guidance"]) == (None, "distance")
+    assert other["overall"]["JPE_cm"] != per_tag["overall"]["JPE_cm"]
+    r = cli("evaluate", clip, "--sampler-guidance", "both")
+    assert r.returncode == 2 and "argument --sampler-guidance: invalid choice: 'both'" in r.stderr.strip().splitlines()[-1]
 
 
 def test_evaluate_keeps_clips_that_share_a_file_name(tiny_run, tmp_path):
