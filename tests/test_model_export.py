@@ -620,3 +620,42 @@ def test_pack_matmul_nbits_round_trip_and_onnxruntime_kernel(rng, K):
     y = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})[0]
     ref = x @ deq
     assert np.abs(y - ref).max() <= 2e-2 * np.abs(ref).max()
+
+
+def test_recover_reads_the_checkpoint_back_from_the_graphs(tiny_run, posed_models, tmp_path):
+    """export.recover: the weights read back from an exported model's float32 graphs are the trained ones, bit
+    for bit (the tiny run's and a posed model's), and a re-export of them writes the same graphs; one-line
+    errors for a folder that is no model and a model that lacks a graph."""
+    import hashlib
+    import shutil
+
+    from export.onnx import export_model, load_run
+    from export.recover import check, recover
+
+    model, manifest = recover(tiny_run["model_dir"])
+    want = tiny_run["model"].state_dict()
+    assert set(model.state_dict()) == set(want)
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, want[k]), k
+    assert check(model, tiny_run["model_dir"]) < 1e-5
+    assert check(recover(posed_models["fp32"].model_dir)[0], posed_models["fp32"].model_dir) < 1e-5
+    r = subprocess.run([sys.executable, "-m", "export.recover", str(tiny_run["model_dir"]), "--out", str(tmp_path / "run")],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0 and "recovered from" in r.stdout, r.stderr
+    again, _ = load_run(tmp_path / "run")
+    export_model(again, tmp_path / "model", {"test": True}, lstm_weights="fp32", ori_noise=None)
+    for g in ("denoiser.onnx", "denoiser_prefix.onnx", "rotation_estimator.onnx", "sampler_ddim5.onnx"):
+        a, b = ((d / g).read_bytes() for d in (tiny_run["model_dir"], tmp_path / "model"))
+        assert hashlib.sha256(a).digest() == hashlib.sha256(b).digest(), g
+    r = subprocess.run([sys.executable, "-m", "export.recover", str(tmp_path), "--out", str(tmp_path / "x")], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"error: {tmp_path}: no manifest.json (expected an exported model folder)"], r.stderr
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_run["model_dir"], broken)
+    (broken / "denoiser_prefix.onnx").unlink()
+    r = subprocess.run([sys.executable, "-m", "export.recover", str(broken), "--out", str(tmp_path / "y")], cwd=ROOT,
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"error: {broken / 'denoiser_prefix.onnx'}: missing (recovering needs the float32 graphs of an exported model)"]
+    assert not (tmp_path / "y").exists()
