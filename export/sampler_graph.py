@@ -226,7 +226,6 @@ class MapCorrection(nn.Module):
         for s, js in enumerate(placement.joints):
             for i, j in enumerate(order):
                 anc[s, i] = float(j in chain(js))
-        self.register_buffer("anc", anc[None, :, :, None, None], persistent=False)
         spread = torch.zeros(J * 3, 72)  # chain-joint corrections -> all 24 joints' (3 each)
         for i, j in enumerate(order):
             spread[3 * i:3 * i + 3, 3 * j:3 * j + 3] = torch.eye(3)
@@ -234,14 +233,38 @@ class MapCorrection(nn.Module):
         self.register_buffer("pad_pairs", torch.eye(len(PAIRS), len(PAIRS) + 18), persistent=False)  # (15, 33)
         self.register_buffer("pad_tags", torch.cat([torch.zeros(6, len(PAIRS)), torch.eye(6).repeat_interleave(3, 1)], 1),
                              persistent=False)  # (6, 33): each tag's damping on its three rows
+        # Batched 3 × 3 products as (x @ A) * (y @ B) @ S with constant tables (the DistanceJacobian's way):
+        # onnxruntime runs a batched MatMul as one tiny GEMM per matrix, 384 of them for the orientation rows.
+        # M (…, 16) holds Gᵀ row-major in its top-left: Gᵀ[r, c] at (r, c) of a 4 × 4, G[m, k] at (k, m).
+        self._table("gw", _expand((4, 4), (3, 3), lambda a, b: (a, b)), _expand((3,), (3, 3), lambda a, b: (b,)),
+                    _reduce((3, 3), (3,), lambda a, b: (a,)))  # Gᵀ w
+        self._table("rel", _expand((3, 3), (3, 3, 3), lambda i, k, m: (m, i)), _expand((4, 4), (3, 3, 3), lambda i, k, m: (k, m)),
+                    _reduce((3, 3, 3), (3, 3), lambda i, k, m: (i, k)) @ VEE_TRACE)  # R_measᵀ G, straight to [vee, trace]
+        self._table("jg", _expand((3, 3), (3, 3, 3), lambda a, b, m: (a, m)), _expand((4, 4), (3, 3, 3), lambda a, b, m: (m, b)),
+                    _reduce((3, 3, 3), (3, 3), lambda a, b, m: (a, b)))  # J_r⁻¹ G_sᵀ
+        self._table("rot", _expand((3, 3), (3, 2, 3), lambda i, k, m: (i, m)), _expand((3, 3), (3, 2, 3), lambda i, k, m: (m, k)),
+                    _reduce((3, 2, 3), (6,), lambda i, k, m: (3 * k + i,)))  # the first two columns of R exp([δ]×)
+        # every chain joint's G_k side by side, (3, J·3): the right factor of all (tag, joint) blocks J_r⁻¹ G_sᵀ G_k
+        self.g_cols = [int(np.ravel_multi_index((k, c, b), (J, 4, 4))) for b, k, c in np.ndindex(3, J, 3)]  # of M (N, J·16)
+        self.register_buffer("anc_rows", anc.repeat_interleave(3, 0).repeat_interleave(3, 1),
+                             persistent=False)  # (18, J·3): tag s's rows, joint k's columns
+        self.register_buffer("tag_rows", torch.eye(6).repeat_interleave(3, 1), persistent=False)  # (6, 18)
+
+    def _table(self, name, a, b, s):
+        for k, t in zip("abs", (a, b, s)):
+            self.register_buffer(f"{name}_{k}", t.contiguous(), persistent=False)
+
+    def _product(self, name, x, y):
+        """The constant-table product ``name`` of flattened operands ``x (..., ·)`` and ``y (..., ·)``."""
+        return ((x @ getattr(self, f"{name}_a")) * (y @ getattr(self, f"{name}_b"))) @ getattr(self, f"{name}_s")
 
     # Written for a lean graph (each onnxruntime node costs ~0.3 µs and three guided steps run per frame):
     # cross-product matrices and the vee map as one MatMul with the SKEW table, [v]×² as v vᵀ − |v|² I.
 
     @staticmethod
-    def _log(R):
-        """Rotation vectors ``(..., 3)`` of ``R (..., 3, 3)`` (angles below 180°)."""
-        vt = R.reshape(R.shape[:-2] + (9,)) @ VEE_TRACE  # (..., 4): vee((R − Rᵀ)/2), trace
+    def _log(vt):
+        """Rotation vectors ``(..., 3)`` of the rotations whose ``[vee((R − Rᵀ)/2), trace R]`` is ``vt (..., 4)``
+        (``R (9,) @ VEE_TRACE``; angles below 180°)."""
         v, tr = vt[..., :3], vt[..., 3:]
         s = v.norm(dim=-1, keepdim=True)
         th = torch.atan2(s, 0.5 * (tr - 1.0))
@@ -289,19 +312,18 @@ class MapCorrection(nn.Module):
         their Jacobian ``Jm (N, 33, J·3)`` over the chain joints' corrections (inputs as :meth:`forward`'s)."""
         jac = self.jac
         J, E = len(jac.order), len(PAIRS)
-        _, M, ps, dh, u, w = jac.chain_pose(flat)
-        Gt = M.reshape(-1, J, 4, 4)[..., :3, :3]  # Gᵀ of the chain joints
+        _, M, ps, dh, u, w = jac.chain_pose(flat)  # M (N, J, 16): Gᵀ of the chain joints in its top-left
         sm = (scale[:, None, None] * pmask).reshape(-1, E)
         rd = dh * sm - dist.reshape(-1, E) * pmask.reshape(-1, E)
-        Jdc = (Gt[:, jac.c_joint] @ w[..., None])[..., 0]  # (N, P, 3): G_kᵀ (r × u)
+        Jdc = self._product("gw", M[:, jac.c_joint], w)  # (N, P, 3): G_kᵀ (r × u)
         Jd = torch.cat([Jdc, Jdc[:, :1] * 0.0], 1)[:, jac.dense_index].reshape(-1, E, J * 3) * sm[..., None]
-        Gs_t = Gt[:, jac.sensor_pos]  # (N, 6, 3, 3) G_sᵀ
+        Ms = M[:, jac.sensor_pos]  # (N, 6, 16)
         om = omask.reshape(-1, 6)
-        meas = ori.reshape(-1, 6, 3, 3)
-        ro = self._log(meas.transpose(-1, -2) @ Gs_t.transpose(-1, -2)) * om[..., None]  # (N, 6, 3)
-        Jr = self._inv_right_jacobian(ro)
-        Jo = (Jr @ Gs_t)[:, :, None] @ Gt.transpose(-1, -2)[:, None]  # (N, 6, J, 3, 3): J_r⁻¹ G_sᵀ G_k
-        Jo = (Jo * self.anc * om[:, :, None, None, None]).transpose(2, 3).reshape(-1, 18, J * 3)
+        ro = self._log(self._product("rel", ori.reshape(-1, 6, 9), Ms)) * om[..., None]  # (N, 6, 3): log(R_measᵀ G_s)
+        Jr = self._inv_right_jacobian(ro).reshape(-1, 6, 9)
+        # (N, 18, J·3), rows (tag, axis), columns (joint, axis): J_r⁻¹ G_sᵀ G_k, one (18 × 3)(3 × J·3) product per pose
+        Jo = self._product("jg", Jr, Ms).reshape(-1, 18, 3) @ M.reshape(-1, J * 16)[:, self.g_cols].reshape(-1, 3, J * 3)
+        Jo = Jo * self.anc_rows * (om @ self.tag_rows)[..., None]
         return torch.cat([Jd, Jo], 1), torch.cat([rd, ro.reshape(-1, 18)], 1)  # (N, 33, J·3), (N, 33)
 
     @staticmethod
@@ -314,8 +336,8 @@ class MapCorrection(nn.Module):
     def rotate(self, flat, delta):
         """``flat (N, 147)`` with every joint's rotation ``R ← R exp([δ]×)`` for ``delta (N, 72)``, its 6D
         re-orthonormalised, the translation untouched."""
-        R = rotation_6d_to_matrix(flat[:, :144].reshape(-1, 24, 6)) @ self._exp(delta.reshape(-1, 24, 3))
-        d6 = torch.cat([R[..., :, 0], R[..., :, 1]], -1).reshape(-1, 144)
+        R = rotation_6d_to_matrix(flat[:, :144].reshape(-1, 24, 6)).reshape(-1, 24, 9)
+        d6 = self._product("rot", R, self._exp(delta.reshape(-1, 24, 3)).reshape(-1, 24, 9)).reshape(-1, 144)
         return torch.cat([d6, flat[:, 144:]], -1)
 
 
