@@ -2,9 +2,10 @@
 against the same streams pushed one after another, at a live 60 Hz pace, on the packaged model.
 
     taskset -c 0,1 python benchmarks/bench_many_people.py --people 4 --seconds 20 --json docs/bench/many_people.json
+    ... --baseline OLD_MODEL_DIR      # also push_many on another export (e.g. the previous graphs), interleaved
 
-The two ways alternate in blocks of one second (interleaved: the shared VM's slow phases hit both), each
-tick is timed as a whole (all people's frames in, all poses out); medians and p99 with min/max over blocks.
+The ways alternate in blocks of one second (interleaved: the shared VM's slow phases hit all), each tick is
+timed as a whole (all people's frames in, all poses out); medians and p99 with min/max over blocks.
 """
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ def main() -> int:
                     help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
     ap.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
                     help="what the sampler's guided steps pull toward (default: the model's)")
+    ap.add_argument("--baseline", default=None, metavar="MODEL_DIR",
+                    help="a third way: push_many on this model folder (same settings), to compare two exports side by side")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
@@ -40,12 +43,17 @@ def main() -> int:
     model = PoseModel.load(a.model, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance)
     ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
             "separate": [model.create_stream(seed=k) for k in range(a.people)]}
+    models = {"push_many": model, "separate": model}
+    if a.baseline:
+        models["push_many_baseline"] = PoseModel.load(a.baseline, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance)
+        ways["push_many_baseline"] = [models["push_many_baseline"].create_stream(seed=k) for k in range(a.people)]
+    order = list(ways)
     ticks = {w: [] for w in ways}
     T = len(tags[0].acc)
     n_blocks = int(a.seconds)
     frame = {w: 0 for w in ways}
-    for b in range(2 * n_blocks):
-        w = "push_many" if b % 2 == 0 else "separate"
+    for b in range(len(order) * n_blocks):
+        w = order[b % len(order)]
         streams = ways[w]
         block = []
         start = time.perf_counter()
@@ -55,8 +63,8 @@ def main() -> int:
             t = frame[w] / 60
             frames = [SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i], t) for s in tags]
             t0 = time.perf_counter()
-            if w == "push_many":
-                model.push_many(streams, frames)
+            if w != "separate":
+                models[w].push_many(streams, frames)
             else:
                 for s, f in zip(streams, frames):
                     s.push(f)
@@ -76,6 +84,10 @@ def main() -> int:
                   "block_p99_min_max": [round(float(p99.min()), 3), round(float(p99.max()), 3)]}
     res["ratio_p50"] = round(res["push_many"]["p50_ms"] / res["separate"]["p50_ms"], 3)
     res["ratio_p99"] = round(res["push_many"]["p99_ms"] / res["separate"]["p99_ms"], 3)
+    if a.baseline:
+        res["baseline"] = a.baseline
+        for q in ("p50", "p99"):
+            res[f"vs_baseline_{q}"] = round(res["push_many"][f"{q}_ms"] / res["push_many_baseline"][f"{q}_ms"], 3)
     print(json.dumps(res, indent=1))
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
