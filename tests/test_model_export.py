@@ -659,3 +659,26 @@ def test_recover_reads_the_checkpoint_back_from_the_graphs(tiny_run, posed_model
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"error: {broken / 'denoiser_prefix.onnx'}: missing (recovering needs the float32 graphs of an exported model)"]
     assert not (tmp_path / "y").exists()
+
+
+def test_bench_graph_ab_times_two_exports_of_a_graph_and_names_a_missing_one(posed_models, tmp_path):
+    """benchmarks/bench_graph_ab.py on the posed model's float32 and int8 exports: their refinement graphs (no
+    weights, so the same graph) give equal outputs, every batch row has its timings and its ratio; a folder
+    without the graph is one error line."""
+    int8, fp32 = posed_models["int8"].model_dir, posed_models["fp32"].model_dir
+    out = tmp_path / "ab.json"
+    r = subprocess.run([sys.executable, "benchmarks/bench_graph_ab.py", str(fp32), str(int8), "--graphs", "map_refine.onnx",
+                        "--batch", "1,3", "--rounds", "2", "--calls", "3", "--json", str(out)], cwd=ROOT, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    rows = res["graphs"]["map_refine.onnx"]
+    assert [x["batch"] for x in rows] == [1, 3]
+    for x in rows:  # the refinement graph has no weights: both exports write the same one
+        assert x["max_output_diff"] == 0.0
+        for k in "AB":
+            assert 0 < x[k]["min_ms"] <= x[k]["median_ms"] <= x[k]["max_ms"]
+        assert x["B_over_A"] == pytest.approx(x["B"]["median_ms"] / x["A"]["median_ms"], abs=1e-3)
+    r = subprocess.run([sys.executable, "benchmarks/bench_graph_ab.py", str(fp32), str(tmp_path), "--graphs", "map_refine.onnx"],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [f"bench_graph_ab: {tmp_path / 'map_refine.onnx'}: missing"]
