@@ -1,7 +1,6 @@
 """Live sessions as users run them: a live UDP recording replayed, signals sent to a real process, an unplugged
 pty, UDP floods on loopback, two suits on one port, impossible readings, bad arguments (issue #16)."""
 import json
-import os
 import signal
 import socket
 import subprocess

@@ -6,7 +6,7 @@ import struct
 import pytest
 
 from firmware_protocol import codec as c
-from firmware_protocol.vectors import REJECTED, VECTORS
+from firmware_protocol.vectors import VECTORS
 
 
 def _ints(p) -> list[int]:

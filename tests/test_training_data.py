@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import MOCAP, ROOT
-from export.data import (Batch, UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, in_subset, is_validation,
+from export.data import (UNSEEN_CATEGORIES, UNSEEN_SOURCES, WindowSampler, in_subset, is_validation,
                          motion_category, read_index, take_key, time_warped)
 from udp_edge.rotations import rotation_6d_to_matrix
 

@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .assembler import FrameAssembler
 from .bvh import write_bvh
 from .ingest import Ingest, ReplaySource
 from .jsonio import dumps_json
