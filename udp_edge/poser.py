@@ -31,11 +31,11 @@ import numpy as np
 
 from .diffusion import (ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_damping,
                         guidance_gradient)
-from .features import MOTION_DIM, condition, estimator_input, imu_features, vector_to_motion
+from .features import MOTION_DIM, TRANS_DIMS, condition, estimator_input, imu_features, vector_to_motion
 from .layout import LayoutState, forward_fill, spatial_layout, spatial_layout_frames
 from .model import OrtModel
 from .pose import Pose, PoseSequence, Quality, pose_sequence
-from .skeleton import Skeleton
+from .skeleton import NUM_JOINTS, Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
@@ -610,7 +610,10 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     p0 = posers[0]
     S = xs[0].shape[0]
     X = np.concatenate(xs)  # (B·S, 147)
-    local, trans = vector_to_motion(X)
+    if p0.refine_iters and p0._refiner is not None:  # the graph refines from X: the sampled rotations are not needed
+        local, trans = None, X[..., TRANS_DIMS]
+    else:
+        local, trans = vector_to_motion(X)
     for b, p in enumerate(posers):
         trans[b * S:(b + 1) * S] -= _seam(p._st, trans[b * S:(b + 1) * S], p.H)
     trans = trans + np.repeat(np.stack([p._st.origin for p in posers]), S, 0)
@@ -651,7 +654,8 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
 
 
 def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.ndarray:
-    """The refined local rotations ``(B·S, 24, 3, 3)`` of the streams' sampled poses ``X (B·S, 147)``
+    """The refined local rotations ``(B·S, 24, 3, 3)`` of the streams' sampled poses ``X (B·S, 147)`` (``local``,
+    their rotations, is read by the numpy refinement only: None where the model's graph refines)
     (:func:`udp_edge.map_guidance.refine`, in the model's graph where it ships one): all frames at once,
     or with ``refine_temporal_deg`` frame after frame, each prior centred on the stream's previous
     correction (the streams of a frame in one call)."""
@@ -675,7 +679,7 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
                           return_correction=True, max_step=p0.refine_max_step)
     if p0.refine_sigma_t is None:
         return one(np.arange(len(X)), None)[0]
-    out = np.empty_like(local)
+    out = np.empty((len(X), NUM_JOINTS, 3, 3))
     for f in range(S):  # sequential by nature: each frame's prior is the previous frame's correction
         rows = np.arange(B) * S + f
         prev = np.stack([np.zeros(72) if p._st.refine_x is None else p._st.refine_x for p in posers])
@@ -705,8 +709,10 @@ def _seam(st: _Stream, trans: np.ndarray, blend: int) -> np.ndarray:
             st.seam = trans[0] - (2 * last - before - st.origin)
     if st.seam is None:
         return np.zeros((S, 3))
-    fade = np.clip(1.0 - (st.n + np.arange(S)) / blend, 0.0, 1.0)
-    return np.stack([np.full(S, st.seam[0]), st.seam[1] * fade, np.full(S, st.seam[2])], -1)
+    out = np.empty((S, 3))
+    out[:] = st.seam
+    out[:, 1] *= np.clip(1.0 - (st.n + np.arange(S)) / blend, 0.0, 1.0)
+    return out
 
 
 def _join(states: list, axis: int) -> np.ndarray:
@@ -718,7 +724,8 @@ def _split(batch: np.ndarray, axis: int) -> list:
     """One call's batched LSTM state -> each stream's own (batch 1 along ``axis``, contiguous)."""
     if batch.shape[axis] == 1:  # streaming: onnxruntime's output is a fresh array already
         return [batch]
-    return [np.ascontiguousarray(np.take(batch, [j], axis)) for j in range(batch.shape[axis])]
+    lead = (slice(None),) * axis
+    return [np.ascontiguousarray(batch[lead + (slice(j, j + 1),)]) for j in range(batch.shape[axis])]
 
 
 def _sampler_args(posers: list, chunks: list) -> tuple:
