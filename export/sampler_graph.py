@@ -155,6 +155,18 @@ class DistanceJacobian(nn.Module):
     def _cross(self, x, y):
         return ((x @ self.cross_x) * (y @ self.cross_y)) @ self.cross_sum
 
+    def gram_schmidt(self, d6):
+        """6D rotations ``(..., 6)`` -> their columns ``c0, c1, c2`` and the parts ``|a|, |e|, c0·b`` ``(..., 1)``
+        (:func:`export.torch_math.rotation_6d_to_matrix`'s arithmetic, the cross product as constant products)."""
+        a, b = d6[..., :3], d6[..., 3:]
+        na = a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        c0 = a / na
+        cb = (c0 * b).sum(-1, keepdim=True)
+        e = b - cb * c0
+        ne = e.norm(dim=-1, keepdim=True).clamp_min(1e-8)
+        c1 = e / ne
+        return c0, c1, self._cross(c0, c1), na, ne, cb
+
     def _mm4(self, a, b):
         """Row-major 4 × 4 products of ``(..., 16)`` flattened matrices."""
         return ((a @ self.mm_a) * (b @ self.mm_b)) @ self.mm_sum
@@ -166,15 +178,7 @@ class DistanceJacobian(nn.Module):
         and ``w (N, P, 3)``: for each (joint, pair) combination, ``r × u`` with ``r`` the part of the pair's
         difference the joint moves; all at unit scale."""
         J = len(self.order)
-        d6 = (x0 @ self.sel).reshape(-1, J, 6)
-        a, b = d6[..., :3], d6[..., 3:]
-        na = a.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        c0 = a / na
-        cb = (c0 * b).sum(-1, keepdim=True)
-        e = b - cb * c0
-        ne = e.norm(dim=-1, keepdim=True).clamp_min(1e-8)
-        c1 = e / ne
-        c2 = self._cross(c0, c1)
+        c0, c1, c2, na, ne, cb = self.gram_schmidt((x0 @ self.sel).reshape(-1, J, 6))
         # row-vector local transforms [[Rᵀ, 0], [offset, 1]], then products up the chains
         M = torch.cat([c0, c1, c2], -1) @ self.rot_to_m + self.last  # (N, J, 16)
         for k, idx in enumerate(self.jumps):
@@ -242,8 +246,9 @@ class MapCorrection(nn.Module):
                     _reduce((3, 3, 3), (3, 3), lambda i, k, m: (i, k)) @ VEE_TRACE)  # R_measᵀ G, straight to [vee, trace]
         self._table("jg", _expand((3, 3), (3, 3, 3), lambda a, b, m: (a, m)), _expand((4, 4), (3, 3, 3), lambda a, b, m: (m, b)),
                     _reduce((3, 3, 3), (3, 3), lambda a, b, m: (a, b)))  # J_r⁻¹ G_sᵀ
-        self._table("rot", _expand((3, 3), (3, 2, 3), lambda i, k, m: (i, m)), _expand((3, 3), (3, 2, 3), lambda i, k, m: (m, k)),
-                    _reduce((3, 2, 3), (6,), lambda i, k, m: (3 * k + i,)))  # the first two columns of R exp([δ]×)
+        # the first two columns of R exp([δ]×), R given by its columns [c0, c1, c2] (R[i, m] at 3m + i)
+        self._table("rot", _expand((3, 3), (3, 2, 3), lambda i, k, m: (m, i)), _expand((3, 3), (3, 2, 3), lambda i, k, m: (m, k)),
+                    _reduce((3, 2, 3), (6,), lambda i, k, m: (3 * k + i,)))
         # every chain joint's G_k side by side, (3, J·3): the right factor of all (tag, joint) blocks J_r⁻¹ G_sᵀ G_k
         self.g_cols = [int(np.ravel_multi_index((k, c, b), (J, 4, 4))) for b, k, c in np.ndindex(3, J, 3)]  # of M (N, J·16)
         self.register_buffer("anc_rows", anc.repeat_interleave(3, 0).repeat_interleave(3, 1),
@@ -336,7 +341,7 @@ class MapCorrection(nn.Module):
     def rotate(self, flat, delta):
         """``flat (N, 147)`` with every joint's rotation ``R ← R exp([δ]×)`` for ``delta (N, 72)``, its 6D
         re-orthonormalised, the translation untouched."""
-        R = rotation_6d_to_matrix(flat[:, :144].reshape(-1, 24, 6)).reshape(-1, 24, 9)
+        R = torch.cat(self.jac.gram_schmidt(flat[:, :144].reshape(-1, 24, 6))[:3], -1)  # (N, 24, 9): columns
         d6 = self._product("rot", R, self._exp(delta.reshape(-1, 24, 3)).reshape(-1, 24, 9)).reshape(-1, 144)
         return torch.cat([d6, flat[:, 144:]], -1)
 

@@ -118,6 +118,7 @@ def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(
     r = json.loads((tmp_path / "b.json").read_text())["edge"]
     assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_2thread_frames", "ddim5_guided_1thread_fp32",
                       "ddim5_guided_unrefined", "ddim5_guided_frame_by_frame", "ddim5_guided_distances", "ddim5_guided_map_loop", "ddim5_guided_batch16_2workers_fp32",
+                      "ddim5_guided_distance_sampler", "ddim5_guided_no_trust_region",
                       "reference_style_ddpm50_torch_b1", "ratios_vs_reference",
                       "reference_style_ddpm50_torch_b1_sensors", "ratios_vs_reference_sensors",
                       "reference_style_ddpm50_torch_b1_1thread", "ratios_vs_reference_1thread",
