@@ -356,6 +356,8 @@ class LSTMCell(nn.Module):
     def __init__(self, lstm: nn.LSTM):
         super().__init__()
         self.layers = lstm.num_layers
+        self.hidden = lstm.hidden_size  # a Python int: the gates split by constant sizes (one Split node; chunk
+        # exports a dozen shape-arithmetic nodes per layer, ~100 per sampler call)
         for l in range(self.layers):
             w = torch.cat([getattr(lstm, f"weight_ih_l{l}"), getattr(lstm, f"weight_hh_l{l}")], 1).detach()
             self.register_buffer(f"{CELL_WEIGHT}{l}", w.t().contiguous())
@@ -366,7 +368,7 @@ class LSTMCell(nn.Module):
         hs, cs = [], []
         for l in range(self.layers):
             gates = torch.cat([x, h0[l]], -1) @ getattr(self, f"{CELL_WEIGHT}{l}") + getattr(self, f"lstm_cell_b{l}")
-            i, f, g, o = gates.chunk(4, -1)
+            i, f, g, o = gates.split(self.hidden, -1)
             c = torch.sigmoid(f) * c0[l] + torch.sigmoid(i) * torch.tanh(g)
             x = torch.sigmoid(o) * torch.tanh(c)
             hs.append(x)
