@@ -257,7 +257,7 @@ def test_late_threshold_counters_and_loops():
     assert a.stats.unknown_tags == 3
 
 
-def test_two_pauses_add_up_and_the_grid_starts_late_when_frames_are_asked_late():
+def test_two_pauses_add_up_and_frames_asked_late_start_at_the_first_sample():
     a = FrameAssembler(latency_s=0.05, idle_s=0.75)
     _run(a, [i * 0.01 for i in range(11)])
     _run(a, [1.1 + i * 0.01 for i in range(11)])  # 1.0 s of silence
@@ -267,8 +267,8 @@ def test_two_pauses_add_up_and_the_grid_starts_late_when_frames_are_asked_late()
     for i in range(31):
         for k in range(6):
             b.feed(_imu(k, i * 10_000), i * 0.01)
-    first = b.frames()[0].t  # asked only now: from newest - latency, not from the first sample
-    assert first == pytest.approx(np.ceil((0.30 - 0.05) * FPS) / FPS)
+    got = b.frames()  # asked only now, 0.3 s of input in: every frame from the first sample's, none dropped
+    assert got[0].t == pytest.approx(0.0) and len(got) == int(np.floor((0.30 - 0.05) * FPS)) + 1
     c = FrameAssembler(latency_s=0.05, t0=0.1)
     assert _run(c, [i * 0.01 for i in range(31)])[0].t == pytest.approx(0.1)
 

@@ -223,9 +223,9 @@ class FrameAssembler:
         if self.next_t is None:
             if not np.isfinite(self._first_sample):
                 return out  # HELLO / STATUS only: no frame has data yet
-            # From the first sample's frame (not newest − latency, which would start frames before any data).
-            start = max(np.ceil((self.newest - self.latency_s) * self.fps),
-                        np.floor(self._first_sample * self.fps + 1e-6)) / self.fps
+            # From the first sample's frame, however late the first call: a reader held up at the start (a slow
+            # first read, a backlog in the kernel's buffer) gets every frame of its input, none dropped unseen.
+            start = np.floor(self._first_sample * self.fps + 1e-6) / self.fps
             self.next_t = start if self.t0 is None else max(self.t0, start)
         while self.next_t <= now - self.latency_s:
             out.append(self._frame(self.next_t))
