@@ -55,6 +55,13 @@ def _expand(src: tuple, dst: tuple, pick) -> torch.Tensor:
     return out
 
 
+def _const_product(x, y, a, b, s):
+    """``((x @ a) * (y @ b)) @ s``: a bilinear product of flattened operands through constant 0/1 tables (from
+    :func:`_expand` / :func:`_reduce`): three MatMuls and a Mul, where onnxruntime runs a batched MatMul of
+    small matrices as one tiny GEMM per matrix."""
+    return ((x @ a) * (y @ b)) @ s
+
+
 def _reduce(src: tuple, dst: tuple, to) -> torch.Tensor:
     """0/1 matrix ``(prod src, prod dst)`` summing each source slot into destination ``to(*src_index)``."""
     out = torch.zeros(int(np.prod(src)), int(np.prod(dst)))
@@ -153,7 +160,7 @@ class DistanceJacobian(nn.Module):
         self.pa, self.pb = [int(a) for a in PAIRS[:, 0]], [int(b) for b in PAIRS[:, 1]]
 
     def _cross(self, x, y):
-        return ((x @ self.cross_x) * (y @ self.cross_y)) @ self.cross_sum
+        return _const_product(x, y, self.cross_x, self.cross_y, self.cross_sum)
 
     def gram_schmidt(self, d6):
         """6D rotations ``(..., 6)`` -> their columns ``c0, c1, c2`` and the parts ``|a|, |e|, c0·b`` ``(..., 1)``
@@ -169,7 +176,7 @@ class DistanceJacobian(nn.Module):
 
     def _mm4(self, a, b):
         """Row-major 4 × 4 products of ``(..., 16)`` flattened matrices."""
-        return ((a @ self.mm_a) * (b @ self.mm_b)) @ self.mm_sum
+        return _const_product(a, b, self.mm_a, self.mm_b, self.mm_sum)
 
     def chain_pose(self, x0: torch.Tensor):
         """``x0 (N, 147)`` -> the chain joints' Gram–Schmidt columns and 6D parts ``(c0, c1, c2, a-norm, e-norm,
@@ -198,7 +205,7 @@ class DistanceJacobian(nn.Module):
         (c0, c1, c2, na, ne, cb), M, ps, dh, u, w = self.chain_pose(x0)
         # W_j rows (ω's coefficients of k = G_jᵀ w): [−(c0·b)/(|a||e|) c2, c2/|e|], [−c2/|a|, 0], [c1/|a|, 0]
         W = torch.cat([-cb / (na * ne) * c2, c2 / ne, -c2 / na, c1 / na], -1)  # W's non-zero entries (N, J, 12)
-        Z = ((M @ self.gw_g) * (W @ self.gw_w)) @ self.gw_sum  # G_j W_j: (N, J, 18)
+        Z = _const_product(M, W, self.gw_g, self.gw_w, self.gw_sum)  # G_j W_j: (N, J, 18)
         Jc = ((w @ self.vec_expand) * Z[:, self.c_joint]) @ self.vec_sum  # (N, P, 6)
         Jd = torch.cat([Jc, Jc[:, :1] * 0.0], 1)[:, self.dense_index].reshape(-1, E, J * 6)  # zero row for the rest
         return dh, Jd
@@ -261,7 +268,7 @@ class MapCorrection(nn.Module):
 
     def _product(self, name, x, y):
         """The constant-table product ``name`` of flattened operands ``x (..., ·)`` and ``y (..., ·)``."""
-        return ((x @ getattr(self, f"{name}_a")) * (y @ getattr(self, f"{name}_b"))) @ getattr(self, f"{name}_s")
+        return _const_product(x, y, *(getattr(self, f"{name}_{k}") for k in "abs"))
 
     # Written for a lean graph (each onnxruntime node costs ~0.3 µs and three guided steps run per frame):
     # cross-product matrices and the vee map as one MatMul with the SKEW table, [v]×² as v vᵀ − |v|² I.

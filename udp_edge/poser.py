@@ -159,7 +159,7 @@ class Poser:
         # the refinement's prior around the sampled pose: the manifest's guidance.refine_prior_deg, else the
         # sampler's (ori_prior_deg)
         rp = g.get("refine_prior_deg", prior_deg) if refine_prior_deg is None else refine_prior_deg
-        if isinstance(rp, bool) or not isinstance(rp, (int, float, np.number)) or not (np.isfinite(rp) and rp > 0):
+        if not _is_degrees(rp):
             raise ValueError(f"refine_prior_deg: expected degrees > 0, got {refine_prior_deg!r}")
         self.refine_prior = float(np.deg2rad(rp))
         # The refinement's trust region (map_guidance.step_scale): no joint's correction changes by more than
@@ -169,7 +169,7 @@ class Poser:
         ms = g.get("refine_max_step_deg", REFINE_MAX_STEP_DEG) if refine_max_step_deg is None else refine_max_step_deg
         if isinstance(ms, str) and ms == "off":
             self.refine_max_step = None
-        elif isinstance(ms, bool) or not isinstance(ms, (int, float, np.number)) or not (np.isfinite(ms) and ms > 0):
+        elif not _is_degrees(ms):
             raise ValueError(f"refine_max_step_deg: expected degrees > 0 or 'off', got {refine_max_step_deg!r}")
         else:
             self.refine_max_step = float(np.deg2rad(ms))
@@ -918,6 +918,11 @@ def _live_calibration(calibration, fps: float):
     if calibration is None or isinstance(calibration, Calibration):
         return LiveCalibration(calibration, fps=fps)
     return LiveCalibration(Calibration.load(calibration), fps=fps, path=calibration)
+
+
+def _is_degrees(v) -> bool:
+    """Whether ``v`` is an angle setting: a finite number > 0 (degrees), not a bool."""
+    return not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and bool(np.isfinite(v) and v > 0)
 
 
 def _ori_sigma(ori_noise) -> np.ndarray:
