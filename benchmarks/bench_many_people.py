@@ -36,6 +36,9 @@ def main() -> int:
                     help="what the sampler's guided steps pull toward (default: the model's)")
     ap.add_argument("--baseline", default=None, metavar="MODEL_DIR",
                     help="a third way: push_many on this model folder (same settings), to compare two exports side by side")
+    ap.add_argument("--out-of-step", action="store_true",
+                    help="people who did not start together: person k's stream first runs k/people of a segment "
+                         "alone, so their segments start on different ticks (as suits switched on one after another)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
@@ -52,6 +55,13 @@ def main() -> int:
     T = len(tags[0].acc)
     n_blocks = int(a.seconds)
     frame = {w: 0 for w in ways}
+    if a.out_of_step:  # untimed: each way's person k is k·N/people frames ahead of person 0
+        N = ways["push_many"][0].N
+        for streams in ways.values():
+            for k, (s, tg) in enumerate(zip(streams, tags)):
+                ahead = k * N // a.people
+                for i in range(ahead):  # ending just before the timed frames' first timestamp (no gap)
+                    s.push(SensorFrame(tg.acc[i], tg.ori[i], tg.dist[i], tg.mask[i], (i - ahead) / 60))
     for b in range(len(order) * n_blocks):
         w = order[b % len(order)]
         streams = ways[w]
@@ -74,14 +84,15 @@ def main() -> int:
     res = {"command": "taskset -c 0,1 python benchmarks/bench_many_people.py " + " ".join(sys.argv[1:]),
            "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people, "ticks_per_way": 60 * n_blocks,
            "ori_noise_deg": None if ways["push_many"][0].ori_noise is None else np.degrees(ways["push_many"][0].ori_noise).round(3).tolist(),
-           "sampler_guidance": ways["push_many"][0].sampler_guidance}
+           "sampler_guidance": ways["push_many"][0].sampler_guidance, "out_of_step": a.out_of_step}
     for w, blocks in ticks.items():
         arr = np.array(blocks)
         p50 = np.median(arr, 1)
         p99 = np.percentile(arr, 99, 1)
         res[w] = {"p50_ms": round(float(np.median(arr)), 3), "p99_ms": round(float(np.percentile(arr, 99)), 3),
                   "block_p50_min_max": [round(float(p50.min()), 3), round(float(p50.max()), 3)],
-                  "block_p99_min_max": [round(float(p99.min()), 3), round(float(p99.max()), 3)]}
+                  "block_p99_min_max": [round(float(p99.min()), 3), round(float(p99.max()), 3)],
+                  "max_ms": round(float(arr.max()), 3)}
     res["ratio_p50"] = round(res["push_many"]["p50_ms"] / res["separate"]["p50_ms"], 3)
     res["ratio_p99"] = round(res["push_many"]["p99_ms"] / res["separate"]["p99_ms"], 3)
     if a.baseline:

@@ -107,3 +107,81 @@ def test_push_many_with_bad_readings_and_orientation_guidance_equals_separate_st
             assert dataclasses.replace(qa, uwb_residual_m=0.0) == dataclasses.replace(qb, uwb_residual_m=0.0)
         rejected.append(poses[1].quality.rejected_readings)
     assert [i for i, r in enumerate(rejected) if r] == list(range(2, 50, 5))  # counted where it was bad
+
+
+
+@pytest.fixture(scope="module")
+def int8_estimator_dir(tiny_run, tmp_path_factory):
+    """The tiny model with the 8-bit one-frame Rotation Estimator, whose re-warm is spread over the frames."""
+    from export.onnx import export_model
+
+    d = tmp_path_factory.mktemp("int8_re")
+    export_model(tiny_run["model"], d, {"test": True}, estimator_int8_min_bytes=0, ori_noise=None)
+    return d
+
+
+@pytest.mark.parametrize("which", ["packaged", "int8_estimator"])
+def test_streams_out_of_step_and_of_other_sizes_run_in_one_call_per_graph(which, monkeypatch, people, request):
+    """Streams whose segments start and re-warm on different ticks (one joins late, one skips ticks, one
+    re-primes after a gap) and bodies of three sizes still run in one sampler call and one estimator call
+    for the frame per tick (plus one for those re-warming the 8-bit estimator), and each person's poses are
+    their own Poser's. On the packaged model (MAP sampler, refinement graph) and on one whose estimator
+    re-warms frame by frame (_advance_warm)."""
+    import udp_edge.model as model_mod
+
+    model_dir = None if which == "packaged" else request.getfixturevalue("int8_estimator_dir")
+    model = PoseModel.load(model_dir)
+    assert model.ort.estimator_per_frame == (which == "int8_estimator")
+    assert which != "packaged" or (model.ort.refiner is not None and streams_map(model))
+    scales = [1.0, 1.1, 1.0, 0.9]
+    streams = [model.create_stream(seed=k, scale=v) for k, v in enumerate(scales)]
+    alone = [Poser.load(model_dir, seed=k, scale=v) for k, v in enumerate(scales)]
+    N = streams[0].N
+    calls = []
+    real = model_mod._run_frames
+
+    def counted(session, feed, per_frame):
+        calls.append("sampler" if "x_T" in feed else "estimator" if "feat" in feed else "other")
+        return real(session, feed, per_frame)
+
+    T = len(people[0].acc)
+    starts, dj, dr, mixed_warm = [], [], [], False
+    for i in range(int(2.4 * N)):
+        frames = []
+        for k, s in enumerate(people):
+            t = i / 60 + (1.0 if k == 3 and i >= N + 7 else 0.0)  # person 3: a 1 s gap (re-primed)
+            late = k == 0 and i < N // 3  # person 0 joins late
+            frames.append(None if late or (k == 2 and i % 9 == 4) else _frame(s, i % T, t))
+        in_window = {x._st.n for x, f in zip(streams, frames) if f is not None and x._st.n >= N - x.H}
+        mixed_warm |= len(in_window) > 1
+        calls.clear()
+        monkeypatch.setattr(model_mod, "_run_frames", counted)
+        poses = model.push_many(streams, frames)
+        monkeypatch.setattr(model_mod, "_run_frames", real)
+        assert calls.count("sampler") == 1 and 1 <= calls.count("estimator") <= 2, (i, calls)
+        for k, f in enumerate(frames):
+            if f is None:
+                assert poses[k] is None
+                continue
+            w = alone[k].push(f)
+            if w.quality.segment_start:
+                starts.append((k, i))
+            dj.append(np.abs(poses[k].joints - w.joints).max())
+            dr.append(np.abs(poses[k].local_rot - w.local_rot).max())
+            assert poses[k].frame == w.frame and poses[k].quality.segment_start == w.quality.segment_start
+    # the packaged sampler's 8-bit LSTM products quantize each row's activations: a float32 rounding apart at
+    # batch 4 and batch 1 (kernels of other shapes) now and then lands a value on the other side of a
+    # quantization step, and from then on that person's poses sit ~1 mm from their lone Poser's (1.36 mm
+    # the largest seen here; the median stays at float32 rounding). The tiny model's rows are bit-equal.
+    tol = 3e-3 if which == "packaged" else 1e-4
+    assert max(dj) <= tol and max(dr) <= 5 * tol and np.median(dj) <= 1e-6, (max(dj), max(dr), np.median(dj))
+    if which == "int8_estimator":  # streams re-warmed on the same tick from different places in their windows
+        assert mixed_warm
+    # out of step: the segments started on many different ticks; the bigger body stands taller
+    assert len({i for _, i in starts}) >= 6 and sorted(k for k, i in starts if i == 0) == [1, 2, 3]
+    assert streams[1].skeleton.offsets[15, 1] > streams[2].skeleton.offsets[15, 1]
+
+
+def streams_map(model) -> bool:
+    """Whether the model's streams run the orientation-aware (MAP) fused sampler."""
+    return bool(model.create_stream()._map_sampler)

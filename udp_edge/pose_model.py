@@ -52,8 +52,11 @@ class PoseModel:
 
     def push_many(self, streams: list[Poser], frames: list[SensorFrame | None]) -> list[Pose | None]:
         """Each stream's next frame (None: that stream has none this tick) -> each one's pose, as its own
-        ``push`` would return it (the same poses, ≤ 1e-4). Streams at the same place in their segment, with
-        the same body scale, run together: one onnxruntime call per graph for all of them."""
+        ``push`` would return it: one onnxruntime call per graph for all the streams with a frame, whatever their
+        place in their segment and their body scale. The same poses to float32 rounding (≤ 1e-4 m) with
+        float32 LSTM weights; with the 8-bit ones (the packaged model) a rounding apart at batch B and batch 1
+        now and then crosses a quantization step, after which that person's poses sit about 1 mm from their
+        own ``push``'s (tests/test_pose_model.py)."""
         if len(streams) != len(frames):
             raise ValueError(f"push_many: {len(streams)} streams but {len(frames)} frames")
         for s in streams:
@@ -65,23 +68,26 @@ class PoseModel:
         for i, (s, f) in enumerate(zip(streams, frames)):
             if f is not None:
                 begun[i] = s._begin(f)
-        groups: dict[tuple, list[int]] = {}
-        for i in begun:
-            groups.setdefault((streams[i]._st.n, streams[i].scale), []).append(i)
-        for idx in groups.values():
-            group = [streams[i] for i in idx]
-            inputs = [(f.acc[None], f.ori[None], f.dist[None], None if f.mask is None else np.asarray(f.mask)[None])
-                      for f, _ in (begun[i] for i in idx)]
-            chunks = _prepare_streams(group, inputs, [np.array([begun[i][1]]) for i in idx])
-            if group[0]._fused is not None:
-                xs = _sample_streams(group, chunks)
-            else:
-                xs = [p._sample_steps(c.noise, c.cond, c.lay.dist, c.m, c.ori) for p, c in zip(group, chunks)]
-            raws = _finish_streams(group, chunks, xs)
-            if group[0].prefetch and group[0]._st.n == 0:
-                group[0]._prefetch(group)
-            for i, p, raw in zip(idx, group, raws):
-                out[i] = p._end(raw, t0, share=len(begun))
+        idx = list(begun)
+        if not idx:
+            return out
+        # Every stream with a frame runs in the one batch, wherever it is in its segment and whatever its
+        # body's size: streams that joined at different times, skipped a tick or re-primed after a gap are
+        # out of step for good, and grouping by segment place would split them into calls of one.
+        group = [streams[i] for i in idx]
+        inputs = [(f.acc[None], f.ori[None], f.dist[None], None if f.mask is None else np.asarray(f.mask)[None])
+                  for f, _ in (begun[i] for i in idx)]
+        chunks = _prepare_streams(group, inputs, [np.array([begun[i][1]]) for i in idx])
+        if group[0]._fused is not None:
+            xs = _sample_streams(group, chunks)
+        else:
+            xs = [p._sample_steps(c.noise, c.cond, c.lay.dist, c.m, c.ori) for p, c in zip(group, chunks)]
+        raws = _finish_streams(group, chunks, xs)
+        wrapped = [p for p in group if p._st.n == 0]  # their next frame starts a segment
+        if wrapped and group[0].prefetch:
+            wrapped[0]._prefetch(wrapped)
+        for i, p, raw in zip(idx, group, raws):
+            out[i] = p._end(raw, t0, share=len(begun))
         return out
 
 

@@ -621,8 +621,10 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     dist = np.concatenate([c.lay.dist for c in chunks])
     if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
         local = _refine_streams(posers, chunks, X, local, trans, dist, m)
-    seq = pose_sequence(local, trans, p0.skeleton.offsets, p0.placement)
-    sensors = seq.sensors
+    joints, sensors = np.empty((len(X), NUM_JOINTS, 3)), np.empty((len(X), NUM_SENSORS, 3))
+    for rows, p in _bodies(posers, S):
+        seq = pose_sequence(local[rows], trans[rows], p.skeleton.offsets, p.placement)
+        joints[rows], sensors[rows] = seq.joints, seq.sensors
     dh = np.linalg.norm(sensors[:, :, None] - sensors[:, None], axis=-1)
     n_valid = m.sum((1, 2))
     resid_sum = np.where(m, np.abs(dh - dist), 0.0).sum((1, 2))
@@ -646,7 +648,7 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
                     pairs_valid=(m[sl].sum((1, 2)) // 2).astype(int), tags_valid=c.tag_ok.sum(1).astype(int),
                     segment_start=c.seg_start, reprimed=reprimed, uwb_residual_m=resid_m[sl],
                     rejected_readings=c.rejected.astype(int))
-        o = PoseSequence(local[sl], trans[sl], seq.joints[sl], sensors[sl], np.asarray(c.ts, float), np.full(S, dt_ms),
+        o = PoseSequence(local[sl], trans[sl], joints[sl], sensors[sl], np.asarray(c.ts, float), np.full(S, dt_ms),
                          q, p.fps)
         o.frame = np.arange(st.frame - S, st.frame)
         out.append(o)
@@ -664,19 +666,25 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
     ori = np.concatenate([c.ori for c in chunks])
     sigma_o = 1.0 if p0.ori_noise is None else p0.ori_noise
     s2, w = combined_prior(p0.refine_prior, p0.refine_sigma_t)
+    scale = np.repeat([p.scale for p in posers], S)
     if p0._refiner is not None:
         dp, pm = np.concatenate([c.dp for c in chunks]), np.concatenate([c.pm for c in chunks])
         damp, odamp = np.square(p0._pair_sigma) / s2, np.square(sigma_o) / s2
 
         def one(rows, prev):
-            x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, np.full(len(rows), p0.scale),
+            x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, scale[rows],
                                           p0.refine_iters, None if prev is None else w * prev, p0.refine_max_step)
             return vector_to_motion(x)[0], corr
     else:
         def one(rows, prev):
-            return refine(local[rows], trans[rows], dist[rows], m[rows], ori[rows], p0._pair_sigma, sigma_o, p0.refine_prior,
-                          p0.refine_iters, p0.skeleton.offsets, p0.placement, prev=prev, sigma_t=p0.refine_sigma_t,
-                          return_correction=True, max_step=p0.refine_max_step)
+            out, corr = np.empty((len(rows), NUM_JOINTS, 3, 3)), np.empty((len(rows), 72))
+            for sub, p in _bodies([posers[r // S] for r in rows], 1):  # the numpy FK takes one body at a time
+                r = rows[sub]
+                out[sub], corr[sub] = refine(local[r], trans[r], dist[r], m[r], ori[r], p0._pair_sigma, sigma_o,
+                                             p0.refine_prior, p0.refine_iters, p.skeleton.offsets, p.placement,
+                                             prev=None if prev is None else prev[sub], sigma_t=p0.refine_sigma_t,
+                                             return_correction=True, max_step=p0.refine_max_step)
+            return out, corr
     if p0.refine_sigma_t is None:
         return one(np.arange(len(X)), None)[0]
     out = np.empty((len(X), NUM_JOINTS, 3, 3))
@@ -687,6 +695,18 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
         for p, c in zip(posers, corr):
             p._st.refine_x = c
     return out
+
+
+def _bodies(posers: list, S: int) -> list:
+    """The rows of streams with ``S`` frames each (``B·S`` rows, stream after stream), by body:
+    ``[(rows, a Poser of that scale)]``; one entry, all rows as a slice, when every stream has the same scale
+    (the usual case)."""
+    scales = [p.scale for p in posers]
+    if all(x == scales[0] for x in scales):
+        return [(slice(None), posers[0])]
+    rows = np.arange(len(posers) * S).reshape(len(posers), S)
+    return [(rows[[j for j, x in enumerate(scales) if x == v]].reshape(-1), posers[scales.index(v)])
+            for v in dict.fromkeys(scales)]
 
 
 def _seam(st: _Stream, trans: np.ndarray, blend: int) -> np.ndarray:
@@ -737,8 +757,8 @@ def _sampler_args(posers: list, chunks: list) -> tuple:
             _join([x.den_h for x in st], 2), _join([x.den_c for x in st], 2),
             np.stack([ch.dp for ch in chunks]), np.stack([ch.pm for ch in chunks]))
     if not p0._map_sampler:
-        return args + (p0.damping, p0.guidance, np.full(len(posers), p0.scale))
-    return args + (p0._map_damping, p0.guidance, np.full(len(posers), p0.scale), np.stack([ch.ori for ch in chunks]),
+        return args + (p0.damping, p0.guidance, np.array([p.scale for p in posers]))
+    return args + (p0._map_damping, p0.guidance, np.array([p.scale for p in posers]), np.stack([ch.ori for ch in chunks]),
                    p0._ori_damping)
 
 
@@ -806,21 +826,23 @@ def _advance_warm(posers: list, feat: list, pre: list) -> None:
     the same arithmetic, call for call. The denoiser's history prefix cannot be spread this way: its history
     translations are relative to the last history frame.
     """
-    p0 = posers[0]
-    n, S, N, H = p0._st.n, len(feat[0]), p0.N, p0.H
-    i0 = max(0, N - H - n)
-    if n + S <= N - H or i0 >= S:
-        return
-    st = [p._st for p in posers]
-    if n <= N - H:  # the history window starts in this chunk
-        z = np.zeros((st[0].re_shape[0], len(posers), st[0].re_shape[2]), np.float32)
-        h0, c0 = z, z
-    else:
-        h0, c0 = _join([x.warm_h for x in st], 1), _join([x.warm_c for x in st], 1)
-    _, _, h, c = p0.model.run_estimator(np.stack([f[i0:] for f in feat]), np.stack([q[1].resolved[i0:] for q in pre]),
-                                        np.stack([q[1].mirrored[i0:] for q in pre]), h0, c0)
-    for x, hj, cj in zip(st, _split(h, 1), _split(c, 1)):
-        x.warm_h, x.warm_c = hj, cj
+    S, N, H = len(feat[0]), posers[0].N, posers[0].H
+    by_start: dict[int, list] = {}  # first history frame in this chunk -> the streams whose window is open
+    for j, p in enumerate(posers):
+        i0 = max(0, N - H - p._st.n)
+        if p._st.n + S > N - H and i0 < S:
+            by_start.setdefault(i0, []).append(j)
+    for i0, js in by_start.items():
+        st = [posers[j]._st for j in js]
+        z = np.zeros((st[0].re_shape[0], 1, st[0].re_shape[2]), np.float32)
+        # the history window starts in this chunk: from a zero state; else where the last chunk left it
+        h0 = _join([z if x.n <= N - H else x.warm_h for x in st], 1)
+        c0 = _join([z if x.n <= N - H else x.warm_c for x in st], 1)
+        _, _, h, c = posers[0].model.run_estimator(np.stack([feat[j][i0:] for j in js]),
+                                                   np.stack([pre[j][1].resolved[i0:] for j in js]),
+                                                   np.stack([pre[j][1].mirrored[i0:] for j in js]), h0, c0)
+        for x, hj, cj in zip(st, _split(h, 1), _split(c, 1)):
+            x.warm_h, x.warm_c = hj, cj
 
 
 def _gate_tags(acc: np.ndarray, ori: np.ndarray):
@@ -872,25 +894,24 @@ def _inputs_frames(posers: list, inputs: list) -> list:
 
 
 def _prepare_streams(posers: list, inputs: list, ts) -> list:
-    """:meth:`Poser._prepare` for streams at the same place in their segment, given ``(acc, ori, dist, mask)``
-    each and the frames' timestamps ``ts`` (one ``(S,)`` array for all, or a list of one per stream): layouts
-    per stream, segment starts and the Rotation Estimator batched over the streams. Each stream's result is
-    the one it gets alone (the graphs treat batch rows independently)."""
+    """:meth:`Poser._prepare` for streams of ``S`` frames each (anywhere in their segments; a chunk never
+    crosses a segment boundary), given ``(acc, ori, dist, mask)`` each and the frames' timestamps ``ts`` (one
+    ``(S,)`` array for all, or a list of one per stream): layouts per stream, the segment starts of those at
+    one and the Rotation Estimator batched over the streams. Each stream's result is the one it gets alone
+    (the graphs treat batch rows independently)."""
     t0 = time.perf_counter()
     ts_of = ts if isinstance(ts, list) else [ts] * len(posers)
     S = len(ts_of[0])
-    seg_start = np.zeros(S, bool)
-    if posers[0]._st.n == 0:
-        todo = [p._st for p in posers if not _claim_prefetched(p._st)]
-        if todo:
-            _start_segments(posers[0], todo)
-        seg_start[0] = True
+    starting = [p for p in posers if p._st.n == 0]
+    todo = [p._st for p in starting if not _claim_prefetched(p._st)]
+    if todo:
+        _start_segments(posers[0], todo)
     if S == 1 and len(posers) > 1:
         pre = _inputs_frames(posers, inputs)
     else:
         pre = [p._inputs(*x) for p, x in zip(posers, inputs)]
-    scale = np.float64(posers[0].scale)
-    feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, scale) for x_imu, lay, *_ in pre]
+    scale = [np.float64(p.scale) for p in posers]
+    feat = [estimator_input(x_imu, lay.resolved, lay.mirrored, s) for (x_imu, lay, *_), s in zip(pre, scale)]
     st = [p._st for p in posers]
     P, Pb, h, c = posers[0].model.run_estimator(np.stack(feat), np.stack([q[1].resolved for q in pre]),
                                                 np.stack([q[1].mirrored for q in pre]), _join([x.re_h for x in st], 1),
@@ -901,10 +922,12 @@ def _prepare_streams(posers: list, inputs: list, ts) -> list:
         x.re_h, x.re_c = hj, cj
     out = []
     for j, (p, (x_imu, lay, m, tag_ok, rejected)) in enumerate(zip(posers, pre)):
-        cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale)
+        cond = condition(x_imu, P[j].astype(np.float64), Pb[j].astype(np.float64), scale[j])
+        seg_start = np.zeros(S, bool)
+        seg_start[0] = st[j].n == 0
         pm = m[:, PAIRS[:, 0], PAIRS[:, 1]]
         dp = np.where(pm, lay.dist[:, PAIRS[:, 0], PAIRS[:, 1]], 0.0)  # completed distances: finite
-        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start.copy(), ts_of[j],
+        out.append(_Chunk(t0, lay, m, tag_ok, feat[j], cond, p._noise(st[j].frame + np.arange(S)), seg_start, ts_of[j],
                           pm, dp, rejected, st[j].meas_ori))
     return out
 
