@@ -180,6 +180,8 @@ def test_streams_out_of_step_and_of_other_sizes_run_in_one_call_per_graph(which,
     # out of step: the segments started on many different ticks; the bigger body stands taller
     assert len({i for _, i in starts}) >= 6 and sorted(k for k, i in starts if i == 0) == [1, 2, 3]
     assert streams[1].skeleton.offsets[15, 1] > streams[2].skeleton.offsets[15, 1]
+    # the segment starts were prefetched by the model's one worker thread, not a thread per person
+    assert model._worker is not None and all(s._worker is None for s in streams)
 
 
 def streams_map(model) -> bool:

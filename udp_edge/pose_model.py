@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -27,6 +28,7 @@ class PoseModel:
     def __init__(self, template: Poser):
         self._template = template
         self.ort = template.model
+        self._worker = None  # push_many's segment starts, one at a time: one thread, whatever the number of people
 
     @classmethod
     def load(cls, model_dir=None, **settings) -> "PoseModel":
@@ -85,7 +87,9 @@ class PoseModel:
         raws = _finish_streams(group, chunks, xs)
         wrapped = [p for p in group if p._st.n == 0]  # their next frame starts a segment
         if wrapped and group[0].prefetch:
-            wrapped[0]._prefetch(wrapped)
+            if self._worker is None:
+                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
+            wrapped[0]._prefetch(wrapped, self._worker)
         for i, p, raw in zip(idx, group, raws):
             out[i] = p._end(raw, t0, share=len(begun))
         return out

@@ -385,11 +385,14 @@ class Poser:
             self._held.append(p)
         return self._held.popleft() if self._held else None
 
-    def _prefetch(self, posers: list) -> None:
-        """Start these streams' next segment in the worker thread, in the idle time before their next frame."""
-        if self._worker is None:
-            self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
-        fut = self._worker.submit(_start_segments, self, [p._st for p in posers])
+    def _prefetch(self, posers: list, worker: ThreadPoolExecutor | None = None) -> None:
+        """Start these streams' next segment in a worker thread (``worker``, else this Poser's own), in the idle
+        time before their next frame."""
+        if worker is None:
+            if self._worker is None:
+                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
+            worker = self._worker
+        fut = worker.submit(_start_segments, self, [p._st for p in posers])
         for p in posers:
             p._st.pending = fut
 
