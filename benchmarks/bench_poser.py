@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from udp_edge.cli import _positive_int
 from udp_edge.poser import Poser, SensorFrame, _sampler_args
 from udp_edge.procedural import generate
 from udp_edge.synthesis import synthesize
@@ -339,6 +340,9 @@ def main(argv=None):
     ap.add_argument("--json", default=None)
     ap.add_argument("--smpl", default=None, help="SMPL model .npz (smplx layout) for the reference's full-mesh guidance "
                     "(default: a stand-in mesh of SMPL's size, export.reference.stand_in_mesh)")
+    ap.add_argument("--reference-chunks", type=_positive_int, default=2, metavar="N",
+                    help="170-frame chunks the reference-style procedure is timed over (default 2; each takes "
+                         "~10 s of full-mesh guidance on 2 cores)")
     only = ap.add_mutually_exclusive_group()
     only.add_argument("--targets-only", action="store_true",
                       help="only the rows the runtime targets are stated on (DDIM-5 guided) and the reference")
@@ -375,7 +379,7 @@ def main(argv=None):
             # the authors' full-mesh guidance, the same procedure guiding only the 6 sensor points, and the
             # full-mesh one on one torch thread (both sides on one thread: wall time is CPU time)
             for suffix, guidance, threads in (("", "mesh", 2), ("_sensors", "sensors", 2), ("_1thread", "mesh", 1)):
-                ref = reference_style(tmodel, seq, guidance=guidance, mesh=mesh, threads=threads)
+                ref = reference_style(tmodel, seq, guidance=guidance, mesh=mesh, threads=threads, chunks=a.reference_chunks)
                 res["reference_style_ddpm50_torch_b1" + suffix] = ref
                 res["ratios_vs_reference" + suffix] = ratios(ref, res)
                 print("reference" + suffix, json.dumps(ref), json.dumps(res["ratios_vs_reference" + suffix]), flush=True)

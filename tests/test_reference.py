@@ -113,9 +113,11 @@ def test_reference_sample_runs_chunks_with_history_and_both_guidance_modes(tiny_
 def test_bench_targets_only_reports_both_baselines_and_ratios_from_its_own_rows(tiny_run, tmp_path, capsys):
     from udp_edge.cli import main
 
+    # one 170-frame chunk of the reference per row (2 by default): each is ~10 s of full-mesh guidance
     assert main(["bench", "--model", str(tiny_run["model_dir"]), "--run", str(tiny_run["run"]), "--targets-only",
-                 "--frames", "30", "--json", str(tmp_path / "b.json")]) == 0
+                 "--frames", "30", "--reference-chunks", "1", "--json", str(tmp_path / "b.json")]) == 0
     r = json.loads((tmp_path / "b.json").read_text())["edge"]
+    assert r["reference_style_ddpm50_torch_b1"]["chunks"] == r["reference_style_ddpm50_torch_b1_1thread"]["chunks"] == 1
     assert set(r) == {"ddim5_guided", "ddim5_guided_1thread", "ddim5_guided_2thread_frames", "ddim5_guided_1thread_fp32",
                       "ddim5_guided_unrefined", "ddim5_guided_frame_by_frame", "ddim5_guided_distances", "ddim5_guided_map_loop", "ddim5_guided_batch16_2workers_fp32",
                       "ddim5_guided_distance_sampler", "ddim5_guided_no_trust_region",

@@ -38,24 +38,46 @@ def _expected_frames(row) -> int:
     return math.floor((n - 1) * 60.0 / float(row["fps"]) + 1e-9) + 1
 
 
+WALKS = ["atelier_cmu_daz/08/08_01.bvh.xz", "iclone_cmu/subjects/007/007_01.bvh.xz", "iclone_cmu/subjects/002/002_01.bvh.xz",
+         "jump_cmu_deepmimic/cmu01-09/02/02_01.txt.xz", "chaneyddtt_cmu_expmap/test/walking_extra/walking_10.txt.xz"]
+SALSA = "papagina_cmu/salsa/01.bvh.xz"
+
+
+def _load_clip(rel: str, fps: float, keep: bool) -> dict:
+    """One index row loaded as the runtime loads it, and what the tests below check of it: the frame count at
+    60 fps, finiteness, how often the head is above the feet, the largest mean angle between a limb of the
+    source skeleton and the same limb after conversion; the motion and its joints where ``keep``."""
+    path = MOCAP / rel
+    m = load_motion(path, source_fps=fps, fps=None)  # index.csv has the true rates
+    clip, _ = read_source(path)
+    _, P, _ = source_world(clip)
+    jm = {j: clip.names.index(n) for j, n in clip.smpl_map.items() if n is not None}
+    _, joints = m.fk()
+    ang = []
+    for a, b in LIMBS:
+        u = P[:, jm[b]] - P[:, jm[a]]
+        v = joints[:, b] - joints[:, a]
+        c = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+        ang.append(np.degrees(np.arccos(np.clip(c, -1, 1))).mean())
+    up = joints[:, 15, 1] > joints[:, [7, 8], 1].max(1)
+    out = dict(limb_deg=max(ang), n60=len(m.resample(60.0)), finite=bool(np.all(np.isfinite(joints)) and
+               np.all(np.isfinite(m.local_rot))), up=int(up.sum()), frames=len(up))
+    if keep:
+        out.update(motion=m, joints=joints)
+    return out
+
+
 @pytest.fixture(scope="module")
 def loaded():
-    out = {}
-    for row in ROWS:
-        path = MOCAP / row["path"]
-        m = load_motion(path, source_fps=float(row["fps"]), fps=None)  # index.csv has the true rates
-        clip, _ = read_source(path)
-        _, P, _ = source_world(clip)
-        jm = {j: clip.names.index(n) for j, n in clip.smpl_map.items() if n is not None}
-        _, joints = m.fk()
-        ang = []
-        for a, b in LIMBS:
-            u = P[:, jm[b]] - P[:, jm[a]]
-            v = joints[:, b] - joints[:, a]
-            c = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
-            ang.append(np.degrees(np.arccos(np.clip(c, -1, 1))).mean())
-        out[row["path"]] = dict(motion=m, joints=joints, limb_deg=max(ang), n60=len(m.resample(60.0)))
-    return out
+    """Every clip, loaded by two worker processes (CI has 2 cores; parsing ~300 files is the bulk of this
+    module's time)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    keep = set(WALKS) | {SALSA}
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context("spawn")) as ex:
+        futs = {r["path"]: ex.submit(_load_clip, r["path"], float(r["fps"]), r["path"] in keep) for r in ROWS}
+        return {p: f.result() for p, f in futs.items()}
 
 
 @pytest.mark.slow
@@ -70,21 +92,17 @@ def test_every_clip_loads_at_60fps_with_index_frame_count(loaded):
 def test_every_clip_is_finite_y_up_and_matches_source_limbs(loaded):
     total_up, total = 0, 0
     for path, d in loaded.items():
-        j = d["joints"]
-        assert np.all(np.isfinite(j)) and np.all(np.isfinite(d["motion"].local_rot)), path
-        up = j[:, 15, 1] > j[:, [7, 8], 1].max(1)
+        assert d["finite"], path
         # handstands and cartwheels exist in the data (85_05 has the head down ~half the time)
-        assert up.mean() >= 0.4, (path, up.mean())
-        total_up += up.sum()
-        total += len(up)
+        assert d["up"] / d["frames"] >= 0.4, (path, d["up"] / d["frames"])
+        total_up += d["up"]
+        total += d["frames"]
         assert d["limb_deg"] <= 10.0, (path, d["limb_deg"])
     assert total_up / total > 0.95
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", ["atelier_cmu_daz/08/08_01.bvh.xz", "iclone_cmu/subjects/007/007_01.bvh.xz",
-                                  "iclone_cmu/subjects/002/002_01.bvh.xz", "jump_cmu_deepmimic/cmu01-09/02/02_01.txt.xz",
-                                  "chaneyddtt_cmu_expmap/test/walking_extra/walking_10.txt.xz"])
+@pytest.mark.parametrize("path", WALKS)
 def test_walking_feet_reach_floor_and_root_travels(loaded, path):
     d = loaded[path]
     j = d["joints"]
@@ -108,7 +126,7 @@ def test_salsa_frame_time_fixed_from_index(loaded, tmp_path):
     assert index_fps(path, tmp_path / "index.csv") is None  # not under that index's folder
     with pytest.raises(FileNotFoundError, match="no such index file"):
         index_fps(path, path.parent / "index.csv")
-    m = loaded["papagina_cmu/salsa/01.bvh.xz"]["motion"]
+    m = loaded[SALSA]["motion"]
     assert m.fps == 60.0
     header = load_motion(path)  # nothing implicit: the file's own (wrong) header plays it twice as fast
     assert len(header) == pytest.approx(len(m.resample(60.0)) / 2, abs=2)

@@ -101,6 +101,17 @@ def _positive_deg_arg(text: str) -> float:
     return v
 
 
+def _positive_int(text: str) -> int:
+    """A whole number >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return v
+
+
 def _max_step_arg(text: str):
     """``--refine-max-step DEG | off`` -> degrees > 0 or ``'off'``."""
     if text == "off":
@@ -251,7 +262,8 @@ def _cmd_bench(args) -> int:
         raise CliError("udp-edge bench runs benchmarks/bench_poser.py from a source checkout")
     argv = ([str(script)] + (["--model", args.model] if args.model else []) + ["--frames", str(args.frames)]
             + (["--run", args.run] if args.run else []) + (["--targets-only"] if args.targets_only else [])
-            + (["--paced-only"] if args.paced_only else []) + (["--json", args.json] if args.json else []))
+            + (["--paced-only"] if args.paced_only else []) + (["--json", args.json] if args.json else [])
+            + ["--reference-chunks", str(args.reference_chunks)])
     saved, _sys.argv = _sys.argv, argv
     try:
         runpy.run_path(str(script), run_name="__main__")
@@ -567,6 +579,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--model", default=None, help='model directory (default: the packaged model, udp_edge/models/default)')
     s.add_argument("--frames", type=int, default=300, help='frames per streaming measurement')
     s.add_argument("--run", default=None, help="the model's training run (torch weights): adds the reference-style baseline")
+    s.add_argument("--reference-chunks", type=_positive_int, default=2, metavar="N",
+                   help="170-frame chunks the reference-style baseline is timed over (each ~10 s on 2 cores)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--targets-only", action="store_true", help="only the DDIM-5 guided rows the targets are stated on")
     g.add_argument("--paced-only", action="store_true", help="only the rows pushed at a live 60 Hz pace")
