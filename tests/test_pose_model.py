@@ -187,3 +187,23 @@ def test_streams_out_of_step_and_of_other_sizes_run_in_one_call_per_graph(which,
 def streams_map(model) -> bool:
     """Whether the model's streams run the orientation-aware (MAP) fused sampler."""
     return bool(model.create_stream()._map_sampler)
+
+
+def test_numpy_refinement_of_bodies_of_two_sizes_in_one_push_many(people):
+    """Without the fused graphs (``fused=False``: the per-step loop and the numpy refinement) push_many refines
+    a tick's poses together, each body through its own skeleton: two sizes, each pose its own Poser's."""
+    kw = dict(fused=False, ori_noise=3.0, refine_iters=1)
+    model = PoseModel.load(**kw)
+    scales = [1.0, 1.12, 1.0]
+    streams = [model.create_stream(seed=k, scale=v) for k, v in enumerate(scales)]
+    alone = [Poser.load(seed=k, scale=v, **kw) for k, v in enumerate(scales)]
+    assert streams[0]._refiner is None and streams[0].refine_iters == 1
+    unit = Poser.load(seed=1, **kw)  # person 1 as a body of the model's own size
+    for i in range(12):
+        frames = [_frame(s, i, i / 60) for s in people[:3]]
+        poses = model.push_many(streams, frames)
+        for k, (p, f) in enumerate(zip(poses, frames)):
+            w = alone[k].push(f)
+            assert np.abs(p.joints - w.joints).max() <= 1e-6 and np.abs(p.local_rot - w.local_rot).max() <= 1e-6, (i, k)
+        u = unit.push(frames[1])
+    assert np.abs(poses[1].joints - u.joints).max() > 0.02  # the bigger body is posed as one
