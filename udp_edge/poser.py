@@ -608,8 +608,9 @@ class Poser:
 
 
 def _finish_streams(posers: list, chunks: list, xs: list) -> list:
-    """:meth:`Poser._finish` for streams of one group (same body, same place in their segment): sampled x̂₀
-    ``(S, 147)`` each -> each stream's poses; the pose math (FK, tag points, UWB residual) batched over them."""
+    """:meth:`Poser._finish` for streams of ``S`` frames each (of one model's settings; any place in their
+    segments, any body scale): sampled x̂₀ ``(S, 147)`` each -> each stream's poses; the pose math (FK, tag
+    points, UWB residual, the refinement) batched over them, by body where the scales differ."""
     p0 = posers[0]
     S = xs[0].shape[0]
     X = np.concatenate(xs)  # (B·S, 147)
@@ -766,8 +767,9 @@ def _sampler_args(posers: list, chunks: list) -> tuple:
 
 
 def _sample_streams(posers: list, chunks: list) -> list:
-    """The fused sampler for streams at the same place in their segment, in one onnxruntime call per frame
-    for all of them; advances each stream's denoiser states -> each stream's x̂₀ ``(S, 147)``."""
+    """The fused sampler for streams of ``S`` frames each (any place in their segments, each row its own body
+    scale), in one onnxruntime call per frame for all of them; advances each stream's denoiser states ->
+    each stream's x̂₀ ``(S, 147)``."""
     st = [p._st for p in posers]
     x, h, c = posers[0].model.run_sampler(*_sampler_args(posers, chunks))
     for x_, hj, cj in zip(st, _split(h, 2), _split(c, 2)):
