@@ -132,7 +132,7 @@ def test_streams_out_of_step_and_of_other_sizes_run_in_one_call_per_graph(which,
     model_dir = None if which == "packaged" else request.getfixturevalue("int8_estimator_dir")
     model = PoseModel.load(model_dir)
     assert model.ort.estimator_per_frame == (which == "int8_estimator")
-    assert which != "packaged" or (model.ort.refiner is not None and streams_map(model))
+    assert which != "packaged" or (model.ort.refiner is not None and model.create_stream()._map_sampler)
     scales = [1.0, 1.1, 1.0, 0.9]
     streams = [model.create_stream(seed=k, scale=v) for k, v in enumerate(scales)]
     alone = [Poser.load(model_dir, seed=k, scale=v) for k, v in enumerate(scales)]
@@ -182,11 +182,6 @@ def test_streams_out_of_step_and_of_other_sizes_run_in_one_call_per_graph(which,
     assert streams[1].skeleton.offsets[15, 1] > streams[2].skeleton.offsets[15, 1]
     # the segment starts were prefetched by the model's one worker thread, not a thread per person
     assert model._worker is not None and all(s._worker is None for s in streams)
-
-
-def streams_map(model) -> bool:
-    """Whether the model's streams run the orientation-aware (MAP) fused sampler."""
-    return bool(model.create_stream()._map_sampler)
 
 
 def test_numpy_refinement_of_bodies_of_two_sizes_in_one_push_many(people):

@@ -64,17 +64,23 @@ def _cmd_demo(args) -> int:
     return 0
 
 
+def _whole_number(text: str, lo: int, hi: int | None = None, what: str = "a whole number") -> int:
+    """An integer option's value in ``lo..hi`` (no upper bound where ``hi`` is None), or argparse's error."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = lo - 1
+    if n < lo or (hi is not None and n > hi):
+        bounds = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+        raise argparse.ArgumentTypeError(f"expected {what} {bounds}, got {text!r}")
+    return n
+
+
 def _refine_arg(text: str) -> int:
     """``--refine N``: 0..MAX_REFINE_ITERS iterations."""
     from .map_guidance import MAX_REFINE_ITERS
 
-    try:
-        n = int(text)
-    except ValueError:
-        n = -1
-    if not 0 <= n <= MAX_REFINE_ITERS:
-        raise argparse.ArgumentTypeError(f"expected a whole number of iterations 0..{MAX_REFINE_ITERS}, got {text!r}")
-    return n
+    return _whole_number(text, 0, MAX_REFINE_ITERS, "a whole number of iterations")
 
 
 def _temporal_arg(text: str):
@@ -103,13 +109,7 @@ def _positive_deg_arg(text: str) -> float:
 
 def _positive_int(text: str) -> int:
     """A whole number >= 1."""
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
-    return v
+    return _whole_number(text, 1)
 
 
 def _max_step_arg(text: str):

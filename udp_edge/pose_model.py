@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import copy
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -87,9 +86,7 @@ class PoseModel:
         raws = _finish_streams(group, chunks, xs)
         wrapped = [p for p in group if p._st.n == 0]  # their next frame starts a segment
         if wrapped and group[0].prefetch:
-            if self._worker is None:
-                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
-            wrapped[0]._prefetch(wrapped, self._worker)
+            wrapped[0]._prefetch(wrapped, owner=self)
         for i, p, raw in zip(idx, group, raws):
             out[i] = p._end(raw, t0, share=len(begun))
         return out

@@ -385,14 +385,13 @@ class Poser:
             self._held.append(p)
         return self._held.popleft() if self._held else None
 
-    def _prefetch(self, posers: list, worker: ThreadPoolExecutor | None = None) -> None:
-        """Start these streams' next segment in a worker thread (``worker``, else this Poser's own), in the idle
-        time before their next frame."""
-        if worker is None:
-            if self._worker is None:
-                self._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
-            worker = self._worker
-        fut = worker.submit(_start_segments, self, [p._st for p in posers])
+    def _prefetch(self, posers: list, owner=None) -> None:
+        """Start these streams' next segment in the worker thread of ``owner`` (this Poser, or the PoseModel
+        whose ``push_many`` advances them), in the idle time before their next frame."""
+        owner = self if owner is None else owner
+        if owner._worker is None:
+            owner._worker = ThreadPoolExecutor(1, thread_name_prefix="udp-edge-segment")
+        fut = owner._worker.submit(_start_segments, self, [p._st for p in posers])
         for p in posers:
             p._st.pending = fut
 
