@@ -77,6 +77,46 @@ def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
     assert np.abs(ja - jb).max() < 1e-3  # and the same poses (arrival times are replayed exactly)
 
 
+def test_two_live_suits_out_of_step_pose_as_each_alone(tiny_run, tmp_path):
+    """Two suits over real UDP sockets into one ``stream`` process, the second switched on about a second after
+    the first, so their streams sit at other places of a diffusion segment and are batched out of step through
+    ``push_many``. Each suit's live poses equal those of its own recording replayed alone in another process."""
+    ports = [_free_udp_port(), _free_udp_port()]
+    rec = [tmp_path / f"suit{k}.udpcap" for k in range(2)]
+    live_j = [tmp_path / f"suit{k}.jsonl" for k in range(2)]
+    argv = [*CLI, "stream", "--model", str(tiny_run["model_dir"]), "--exit-on-idle", "4", "--quiet"]
+    for k in range(2):
+        argv += ["--udp", f"127.0.0.1:{ports[k]}", "--record", str(rec[k]), "--jsonl", str(live_j[k])]
+    live = subprocess.Popen(argv, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    for port in ports:
+        _wait_bound(port, live)
+    # both senders start together; suit 2 waits 1.1 s before its first packet (its own seed: other noise)
+    senders = [subprocess.Popen([*CLI, "simulate", str(SAMPLE), "--to", f"udp://127.0.0.1:{port}", "--seconds", secs,
+                                 "--seed", str(k), "--start-delay", delay], cwd=ROOT, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+               for k, (port, secs, delay) in enumerate(zip(ports, ("3", "2"), ("0", "1.1")))]
+    for s in senders:
+        _, err = s.communicate(timeout=60)
+        assert s.returncode == 0, err
+    _, err = live.communicate(timeout=60)
+    assert live.returncode == 0, err
+    a = [_jsonl(j) for j in live_j]
+    ta, tb = (np.array([x["t"] for x in s]) for s in a)
+    # both sessions start with the process, so the recordings' clocks are one clock: suit 2 began ~1.1 s late
+    # and the two were live together for over a second (those frames were pushed in the same ticks)
+    assert 0.5 < tb[0] - ta[0] < 1.9
+    assert min(ta[-1], tb[-1]) - max(ta[0], tb[0]) > 1.0
+    for k in range(2):
+        replay_j = tmp_path / f"alone{k}.jsonl"
+        r = cli("stream", "--replay", rec[k], "--model", tiny_run["model_dir"], "--jsonl", replay_j, "--quiet", timeout=60)
+        assert r.returncode == 0, r.stderr
+        b = _jsonl(replay_j)
+        assert len(a[k]) == len(b) >= 100
+        assert [x["t"] for x in a[k]] == [x["t"] for x in b]
+        ja, jb = np.array([x["joints"] for x in a[k]]), np.array([x["joints"] for x in b])
+        assert np.abs(ja - jb).max() < 1e-3
+
+
 def test_legacy_wall_clock_capture_replays_quickly(tiny_run, motion, tmp_path):
     """Captures recorded before session markers stored wall-clock arrivals (~1.8e9 s): rebased, not gridded from 0."""
     events = simulate_bytes(motion, SimConfig(seconds=1.0, seed=3))
