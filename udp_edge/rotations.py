@@ -170,11 +170,11 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = _normalize(np.asarray(a, dtype=np.float64))
     b = _normalize(np.asarray(b, dtype=np.float64))
     a, b = np.broadcast_arrays(a, b)
-    v = np.cross(a, b)
+    v = cross(a, b)
     c = np.sum(a * b, -1)
     s = np.linalg.norm(v, axis=-1)
     # For the antiparallel case use any axis perpendicular to a.
-    perp = np.cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
+    perp = cross(a, np.where(np.abs(a[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]))
     axis = np.where((s < 1e-8)[..., None], _normalize(perp), v / np.maximum(s, 1e-12)[..., None])
     angle = np.arctan2(s, c)
     return axis_angle_to_matrix(axis * angle[..., None])
