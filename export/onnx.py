@@ -36,6 +36,7 @@ from udp_edge import __version__
 from udp_edge.diffusion import Schedule
 from udp_edge.features import COND_DIM, IMU_DIM, MOTION_DIM, RE_DIM
 from udp_edge.map_guidance import REFINE_MAX_STEP_DEG
+from udp_edge.recovery import RECOVER_DEG
 from udp_edge.placement import DEFAULT_PLACEMENT
 from udp_edge.skeleton import Skeleton
 
@@ -76,13 +77,13 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
                  lstm_weights: str = "int8", estimator_int8_min_bytes: int = ESTIMATOR_INT8_MIN_BYTES,
                  ori_noise: float | None = 3.0, ori_prior_deg: float = 10.0, refine_iters: int = 1,
                  refine_temporal_deg: float = 4.0, refine_prior_deg: float = 15.0,
-                 refine_max_step_deg: float = REFINE_MAX_STEP_DEG) -> dict:
+                 refine_max_step_deg: float = REFINE_MAX_STEP_DEG, recover_deg: float = RECOVER_DEG) -> dict:
     """Write the graphs and ``manifest.json`` of ``model`` to ``out``. ``ori_noise`` / ``ori_prior_deg``: the
     manifest's orientation-aware guidance default (None: distances only unless a Poser asks);
     ``refine_iters`` / ``refine_temporal_deg`` / ``refine_prior_deg``: the Gauss–Newton iterations refining
     each output pose, their prior on the stream's previous correction and around the sampled pose, and their
     trust region per iteration (:func:`udp_edge.map_guidance.refine`; chosen on the unseen-category split,
-    MODEL_CARD.md)."""
+    MODEL_CARD.md); ``recover_deg``: the Poser's recovery from the wrong basin (:mod:`udp_edge.recovery`)."""
     if lstm_weights not in LSTM_WEIGHTS:
         raise ValueError(f"lstm_weights: expected one of {LSTM_WEIGHTS}, got {lstm_weights!r}")
     out = Path(out)
@@ -141,7 +142,8 @@ def export_model(model: UDPModel, out: Path, provenance: dict | None = None, fus
                                                       "refine_iters": int(refine_iters),
                                                       "refine_temporal_deg": float(refine_temporal_deg),
                                                       "refine_prior_deg": float(refine_prior_deg),
-                                                      "refine_max_step_deg": float(refine_max_step_deg)})},
+                                                      "refine_max_step_deg": float(refine_max_step_deg),
+                                                      "recover_deg": float(recover_deg)})},
         "normalization": {"acc_unit_m_s2": 9.81, "uwb_unit": "m", "layout": "see udp_edge.features"},
         "placement": DEFAULT_PLACEMENT.to_dict(),
         "skeleton": Skeleton.neutral().to_dict(),

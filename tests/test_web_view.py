@@ -87,6 +87,7 @@ def test_page_in_chromium_shows_the_figures_of_status_json(live, tmp_path):
         return html.unescape(re.search(rf'id="{id_}">([^<]*)<', dom).group(1))
 
     assert cell("frames") == str(st["frames"])
+    assert cell("recovered_poses") == str(st["recovered_poses"])
     assert cell("pose_rate_hz") == _fmt(st["pose_rate_hz"], 1)
     assert cell("compute_ms_p50") == _fmt(st["compute_ms_p50"], 2)
     assert cell("latency_ms") == _fmt(st["latency_ms"], 1)

@@ -113,7 +113,7 @@ def _positive_int(text: str) -> int:
 
 
 def _max_step_arg(text: str):
-    """``--refine-max-step DEG | off`` -> degrees > 0 or ``'off'``."""
+    """``--refine-max-step DEG | off`` (and ``--recover``) -> degrees > 0 or ``'off'``."""
     if text == "off":
         return text
     return _positive_deg_arg(text)
@@ -134,6 +134,10 @@ def _add_refine_arg(s) -> None:
     s.add_argument("--refine-max-step", dest="refine_max_step_deg", type=_max_step_arg, default=None, metavar="DEG",
                    help="the refinement's trust region: the most any joint's correction may change per iteration, "
                    "degrees ('off': no limit; default: the model's)")
+    s.add_argument("--recover", dest="recover_deg", type=_max_step_arg, default=None, metavar="DEG",
+                   help="a refined pose with a segment more than DEG degrees from its tag (a limb in the wrong "
+                   "place) is refined again from the last pose and from one rebuilt from the tags, and the "
+                   "better kept ('off': never; default: the model's)")
     s.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
                    help="with orientation-aware guidance, what the sampler's guided steps pull toward: 'map' "
                    "(distances and orientations) or 'distance' (distances only, cheaper; orientations through the "
@@ -201,7 +205,8 @@ def _cmd_evaluate(args) -> int:
                        prior_std=args.prior_std, smoothing=args.smoothing, precision=args.precision,
                        ori_noise=args.ori_noise, refine_iters=args.refine_iters,
                        refine_temporal_deg=args.refine_temporal_deg, refine_prior_deg=args.refine_prior_deg,
-                       sampler_guidance=args.sampler_guidance, refine_max_step_deg=args.refine_max_step_deg)
+                       sampler_guidance=args.sampler_guidance, refine_max_step_deg=args.refine_max_step_deg,
+                       recover_deg=args.recover_deg)
     clips = {}
     # clips are named by their file name, or by the path as given where two share one (salsa/04, indian/04)
     base = [Path(x).name for x in args.motion]
@@ -228,6 +233,7 @@ def _cmd_evaluate(args) -> int:
             r["uwb_residual_cm"] = uwb_residual_cm(out.sensors, s.dist, s.mask)
             r["segment_ori_err_deg"] = segment_orientation_deg(out.local_rot, s.ori)
             r["ms_per_frame"] = float(np.mean(out.compute_ms))
+            r["recovered_frac"] = float(np.mean(out.quality.recovered))  # frames recovered from the wrong basin
             clips[names[path]] = r
         bar.update(len(group))
     bar.close()
@@ -248,6 +254,7 @@ def _cmd_evaluate(args) -> int:
             "refine_prior_deg": round(float(np.degrees(poser.refine_prior)), 6),
             "sampler_guidance": poser.sampler_guidance,
             "refine_max_step_deg": None if poser.refine_max_step is None else round(float(np.degrees(poser.refine_max_step)), 6),
+            "recover_deg": None if poser.recover is None else round(float(np.degrees(poser.recover)), 6),
             "files": {n: x for x, n in names.items()},
             "model": str(poser.model.model_dir)}}, indent=1) + "\n")
     return 0

@@ -23,18 +23,29 @@ class Quality:
     reprimed: bool  # the stream restarted here (a gap in the timestamps)
     uwb_residual_m: float  # mean |predicted - measured| tag distance, m (NaN without valid pairs)
     rejected_readings: int = 0  # readings no body can give (distance outside 0-3 m, |acc| > 100 g, non-rotation ori)
+    recovered: bool = False  # the refined pose was far off its tags and was replaced (Poser's recover_deg)
 
     def at(self, i: int) -> "Quality":
         """Frame ``i`` of a sequence's flags."""
-        return Quality(**{f.name: getattr(self, f.name)[i].item() for f in fields(self)})
+        # a field left at its scalar default (a sequence's flags built without it) holds for every frame
+        return Quality(**{f.name: _frame(getattr(self, f.name), i) for f in fields(self)})
 
     def take(self, idx) -> "Quality":
-        return Quality(**{f.name: np.asarray(getattr(self, f.name))[idx] for f in fields(self)})
+        return Quality(**{f.name: v if np.ndim(v := getattr(self, f.name)) == 0 else np.asarray(v)[idx]
+                          for f in fields(self)})
 
     @classmethod
     def stack(cls, items: list["Quality"]) -> "Quality":
         """Per-frame flags (scalars or arrays) -> one :class:`Quality` of arrays."""
-        return cls(**{f.name: np.concatenate([np.atleast_1d(getattr(q, f.name)) for q in items]) for f in fields(cls)})
+        # each item's length is its first flag's; a flag left at its scalar default holds for all its frames
+        n = [np.size(q.layout_valid) for q in items]
+        return cls(**{f.name: np.concatenate([np.broadcast_to(np.atleast_1d(getattr(q, f.name)), (k,))
+                                              for q, k in zip(items, n)]) for f in fields(cls)})
+
+
+def _frame(v, i: int):
+    """Frame ``i`` of a per-frame flag array, as a Python scalar (a scalar flag as it is)."""
+    return v if np.ndim(v) == 0 else np.asarray(v)[i].item()
 
 
 def _xyzw(R: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ import numpy as np
 
 from .diffusion import (ddim_step, ddim_timesteps, ddpm_step, distance_loss_grad, gauss_newton_step, guidance_damping,
                         guidance_gradient)
-from .features import MOTION_DIM, TRANS_DIMS, condition, estimator_input, imu_features, vector_to_motion
+from .features import MOTION_DIM, TRANS_DIMS, condition, estimator_input, imu_features, motion_to_vector, vector_to_motion
 from .layout import LayoutState, forward_fill, spatial_layout, spatial_layout_frames
 from .model import OrtModel
 from .pose import Pose, PoseSequence, Quality, pose_sequence
@@ -40,6 +40,8 @@ from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
 from .map_guidance import MAX_REFINE_ITERS, REFINE_MAX_STEP_DEG, combined_prior, map_step, refine
+from .recovery import RECOVER_DEG, RECOVER_ITERS, RECOVER_PRIOR_DEG, measurement_cost, recover, worst_orientation_error
+from .rotations import matrix_to_axis_angle
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -95,6 +97,8 @@ class _Stream:
         self.ar = False  # the current segment continues from history
         self.seam: np.ndarray | None = None  # (3,) this segment's first-frame translation offset (see _seam)
         self.refine_x: np.ndarray | None = None  # (72,) the last pose's refinement correction (refine_temporal_deg)
+        self.last_local: np.ndarray | None = None  # (24, 3, 3) the last emitted pose's rotations (recovery's start)
+        self.tracking = False  # the refinement's memory holds a recovered pose (see _refine_streams)
 
 
 class Poser:
@@ -106,7 +110,7 @@ class Poser:
                  prior_std: float | None = None, prefetch: bool = True, calibration=None, ori_noise=None,
                  ori_prior_deg: float | None = None, refine_iters: int | None = None, refine_temporal_deg=None,
                  refine_prior_deg: float | None = None, sampler_guidance: str | None = None,
-                 refine_max_step_deg=None):
+                 refine_max_step_deg=None, recover_deg=None):
         cfg = model.config
         self.model = model
         self.T = int(model.schedule.T)
@@ -166,13 +170,16 @@ class Poser:
         # this per iteration, where the linearisation holds. Without it a frame far off its tags (a segment
         # start after a fast turn) took a 136° step into a wrong pose that the stream's memory then kept
         # (MODEL_CARD.md). The manifest's guidance.refine_max_step_deg, else REFINE_MAX_STEP_DEG; 'off': none.
-        ms = g.get("refine_max_step_deg", REFINE_MAX_STEP_DEG) if refine_max_step_deg is None else refine_max_step_deg
-        if isinstance(ms, str) and ms == "off":
-            self.refine_max_step = None
-        elif not _is_degrees(ms):
-            raise ValueError(f"refine_max_step_deg: expected degrees > 0 or 'off', got {refine_max_step_deg!r}")
-        else:
-            self.refine_max_step = float(np.deg2rad(ms))
+        self.refine_max_step = _radians_or_off(
+            g.get("refine_max_step_deg", REFINE_MAX_STEP_DEG) if refine_max_step_deg is None else refine_max_step_deg,
+            "refine_max_step_deg", refine_max_step_deg)
+        # Recovery from the wrong basin (udp_edge.recovery): a refined pose with a segment more than this far
+        # from its tag is tried again from the stream's last pose and from one rebuilt from the tags, and the
+        # one that agrees best with the measurements is kept. The manifest's guidance.recover_deg, else
+        # RECOVER_DEG; 'off': never. It needs the refinement and orientation-aware guidance.
+        rc = _radians_or_off(g.get("recover_deg", RECOVER_DEG) if recover_deg is None else recover_deg,
+                             "recover_deg", recover_deg)
+        self.recover = rc if self.refine_iters and self.ori_noise is not None else None
         # Where the orientations enter: 'map' (the sampler's guided steps take the MAP step over distances and
         # orientations, and the refinement after), or 'distance' (the sampler's steps pull toward the distances
         # only, the cheaper graph; the orientations enter through the refinement alone).
@@ -230,7 +237,7 @@ class Poser:
              fused: bool = True, prefetch: bool = True, threads: int = 1, precision: str = "int8",
              frame_threads: int = 1, calibration=None, ori_noise=None, ori_prior_deg: float | None = None,
              refine_iters: int | None = None, refine_temporal_deg=None, refine_prior_deg: float | None = None,
-             sampler_guidance: str | None = None, refine_max_step_deg=None) -> "Poser":
+             sampler_guidance: str | None = None, refine_max_step_deg=None, recover_deg=None) -> "Poser":
         """Poser on the packaged default model (``model_dir=None``) or an exported model directory.
 
         Sampling: ``steps`` diffusion steps of ``sampler`` (``'ddim'``, or ``'ddpm'`` with 50 steps for the
@@ -287,6 +294,12 @@ class Poser:
         ``refine_max_step_deg``: the refinement's trust region, the most any joint's correction may change in
         one iteration (degrees; None: the manifest's ``guidance.refine_max_step_deg``, else
         :data:`~udp_edge.map_guidance.REFINE_MAX_STEP_DEG`; ``'off'``: no limit).
+        ``recover_deg``: a refined pose with a segment more than this many degrees from its tag is in the wrong
+        basin (a limb on the wrong side of the body, which the refinement's local search cannot leave); it is
+        refined again from the stream's last pose and from a pose rebuilt from the tags
+        (:func:`udp_edge.recovery.recover`), and the one that agrees best with the frame's measurements is
+        emitted (``pose.quality.recovered``). The model's history is left as sampled. None: the manifest's
+        ``guidance.recover_deg``, else :data:`RECOVER_DEG`; ``'off'``: never. Only with the refinement.
         """
         model = OrtModel.load(model_dir, threads=threads, precision=precision, frame_threads=frame_threads)
         return cls(model, steps=steps, sampler=sampler, guidance=guidance, guidance_start=guidance_start, seed=seed,
@@ -294,7 +307,7 @@ class Poser:
                    prior_std=prior_std, prefetch=prefetch, calibration=calibration, ori_noise=ori_noise,
                    ori_prior_deg=ori_prior_deg, refine_iters=refine_iters, refine_temporal_deg=refine_temporal_deg,
                    refine_prior_deg=refine_prior_deg, sampler_guidance=sampler_guidance,
-                   refine_max_step_deg=refine_max_step_deg)
+                   refine_max_step_deg=refine_max_step_deg, recover_deg=recover_deg)
 
     def reset(self) -> None:
         """Forget the stream (new recording)."""
@@ -623,7 +636,9 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     m = np.concatenate([c.m for c in chunks])
     dist = np.concatenate([c.lay.dist for c in chunks])
     if p0.refine_iters:  # the emitted poses only: the history (hist_out) keeps the model's own samples
-        local = _refine_streams(posers, chunks, X, local, trans, dist, m)
+        local, recovered = _refine_streams(posers, chunks, X, local, trans, dist, m)
+    else:
+        recovered = np.zeros(len(X), bool)
     joints, sensors = np.empty((len(X), NUM_JOINTS, 3)), np.empty((len(X), NUM_SENSORS, 3))
     for rows, p in _bodies(posers, S):
         seq = pose_sequence(local[rows], trans[rows], p.skeleton.offsets, p.placement)
@@ -650,7 +665,7 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
         q = Quality(layout_valid=lay.valid, layout_completed=lay.completed,
                     pairs_valid=(m[sl].sum((1, 2)) // 2).astype(int), tags_valid=c.tag_ok.sum(1).astype(int),
                     segment_start=c.seg_start, reprimed=reprimed, uwb_residual_m=resid_m[sl],
-                    rejected_readings=c.rejected.astype(int))
+                    rejected_readings=c.rejected.astype(int), recovered=recovered[sl])
         o = PoseSequence(local[sl], trans[sl], joints[sl], sensors[sl], np.asarray(c.ts, float), np.full(S, dt_ms),
                          q, p.fps)
         o.frame = np.arange(st.frame - S, st.frame)
@@ -658,12 +673,13 @@ def _finish_streams(posers: list, chunks: list, xs: list) -> list:
     return out
 
 
-def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.ndarray:
+def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m):
     """The refined local rotations ``(B·S, 24, 3, 3)`` of the streams' sampled poses ``X (B·S, 147)`` (``local``,
     their rotations, is read by the numpy refinement only: None where the model's graph refines)
     (:func:`udp_edge.map_guidance.refine`, in the model's graph where it ships one): all frames at once,
     or with ``refine_temporal_deg`` frame after frame, each prior centred on the stream's previous
-    correction (the streams of a frame in one call)."""
+    correction (the streams of a frame in one call). Frames left far off their tags then go through the
+    recovery (``recover_deg``), frame after frame. Returns ``(local_rot, recovered (B·S,) bool)``."""
     p0 = posers[0]
     B, S = len(posers), len(X) // len(posers)
     ori = np.concatenate([c.ori for c in chunks])
@@ -678,7 +694,21 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
             x, corr = p0.model.run_refine(X[rows], dp[rows], pm[rows], damp, ori[rows], odamp, scale[rows],
                                           p0.refine_iters, None if prev is None else w * prev, p0.refine_max_step)
             return vector_to_motion(x)[0], corr
+
+        def refine_fn(rows):
+            """The recovery's refinement of starts for ``rows`` in the graph (its wider prior, more iterations)."""
+            s2r = np.deg2rad(RECOVER_PRIOR_DEG) ** 2
+
+            def run(starts):
+                rr = np.tile(rows, len(starts) // len(rows))
+                x, _ = p0.model.run_refine(motion_to_vector(starts, X[rr, TRANS_DIMS]), dp[rr], pm[rr],
+                                           np.square(p0._pair_sigma) / s2r, ori[rr], np.square(sigma_o) / s2r,
+                                           scale[rr], RECOVER_ITERS, None, p0.refine_max_step)
+                return vector_to_motion(x)[0]
+            return run
     else:
+        refine_fn = None
+
         def one(rows, prev):
             out, corr = np.empty((len(rows), NUM_JOINTS, 3, 3)), np.empty((len(rows), 72))
             for sub, p in _bodies([posers[r // S] for r in rows], 1):  # the numpy FK takes one body at a time
@@ -688,16 +718,74 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m) -> np.
                                              prev=None if prev is None else prev[sub], sigma_t=p0.refine_sigma_t,
                                              return_correction=True, max_step=p0.refine_max_step)
             return out, corr
+    recovered = np.zeros(len(X), bool)
+
+    def cost(rows, L):
+        """Each row's :func:`~udp_edge.recovery.measurement_cost` (rows of one frame, one per stream)."""
+        c = np.empty(len(rows))
+        for sub, p in _bodies([posers[r // S] for r in rows], 1):
+            r = rows[sub]
+            c[sub] = measurement_cost(L[sub], trans[r], dist[r], m[r], ori[r], p0._pair_sigma, sigma_o,
+                                      p.skeleton.offsets, p.placement)
+        return c
+
+    def recover_frame(rows, out, corr=None):
+        """One frame's rows (one per stream): those far off their tags recovered in place in ``out``; their
+        corrections ``corr`` (rows, 72) become the emitted pose's, so the next frame's prior follows it."""
+        if p0.recover is None:
+            return
+        for sub, p in _bodies([posers[r // S] for r in rows], 1):
+            r = rows[sub]
+            bad = worst_orientation_error(out[r], ori[r], p.placement) > p0.recover
+            if not bad.any():
+                continue
+            r = r[bad]
+            prev = np.stack([out[i - 1] if i % S else _last(posers[i // S], out[i]) for i in r])
+            new, replaced = recover(out[r], trans[r], dist[r], m[r], ori[r], p0._pair_sigma, sigma_o, prev,
+                                    p.skeleton.offsets, p.placement, p0.refine_max_step,
+                                    None if refine_fn is None else refine_fn(r))
+            out[r], recovered[r] = new, replaced
+            if corr is not None and replaced.any():
+                k = np.flatnonzero(np.isin(rows, r[replaced]))
+                R0 = vector_to_motion(X[rows[k]])[0]
+                corr[k] = matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ out[rows[k]]).reshape(len(k), -1)
+                for i in rows[k]:
+                    posers[i // S]._st.tracking = True
+
     if p0.refine_sigma_t is None:
-        return one(np.arange(len(X)), None)[0]
-    out = np.empty((len(X), NUM_JOINTS, 3, 3))
-    for f in range(S):  # sequential by nature: each frame's prior is the previous frame's correction
-        rows = np.arange(B) * S + f
-        prev = np.stack([np.zeros(72) if p._st.refine_x is None else p._st.refine_x for p in posers])
-        out[rows], corr = one(rows, prev)
-        for p, c in zip(posers, corr):
-            p._st.refine_x = c
-    return out
+        out = one(np.arange(len(X)), None)[0]
+        if p0.recover is not None:
+            frames = np.arange(len(X)) % S
+            far = worst_orientation_error(out, ori, p0.placement) > p0.recover
+            for f in np.unique(frames[far]):  # in order: a frame's start is the one before it, once recovered
+                recover_frame(np.arange(B) * S + f, out)
+    else:
+        out = np.empty((len(X), NUM_JOINTS, 3, 3))
+        for f in range(S):  # sequential by nature: each frame's prior is the previous frame's correction
+            rows = np.arange(B) * S + f
+            prev = np.stack([np.zeros(72) if p._st.refine_x is None else p._st.refine_x for p in posers])
+            out[rows], corr = one(rows, prev)
+            # A memory holding a recovered pose tracks it while the sample stays in the wrong basin; once the
+            # sample's own refinement agrees with the tags at least as well, the memory lets go of it (else a
+            # stale correction drags good samples off their tags).
+            k = np.flatnonzero([p._st.tracking for p in posers])
+            if len(k):
+                alt, alt_corr = one(rows[k], np.zeros((len(k), 72)))
+                fresh = cost(rows[k], alt) <= cost(rows[k], out[rows[k]])
+                out[rows[k[fresh]]], corr[k[fresh]] = alt[fresh], alt_corr[fresh]
+                for b in k[fresh]:
+                    posers[b]._st.tracking = False
+            recover_frame(rows, out, corr)
+            for p, c in zip(posers, corr):
+                p._st.refine_x = c
+    for b, p in enumerate(posers):
+        p._st.last_local = out[b * S + S - 1].copy()
+    return out, recovered
+
+
+def _last(poser, fallback: np.ndarray) -> np.ndarray:
+    """The stream's last emitted rotations (24, 3, 3), or ``fallback`` on its first frame."""
+    return fallback if poser._st.last_local is None else poser._st.last_local
 
 
 def _bodies(posers: list, S: int) -> list:
@@ -950,6 +1038,16 @@ def _live_calibration(calibration, fps: float):
 def _is_degrees(v) -> bool:
     """Whether ``v`` is an angle setting: a finite number > 0 (degrees), not a bool."""
     return not isinstance(v, bool) and isinstance(v, (int, float, np.number)) and bool(np.isfinite(v) and v > 0)
+
+
+def _radians_or_off(v, name: str, given) -> float | None:
+    """A setting of degrees > 0 or ``'off'`` (``v``: the one in force, ``given``: what the caller passed, for
+    the message) -> radians, or None for ``'off'``."""
+    if isinstance(v, str) and v == "off":
+        return None
+    if not _is_degrees(v):
+        raise ValueError(f"{name}: expected degrees > 0 or 'off', got {given!r}")
+    return float(np.deg2rad(v))
 
 
 def _ori_sigma(ori_noise) -> np.ndarray:

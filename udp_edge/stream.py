@@ -44,6 +44,7 @@ class Status:
         self.frames = 0
         self.ms: deque[float] = deque(maxlen=300)  # bounded: a long session must not grow
         self.rejected = 0
+        self.recovered = 0  # poses replaced by the recovery from the wrong basin (Poser's recover_deg)
         self.pose_times: deque[float] = deque(maxlen=240)  # when the last poses came out (rate)
         self.masks: deque[np.ndarray] = deque(maxlen=120)  # the last 2 s of valid pairs (pair quality)
         self.tag_age = np.full(6, np.inf)  # of the newest frame
@@ -93,13 +94,15 @@ class Status:
                 # a frame waits for its packets for the assembler's latency, then the Poser computes it
                 "latency_ms": None if p50 is None else round(1e3 * ing.assembler.latency_s + p50, 1),
                 "tags": tags, "pairs": pairs, "bad_crc": st.bad_crc, "bad_frames": st.bad_frames,
-                "stale_pair_frames": ast.stale_pair_frames, "rejected_readings": self.rejected, "resets": list(self.resets)}
+                "stale_pair_frames": ast.stale_pair_frames, "rejected_readings": self.rejected, "recovered_poses": self.recovered,
+                "resets": list(self.resets)}
 
     def update(self, pose) -> None:
         self.frames += 1
         self.pose_times.append(time.monotonic())
         self.ms.append(pose.compute_ms)
         self.rejected += int(pose.quality.rejected_readings)
+        self.recovered += int(pose.quality.recovered)
         now = time.monotonic()
         if self.enabled and now - self.last > self.every:
             self.last = now
@@ -134,6 +137,8 @@ class Status:
             parts.append(f"idle {ast.idle_gaps}x {ast.idle_s + ongoing:.1f} s")
         if self.rejected:
             parts.append(f"impossible readings {self.rejected}")
+        if self.recovered:
+            parts.append(f"recovered poses {self.recovered}")
         return " | ".join(parts)
 
 
@@ -359,7 +364,8 @@ class StreamConfig(TagInput):
     ``uwb_noise``, ``ori_noise`` (orientation-aware guidance, degrees), ``refine_iters`` (the output's MAP
     refinement; None: the model's), ``refine_temporal_deg`` (its prior on the stream's previous correction),
     ``refine_prior_deg`` (its prior around the sampled pose), ``refine_max_step_deg`` (its trust region per
-    iteration), ``sampler_guidance`` (``'map'`` / ``'distance'``: what the sampler's guided steps pull toward),
+    iteration), ``recover_deg`` (recovery of poses far off their tags, ``'off'``), ``sampler_guidance``
+    (``'map'`` / ``'distance'``: what the sampler's guided steps pull toward),
     ``smoothing``, ``calibration`` (JSON from ``udp-edge calibrate``; resets write it back).
     Resets (heading, mounting, full; in ``reset_pose``) from an OSC ``control`` port ``HOST:PORT`` and from the
     live page of ``web`` (``HOST:PORT``, :mod:`udp_edge.web`). VR headset anchoring from a VMC
@@ -388,6 +394,7 @@ class StreamConfig(TagInput):
     refine_prior_deg: float | None = None  # the refinement's prior around the sampled pose; None: the model's
     sampler_guidance: str | None = None  # 'map' / 'distance': what the sampler's guided steps pull toward; None: the model's
     refine_max_step_deg: float | str | None = None  # the refinement's trust region per iteration ('off': none); None: the model's
+    recover_deg: float | str | None = None  # recovery from the wrong basin past this many degrees ('off'); None: the model's
     smoothing: str | None = None
     calibration: str | None = None
     reset_pose: str = "tpose"
@@ -553,8 +560,9 @@ def _load_people(configs: list) -> list:
     from .pose_model import PoseModel
 
     c0 = configs[0]
-    shared = ("model", "steps", "guidance", "smoothing", "uwb_noise", "ori_noise", "refine_iters", "refine_temporal_deg",
-              "refine_prior_deg", "sampler_guidance", "refine_max_step_deg")
+    settings = ("steps", "guidance", "smoothing", "uwb_noise", "ori_noise", "refine_iters", "refine_temporal_deg",
+                "refine_prior_deg", "sampler_guidance", "refine_max_step_deg", "recover_deg")  # Poser.load's
+    shared = ("model",) + settings
     for c in configs[1:]:
         for k in shared:
             if getattr(c, k) != getattr(c0, k):
@@ -568,17 +576,10 @@ def _load_people(configs: list) -> list:
         cal = Calibration.load(path) if path is not None and path.exists() else None
         live_cal = LiveCalibration(cal, pose=c.reset_pose, path=path)
         if len(configs) == 1:
-            streams.append(Poser.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing,
-                                      uwb_noise=c.uwb_noise, calibration=live_cal, ori_noise=c.ori_noise,
-                                      refine_iters=c.refine_iters, refine_temporal_deg=c.refine_temporal_deg,
-                                      refine_prior_deg=c.refine_prior_deg, sampler_guidance=c.sampler_guidance,
-                                      refine_max_step_deg=c.refine_max_step_deg))
+            streams.append(Poser.load(c.model, calibration=live_cal, **{k: getattr(c, k) for k in settings}))
             continue
         if model is None:
-            model = PoseModel.load(c.model, steps=c.steps, guidance=c.guidance, smoothing=c.smoothing, uwb_noise=c.uwb_noise,
-                                   ori_noise=c.ori_noise, refine_iters=c.refine_iters,
-                                   refine_temporal_deg=c.refine_temporal_deg, refine_prior_deg=c.refine_prior_deg,
-                                   sampler_guidance=c.sampler_guidance, refine_max_step_deg=c.refine_max_step_deg)
+            model = PoseModel.load(c.model, **{k: getattr(c, k) for k in settings})
         s = model.create_stream(seed=0, scale=cal.scale if cal else None)
         s.calibration = live_cal
         streams.append(s)
