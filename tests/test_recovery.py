@@ -185,3 +185,46 @@ def test_quality_flags_built_without_recovered_read_as_not_recovered():
     assert q.take(np.array([0, 2])).recovered is False
     both = Quality.stack([q, q.take(slice(0, 2))])
     assert both.recovered.shape == both.pairs_valid.shape == (5,) and not both.recovered.any()
+
+
+def test_push_many_recovers_each_stream_as_its_own_poser(tiny_run, walk):
+    """Two people through PoseModel.push_many, one of them joining 17 frames late and of another body size:
+    the recovery's check, starts (each stream's own last pose) and memory are per stream, so each person's
+    recovered frames and poses are those of their own Poser."""
+    from udp_edge.pose_model import PoseModel
+
+    kw = dict(ori_noise=2.0, uwb_noise="clean", refine_iters=2)
+    model = PoseModel.load(tiny_run["model_dir"], **kw)
+    streams = [model.create_stream(seed=1), model.create_stream(seed=2, scale=1.1)]
+    alone = [Poser.load(tiny_run["model_dir"], seed=1, **kw), Poser.load(tiny_run["model_dir"], seed=2, scale=1.1, **kw)]
+    n, late = 130, 17
+    got, want = ([[], []] for _ in range(2))
+    for i in range(n):
+        f = SensorFrame(walk.acc[i], walk.ori[i], walk.dist[i], walk.mask[i], i / 60)
+        frames = [f, f if i >= late else None]
+        for k, (pose, fr) in enumerate(zip(model.push_many(streams, frames), frames)):
+            if fr is not None:
+                got[k].append(pose)
+                want[k].append(alone[k].push(fr))
+    for g, w in zip(got, want):
+        a, b = PoseSequence.from_poses(g), PoseSequence.from_poses(w)
+        assert a.quality.recovered.sum() >= 3
+        assert np.array_equal(a.quality.recovered, b.quality.recovered)
+        assert np.abs(a.joints - b.joints).max() <= 1e-3
+
+
+def test_stream_recover_flag_reaches_the_jsonl(tiny_run, tmp_path):
+    """``udp-edge stream --recover``: the default recovers some of the tiny model's frames, flagged in the JSONL's
+    quality; ``--recover off`` none."""
+    cap = tmp_path / "walk.udpcap"
+    r = cli("simulate", SAMPLE_MOTION, "--to", f"file:{cap}", "--seconds", "3")
+    assert r.returncode == 0, r.stderr
+    flags = {}
+    for extra in ((), ("--recover", "off")):
+        j = tmp_path / f"s{len(flags)}.jsonl"
+        r = cli("stream", "--replay", cap, "--model", tiny_run["model_dir"], "--ori-noise", "2", "--refine", "2",
+                "--jsonl", j, "--quiet", *extra)
+        assert r.returncode == 0, r.stderr
+        flags[extra] = [json.loads(x)["quality"]["recovered"] for x in j.read_text().splitlines()]
+    assert len(flags[()]) > 150 and sum(flags[()]) >= 3
+    assert not any(flags[("--recover", "off")])
