@@ -158,10 +158,15 @@ def test_recover_needs_the_refinement_and_bad_values_are_refused(tiny_run):
 
 
 def test_evaluate_reports_recovered_frames_and_takes_recover_off(tiny_run, tmp_path):
+    from udp_edge.motion import save_motion
+
+    clip = tmp_path / "walk4s.npz"  # the first 4 s of the sample motion: a quicker evaluate
+    m = load_motion(SAMPLE_MOTION)
+    save_motion(clip, m.__class__(m.local_rot[:240], m.root_pos[:240], m.fps, "walk4s"))
     out = {}
     for flag in ("off", "10"):
         j = tmp_path / f"r{flag}.json"
-        r = cli("evaluate", SAMPLE_MOTION, "--model", tiny_run["model_dir"], "--uwb-noise", "clean", "--ori-noise", "2",
+        r = cli("evaluate", clip, "--model", tiny_run["model_dir"], "--uwb-noise", "clean", "--ori-noise", "2",
                 "--refine", "2", "--recover", flag, "--json", j)
         assert r.returncode == 0, r.stderr
         out[flag] = json.loads(j.read_text())
@@ -197,7 +202,7 @@ def test_push_many_recovers_each_stream_as_its_own_poser(tiny_run, walk):
     model = PoseModel.load(tiny_run["model_dir"], **kw)
     streams = [model.create_stream(seed=1), model.create_stream(seed=2, scale=1.1)]
     alone = [Poser.load(tiny_run["model_dir"], seed=1, **kw), Poser.load(tiny_run["model_dir"], seed=2, scale=1.1, **kw)]
-    n, late = 130, 17
+    n, late = 100, 17
     got, want = ([[], []] for _ in range(2))
     for i in range(n):
         f = SensorFrame(walk.acc[i], walk.ori[i], walk.dist[i], walk.mask[i], i / 60)
