@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
-from udp_edge.cli import _ori_noise_arg  # noqa: E402
+from udp_edge.cli import _max_step_arg, _ori_noise_arg  # noqa: E402
 from udp_edge.pose_model import PoseModel  # noqa: E402
 
 
@@ -34,6 +34,8 @@ def main() -> int:
                     help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
     ap.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
                     help="what the sampler's guided steps pull toward (default: the model's)")
+    ap.add_argument("--recover", type=_max_step_arg, default=None, metavar="DEG|off",
+                    help="the streams' recovery from the wrong basin (default: the model's)")
     ap.add_argument("--baseline", default=None, metavar="MODEL_DIR",
                     help="a third way: push_many on this model folder (same settings), to compare two exports side by side")
     ap.add_argument("--out-of-step", action="store_true",
@@ -43,12 +45,13 @@ def main() -> int:
     a = ap.parse_args()
     m = load_motion(SAMPLE_MOTION)
     tags = [synthesize(m, noise="uip", seed=k) for k in range(a.people)]
-    model = PoseModel.load(a.model, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance)
+    model = PoseModel.load(a.model, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance, recover_deg=a.recover)
     ways = {"push_many": [model.create_stream(seed=k) for k in range(a.people)],
             "separate": [model.create_stream(seed=k) for k in range(a.people)]}
     models = {"push_many": model, "separate": model}
     if a.baseline:
-        models["push_many_baseline"] = PoseModel.load(a.baseline, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance)
+        models["push_many_baseline"] = PoseModel.load(a.baseline, ori_noise=a.ori_noise, sampler_guidance=a.sampler_guidance,
+                                                      recover_deg=a.recover)
         ways["push_many_baseline"] = [models["push_many_baseline"].create_stream(seed=k) for k in range(a.people)]
     order = list(ways)
     ticks = {w: [] for w in ways}
