@@ -59,6 +59,20 @@ def test_segment_rotations_and_the_check_equal_full_fk(clean):
     np.testing.assert_allclose(worst_orientation_error(bad, missing), want, atol=1e-7)
 
 
+def test_measurement_cost_is_the_residuals_weighted_squares(clean):
+    L, tr, ori, dist, mask, joints = clean
+    bad = _wrong_basin(L)
+    ori = ori.copy()
+    ori[:3, 1] = np.nan  # a missing tag
+    dist = dist.copy()
+    dist[2:5, 0, 3] = dist[2:5, 3, 0] = np.nan  # a missing pair
+    so = np.deg2rad([2.0, 3.0, 2.0, 4.0, 2.0, 1.5])
+    for pose in (L, bad):
+        rd, ro, _ = residuals(pose, tr, dist, mask, ori)
+        want = np.square(rd / SIGMA_D).sum(-1) + np.square(np.linalg.norm(ro, axis=-1) / so).sum(-1)
+        np.testing.assert_allclose(measurement_cost(pose, tr, dist, mask, ori, SIGMA_D, so), want, rtol=1e-6, atol=1e-6)
+
+
 def test_rebuild_puts_every_segment_on_its_tag_and_the_limbs_near_their_distances(clean):
     L, tr, ori, dist, mask, joints = clean
     bad = _wrong_basin(L)

@@ -13,7 +13,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .map_guidance import refine, residuals
+from .map_guidance import refine
 from .placement import DEFAULT_PLACEMENT, HEAD, ROOT, Placement
 from .rotations import rotation_between
 from .skeleton import NUM_JOINTS, PARENTS, REST_OFFSETS, chain, forward_kinematics, global_to_local
@@ -25,6 +25,7 @@ RECOVER_DEG = 10.0  # a segment this far from its tag is far beyond the tags' er
 RECOVER_ITERS = 4
 RECOVER_PRIOR_DEG = 30.0
 
+_IU = np.triu_indices(6, 1)  # the 15 pairs, in the order of the residuals (placement.PAIRS)
 # (tag, upper joint whose bone direction is searched, the tag's joint): thigh -> shank, upper arm -> forearm
 LIMBS = ((2, 1, 4), (3, 2, 5), (0, 16, 18), (1, 17, 19))
 
@@ -116,10 +117,19 @@ def measurement_cost(local_rot, trans, dist, mask, ori, sigma_d, sigma_o, offset
                      placement: Placement = DEFAULT_PLACEMENT) -> np.ndarray:
     """``(...,)`` the weighted squared residuals of poses against their frame's measurements: the 15
     distances over ``sigma_d`` (m, scalar or ``(15,)``) and the 6 orientations over ``sigma_o`` (rad, scalar or
-    ``(6,)``); the quantity the refinement minimises, less its prior."""
-    rd, ro, _ = residuals(local_rot, trans, dist, mask, ori, offsets, placement)
-    so = np.broadcast_to(np.asarray(sigma_o, float), (ro.shape[-2],))
-    return np.square(rd / np.asarray(sigma_d, float)).sum(-1) + np.square(ro / so[:, None]).sum((-1, -2))
+    ``(6,)``); the quantity the refinement minimises, less its prior. The same as
+    :func:`udp_edge.map_guidance.residuals` squares, with each orientation residual's length taken from a
+    trace instead of its rotation vector (a third of the time: it runs three times per recovered frame)."""
+    G, J = forward_kinematics(local_rot, trans, offsets)
+    p = placement.sensor_positions(G, J)
+    i, j = _IU
+    m = np.asarray(mask, bool)[..., i, j] & np.isfinite(dist[..., i, j])
+    rd = np.where(m, np.linalg.norm(p[..., i, :] - p[..., j, :], axis=-1) - np.where(m, dist[..., i, j], 0.0), 0.0)
+    ok = np.all(np.isfinite(ori), (-1, -2))
+    tr = np.einsum("...ij,...ij->...", np.where(ok[..., None, None], ori, 0.0), placement.sensor_orientations(G))
+    ang = np.where(ok, np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)), 0.0)
+    so = np.broadcast_to(np.asarray(sigma_o, float), ang.shape[-1:])
+    return np.square(rd / np.asarray(sigma_d, float)).sum(-1) + np.square(ang / so).sum(-1)
 
 
 def recover(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray,
