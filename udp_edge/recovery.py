@@ -14,18 +14,20 @@ from functools import lru_cache
 import numpy as np
 
 from .map_guidance import refine
-from .placement import DEFAULT_PLACEMENT, HEAD, ROOT, Placement
+from .placement import DEFAULT_PLACEMENT, HEAD, PAIRS, ROOT, Placement
 from .rotations import rotation_between
 from .skeleton import NUM_JOINTS, PARENTS, REST_OFFSETS, chain, forward_kinematics, global_to_local
 
-# The recovery's refinement of each candidate: more iterations and a wider prior than the output refinement's,
-# since a rebuilt pose is only a start (tag directions to one of K bone directions, spine and twist the
-# sample's). Measured on the unseen split's three outlier clips (MODEL_CARD.md, "Poses in the wrong basin").
-RECOVER_DEG = 10.0  # a segment this far from its tag is far beyond the tags' error (2-3°) and the refinement's reach
+# A segment this far from its tag is far beyond the tags' error (2-3°) and the refinement's reach; chosen on
+# the unseen split against 7° and 14° (MODEL_CARD.md, "Poses in the wrong basin").
+RECOVER_DEG = 10.0
+# The recovery's refinement of each start: more iterations and a wider prior than the output refinement's,
+# since a rebuilt pose is only a start (bones to one of K directions, spine and twist the sample's). Chosen
+# against 2 iterations and 15° on the unseen split's three outlier clips (same section).
 RECOVER_ITERS = 4
 RECOVER_PRIOR_DEG = 30.0
 
-_IU = np.triu_indices(6, 1)  # the 15 pairs, in the order of the residuals (placement.PAIRS)
+_IU = (PAIRS[:, 0], PAIRS[:, 1])  # the 15 pairs, in the residuals' order
 # (tag, upper joint whose bone direction is searched, the tag's joint): thigh -> shank, upper arm -> forearm
 LIMBS = ((2, 1, 4), (3, 2, 5), (0, 16, 18), (1, 17, 19))
 
