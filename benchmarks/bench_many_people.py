@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
-from udp_edge.cli import _max_step_arg, _ori_noise_arg  # noqa: E402
+from udp_edge.cli import _degrees_or_off_arg, _ori_noise_arg  # noqa: E402
 from udp_edge.pose_model import PoseModel  # noqa: E402
 
 
@@ -34,7 +34,7 @@ def main() -> int:
                     help="the Poser's orientation guidance (default: the model's, the fused MAP graph for the packaged one)")
     ap.add_argument("--sampler-guidance", choices=("map", "distance"), default=None,
                     help="what the sampler's guided steps pull toward (default: the model's)")
-    ap.add_argument("--recover", type=_max_step_arg, default=None, metavar="DEG|off",
+    ap.add_argument("--recover", type=_degrees_or_off_arg, default=None, metavar="DEG|off",
                     help="the streams' recovery from the wrong basin (default: the model's)")
     ap.add_argument("--baseline", default=None, metavar="MODEL_DIR",
                     help="a third way: push_many on this model folder (same settings), to compare two exports side by side")

@@ -18,6 +18,15 @@ def cli(*args, timeout: float = 120, **kw) -> subprocess.CompletedProcess:
                           cwd=ROOT, timeout=timeout, **kw)
 
 
+def push_all(poser, s, n: int | None = None):
+    """A :class:`~udp_edge.PoseSequence` of ``poser.push`` over the first ``n`` frames (all: None) of a
+    ``SensorSequence`` ``s``."""
+    from udp_edge.poser import PoseSequence, SensorFrame
+
+    return PoseSequence.from_poses([poser.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i]))
+                                    for i in range(len(s.acc) if n is None else n)])
+
+
 def start_stream(*args, until: str):
     """A real ``udp-edge stream ARGS...`` process (stderr piped) and the first stderr line containing ``until``
     (e.g. the address it opened: port 0 lets the OS pick); fails if the process ends first. The caller kills

@@ -39,6 +39,15 @@ def _jsonl(path):
     return [json.loads(x) for x in path.read_text().splitlines()]
 
 
+def _assert_same_frames_and_poses(live, replayed):
+    """A live session's JSONL poses and its recording's replay: the same frame grid, on the recording's own
+    clock, and the same poses (arrival times are replayed exactly)."""
+    assert len(live) == len(replayed)
+    assert [x["t"] for x in live] == [x["t"] for x in replayed]
+    ja, jb = np.array([x["joints"] for x in live]), np.array([x["joints"] for x in replayed])
+    assert np.abs(ja - jb).max() < 1e-3
+
+
 @pytest.fixture(scope="module")
 def motion():
     return load_motion(SAMPLE)
@@ -70,11 +79,9 @@ def test_live_udp_recording_replays_with_the_same_poses(tiny_run, tmp_path):
     assert r.returncode == 0, r.stderr
     assert time.monotonic() - t0 < 30  # the replay's runtime bound: seconds, not a 1e11-frame grid
     a, b = _jsonl(live_j), _jsonl(replay_j)
-    assert 100 <= len(a) <= 125 and len(a) == len(b)
-    assert [x["t"] for x in a] == [x["t"] for x in b]  # the same frame grid, on the recording's own clock
+    assert 100 <= len(a) <= 125
+    _assert_same_frames_and_poses(a, b)
     assert a[0]["t"] > 0.4
-    ja, jb = np.array([x["joints"] for x in a]), np.array([x["joints"] for x in b])
-    assert np.abs(ja - jb).max() < 1e-3  # and the same poses (arrival times are replayed exactly)
 
 
 def test_two_live_suits_out_of_step_pose_as_each_alone(tiny_run, tmp_path):
@@ -110,11 +117,8 @@ def test_two_live_suits_out_of_step_pose_as_each_alone(tiny_run, tmp_path):
         replay_j = tmp_path / f"alone{k}.jsonl"
         r = cli("stream", "--replay", rec[k], "--model", tiny_run["model_dir"], "--jsonl", replay_j, "--quiet", timeout=60)
         assert r.returncode == 0, r.stderr
-        b = _jsonl(replay_j)
-        assert len(a[k]) == len(b) >= 100
-        assert [x["t"] for x in a[k]] == [x["t"] for x in b]
-        ja, jb = np.array([x["joints"] for x in a[k]]), np.array([x["joints"] for x in b])
-        assert np.abs(ja - jb).max() < 1e-3
+        assert len(a[k]) >= 100
+        _assert_same_frames_and_poses(a[k], _jsonl(replay_j))
 
 
 def test_legacy_wall_clock_capture_replays_quickly(tiny_run, motion, tmp_path):

@@ -5,6 +5,7 @@ import shutil
 import numpy as np
 import pytest
 
+from conftest import push_all
 from udp_edge.model import ModelError, OrtModel
 from udp_edge.poser import Pose, Poser, PoseSequence, SensorFrame
 from udp_edge.procedural import generate
@@ -21,17 +22,12 @@ def model(tiny_run):
     return OrtModel.load(tiny_run["model_dir"], threads=1)
 
 
-def _push_all(p, s, mask=True):
-    return PoseSequence.from_poses([p.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i] if mask else None))
-                                    for i in range(len(s))])
-
-
 @pytest.mark.parametrize("sampler,steps", [("ddim", 5), ("ddim", 10), ("ddpm", 50)])
 def test_push_equals_estimate(model, seq, sampler, steps):
     a = Poser(model, steps=steps, sampler=sampler, seed=3)
     est = a.estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     a.reset()
-    pushed = _push_all(a, seq)
+    pushed = push_all(a, seq)
     assert np.abs(pushed.local_rot - est.local_rot).max() <= 1e-4
     assert np.abs(pushed.translation - est.translation).max() <= 1e-4
     assert len(est) == len(seq)
@@ -269,7 +265,7 @@ def test_fused_sampler_gives_the_step_loop_poses(model, seq):
         else:
             assert 0 < err.mean() <= 5e-3 and np.percentile(err, 99) <= 1.5e-2, (err.mean(), np.percentile(err, 99))
         fused.reset()
-        assert np.abs(_push_all(fused, seq).joints - a.joints).max() <= 1e-4
+        assert np.abs(push_all(fused, seq).joints - a.joints).max() <= 1e-4
     assert Poser(model, steps=10)._fused is None and Poser(model, steps=5, guidance_start=10)._fused is None
 
 
@@ -337,7 +333,7 @@ def test_precision_choice_float32_graphs_on_the_packaged_model(seq):
     assert f.precision == "fp32" and [e["graph"] for e, _ in f.samplers] == ["sampler_ddim5.onnx", "sampler_ddim5_map.onnx"]
     a = Poser(f, seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     p = Poser(f, seed=3)
-    assert np.abs(_push_all(p, seq).joints - a.joints).max() <= 1e-4
+    assert np.abs(push_all(p, seq).joints - a.joints).max() <= 1e-4
     q = Poser.load(None, seed=3).estimate(seq.acc, seq.ori, seq.dist, seq.mask)
     err = np.linalg.norm(a.joints - q.joints, axis=-1)
     assert 0 < err.mean() <= 5e-3
@@ -369,7 +365,7 @@ def test_two_threads_run_streamed_frames_on_a_one_thread_twin_with_the_same_pose
     for name in calls:
         setattr(m.estimator, name, Counted(getattr(m.estimator, name), name))
     p = Poser(m, seed=3)
-    streamed = _push_all(p, seq)
+    streamed = push_all(p, seq)
     # every frame on the twin; the one sequence call is the estimator's re-warm over the 30 history frames at
     # the second segment's start (frame 120 of 180)
     assert calls["one"] == len(seq) and calls["many"] == 1
@@ -405,8 +401,8 @@ def test_frame_calls_split_over_threads_that_spin_only_within_the_call(seq):
     for sess in (fused, fused_map, m.estimator, m.fk_jacobian):
         assert _spins(sess.one) == (2, "1", "1") and _spins(sess.many) == (2, "0", "")
     assert _spins(OrtModel.load(None, threads=2).estimator.one) == (1, "", "")  # the default: one thread
-    split = _push_all(Poser(m, seed=3), seq)
-    assert np.abs(split.joints - _push_all(Poser(OrtModel.load(None, threads=1), seed=3), seq).joints).max() <= 1e-4
+    split = push_all(Poser(m, seed=3), seq)
+    assert np.abs(split.joints - push_all(Poser(OrtModel.load(None, threads=1), seed=3), seq).joints).max() <= 1e-4
 
 
 def test_prefetched_segment_starts_give_the_same_poses(model, seq):
@@ -533,7 +529,7 @@ def test_segments_continue_from_their_history_without_a_translation_jump(sample_
     np.testing.assert_allclose(d[i][:, [0, 2]], d[i - 1][:, [0, 2]], atol=1e-6)
     # streaming gives the same translations
     p.reset()
-    pushed = _push_all(p, s)
+    pushed = push_all(p, s)
     assert np.abs(pushed.translation - out.translation).max() <= 1e-4
 
 
@@ -581,14 +577,14 @@ def test_estimator_rewarm_spread_over_frames_equals_the_rewarm_at_the_segment_st
     m, s = int8_estimator_model, seq
     assert m.estimator_per_frame
     spread = Poser(m, seed=0, prefetch=False)
-    a = _push_all(spread, s)
+    a = push_all(spread, s)
     spread.reset()
     chunks = PoseSequence.concat([spread.estimate(s.acc[i:i + 25], s.ori[i:i + 25], s.dist[i:i + 25], s.mask[i:i + 25])
                                   for i in range(0, len(s), 25)])
     calls = []
     monkeypatch.setattr(poser_mod, "_advance_warm", lambda *a_: calls.append(1))
     whole = Poser(m, seed=0, prefetch=False)
-    b = _push_all(whole, s)
+    b = push_all(whole, s)
     assert calls  # the spread re-warm was switched off
     assert len(a) == len(b) == len(chunks) == len(s)
     np.testing.assert_allclose(a.local_rot, b.local_rot, atol=1e-5)

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import cli
+from conftest import cli, push_all
 from udp_edge.map_guidance import residuals
 from udp_edge.motion import load_motion
 from udp_edge import SAMPLE_MOTION
@@ -127,10 +127,6 @@ def walk():
     return synthesize(load_motion(SAMPLE_MOTION), noise=None)
 
 
-def _push_all(p, s, n):
-    return PoseSequence.from_poses([p.push(SensorFrame(s.acc[i], s.ori[i], s.dist[i], s.mask[i])) for i in range(n)])
-
-
 def test_poser_recovers_the_tiny_models_poses_and_push_equals_estimate(tiny_run, walk):
     """The tiny test model samples poorly: many of its refined poses sit far off the tags. With recovery those
     frames are replaced (flagged in the quality), the poses agree with the tags better, frames never far off
@@ -150,7 +146,7 @@ def test_poser_recovers_the_tiny_models_poses_and_push_equals_estimate(tiny_run,
     first = np.argmax(rec)
     np.testing.assert_array_equal(a.local_rot[:first], b.local_rot[:first])  # nothing changes before the first
     on.reset()
-    pushed = _push_all(on, walk, n)
+    pushed = push_all(on, walk, n)
     # push and estimate round the graphs' float32 differently (~1e-7, within 1e-4 without recovery); the
     # recovery's iterations from a rebuilt start carry that to ~2e-4 on the frames it replaces
     assert np.abs(pushed.local_rot - b.local_rot).max() <= 1e-3

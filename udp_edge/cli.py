@@ -112,8 +112,8 @@ def _positive_int(text: str) -> int:
     return _whole_number(text, 1)
 
 
-def _max_step_arg(text: str):
-    """``--refine-max-step DEG | off`` (and ``--recover``) -> degrees > 0 or ``'off'``."""
+def _degrees_or_off_arg(text: str):
+    """``--refine-max-step`` / ``--recover``: ``DEG | off`` -> degrees > 0 or ``'off'``."""
     if text == "off":
         return text
     return _positive_deg_arg(text)
@@ -131,10 +131,10 @@ def _add_refine_arg(s) -> None:
                    "frame; default: the model's)")
     s.add_argument("--refine-prior", dest="refine_prior_deg", type=_positive_deg_arg, default=None, metavar="DEG",
                    help="the refinement's prior std per joint around the sampled pose, degrees (default: the model's)")
-    s.add_argument("--refine-max-step", dest="refine_max_step_deg", type=_max_step_arg, default=None, metavar="DEG",
+    s.add_argument("--refine-max-step", dest="refine_max_step_deg", type=_degrees_or_off_arg, default=None, metavar="DEG",
                    help="the refinement's trust region: the most any joint's correction may change per iteration, "
                    "degrees ('off': no limit; default: the model's)")
-    s.add_argument("--recover", dest="recover_deg", type=_max_step_arg, default=None, metavar="DEG",
+    s.add_argument("--recover", dest="recover_deg", type=_degrees_or_off_arg, default=None, metavar="DEG",
                    help="a refined pose with a segment more than DEG degrees from its tag (a limb in the wrong "
                    "place) is refined again from the last pose and from one rebuilt from the tags, and the "
                    "better kept ('off': never; default: the model's)")

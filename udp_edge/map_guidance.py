@@ -45,16 +45,24 @@ def inverse_right_jacobian(r: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * K + c * (K @ K)
 
 
-def residuals(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray,
-              offsets: np.ndarray = REST_OFFSETS, placement: Placement = DEFAULT_PLACEMENT):
-    """Distance residuals ``(..., 15)`` (m; 0 where masked) and orientation residuals ``(..., 6, 3)`` (rad;
-    0 where the tag is missing) of a pose against the measurements, and the FK it came from."""
+def distance_residuals(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray,
+                       offsets: np.ndarray = REST_OFFSETS, placement: Placement = DEFAULT_PLACEMENT):
+    """Distance residuals ``(..., 15)`` (m; 0 where masked) of a pose against the measured distances, and
+    ``(G, J, p, diff, dh, m)``: the FK, tag points, pair vectors and lengths and valid pairs they came from."""
     G, J = forward_kinematics(local_rot, trans, offsets)
     p = placement.sensor_positions(G, J)
     diff = p[..., _IU[0], :] - p[..., _IU[1], :]
     dh = np.linalg.norm(diff, axis=-1)
     m = (np.asarray(mask, bool) & np.isfinite(dist))[..., _IU[0], _IU[1]]
     rd = np.where(m, dh - np.where(m, dist[..., _IU[0], _IU[1]], 0.0), 0.0)
+    return rd, (G, J, p, diff, dh, m)
+
+
+def residuals(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np.ndarray, ori: np.ndarray,
+              offsets: np.ndarray = REST_OFFSETS, placement: Placement = DEFAULT_PLACEMENT):
+    """Distance residuals ``(..., 15)`` (m; 0 where masked) and orientation residuals ``(..., 6, 3)`` (rad;
+    0 where the tag is missing) of a pose against the measurements, and the FK it came from."""
+    rd, (G, J, p, diff, dh, m) = distance_residuals(local_rot, trans, dist, mask, offsets, placement)
     R = placement.sensor_orientations(G)
     ok = np.all(np.isfinite(ori), (-1, -2))
     meas = np.where(ok[..., None, None], ori, np.eye(3))

@@ -25,6 +25,7 @@ import copy
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from dataclasses import dataclass
 
 import numpy as np
@@ -695,19 +696,16 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m):
                                           p0.refine_iters, None if prev is None else w * prev, p0.refine_max_step)
             return vector_to_motion(x)[0], corr
 
-        def refine_fn(rows):
-            """The recovery's refinement of starts for ``rows`` in the graph (its wider prior, more iterations)."""
-            s2r = np.deg2rad(RECOVER_PRIOR_DEG) ** 2
-
-            def run(starts):
-                rr = np.tile(rows, len(starts) // len(rows))
-                x, _ = p0.model.run_refine(motion_to_vector(starts, X[rr, TRANS_DIMS]), dp[rr], pm[rr],
-                                           np.square(p0._pair_sigma) / s2r, ori[rr], np.square(sigma_o) / s2r,
-                                           scale[rr], RECOVER_ITERS, None, p0.refine_max_step)
-                return vector_to_motion(x)[0]
-            return run
+        def refine_starts(rows, starts):
+            """The recovery's refinement (its wider prior, more iterations) in the graph: ``starts`` for
+            ``rows``, one set of rows after another."""
+            rr, s2r = np.tile(rows, len(starts) // len(rows)), np.deg2rad(RECOVER_PRIOR_DEG) ** 2
+            x, _ = p0.model.run_refine(motion_to_vector(starts, X[rr, TRANS_DIMS]), dp[rr], pm[rr],
+                                       np.square(p0._pair_sigma) / s2r, ori[rr], np.square(sigma_o) / s2r,
+                                       scale[rr], RECOVER_ITERS, None, p0.refine_max_step)
+            return vector_to_motion(x)[0]
     else:
-        refine_fn = None
+        refine_starts = None  # recover's own numpy refinement
 
         def one(rows, prev):
             out, corr = np.empty((len(rows), NUM_JOINTS, 3, 3)), np.empty((len(rows), 72))
@@ -729,36 +727,33 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m):
                                       p.skeleton.offsets, p.placement)
         return c
 
-    def recover_frame(rows, out, corr=None):
-        """One frame's rows (one per stream): those far off their tags recovered in place in ``out``; their
-        corrections ``corr`` (rows, 72) become the emitted pose's, so the next frame's prior follows it."""
+    def far(rows, out):
+        """Which of ``rows`` have a segment more than ``recover_deg`` from its tag (rotations only: any body)."""
         if p0.recover is None:
-            return
+            return np.zeros(len(rows), bool)
+        return worst_orientation_error(out[rows], ori[rows], p0.placement) > p0.recover
+
+    def recover_rows(rows, out) -> np.ndarray:
+        """Rows far off their tags, at most one per stream and each after its stream's earlier frames are
+        final: recovered in place in ``out``. Returns the rows replaced."""
+        def before(i):  # row i's stream's pose before it: its own on the stream's first frame
+            last = out[i - 1] if i % S else posers[i // S]._st.last_local
+            return out[i] if last is None else last
+
         for sub, p in _bodies([posers[r // S] for r in rows], 1):
             r = rows[sub]
-            bad = worst_orientation_error(out[r], ori[r], p.placement) > p0.recover
-            if not bad.any():
-                continue
-            r = r[bad]
-            prev = np.stack([out[i - 1] if i % S else _last(posers[i // S], out[i]) for i in r])
+            prev = np.stack([before(i) for i in r])
             new, replaced = recover(out[r], trans[r], dist[r], m[r], ori[r], p0._pair_sigma, sigma_o, prev,
                                     p.skeleton.offsets, p.placement, p0.refine_max_step,
-                                    None if refine_fn is None else refine_fn(r))
+                                    None if refine_starts is None else partial(refine_starts, r))
             out[r], recovered[r] = new, replaced
-            if corr is not None and replaced.any():
-                k = np.flatnonzero(np.isin(rows, r[replaced]))
-                R0 = vector_to_motion(X[rows[k]])[0]
-                corr[k] = matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ out[rows[k]]).reshape(len(k), -1)
-                for i in rows[k]:
-                    posers[i // S]._st.tracking = True
+        return rows[recovered[rows]]
 
     if p0.refine_sigma_t is None:
         out = one(np.arange(len(X)), None)[0]
-        if p0.recover is not None:
-            frames = np.arange(len(X)) % S
-            far = worst_orientation_error(out, ori, p0.placement) > p0.recover
-            for f in np.unique(frames[far]):  # in order: a frame's start is the one before it, once recovered
-                recover_frame(np.arange(B) * S + f, out)
+        bad = np.flatnonzero(far(np.arange(len(X)), out))
+        for f in np.unique(bad % S):  # in order: a frame's start is the one before it, once recovered
+            recover_rows(bad[bad % S == f], out)
     else:
         out = np.empty((len(X), NUM_JOINTS, 3, 3))
         for f in range(S):  # sequential by nature: each frame's prior is the previous frame's correction
@@ -775,17 +770,18 @@ def _refine_streams(posers: list, chunks: list, X, local, trans, dist, m):
                 out[rows[k[fresh]]], corr[k[fresh]] = alt[fresh], alt_corr[fresh]
                 for b in k[fresh]:
                     posers[b]._st.tracking = False
-            recover_frame(rows, out, corr)
+            bad = far(rows, out)
+            rk = recover_rows(rows[bad], out) if bad.any() else rows[:0]
+            if len(rk):  # a recovered pose's correction from its sample: the next frame's prior follows it
+                R0 = vector_to_motion(X[rk])[0]
+                corr[rk // S] = matrix_to_axis_angle(np.swapaxes(R0, -1, -2) @ out[rk]).reshape(len(rk), -1)
+                for b in rk // S:
+                    posers[b]._st.tracking = True
             for p, c in zip(posers, corr):
                 p._st.refine_x = c
     for b, p in enumerate(posers):
         p._st.last_local = out[b * S + S - 1].copy()
     return out, recovered
-
-
-def _last(poser, fallback: np.ndarray) -> np.ndarray:
-    """The stream's last emitted rotations (24, 3, 3), or ``fallback`` on its first frame."""
-    return fallback if poser._st.last_local is None else poser._st.last_local
 
 
 def _bodies(posers: list, S: int) -> list:

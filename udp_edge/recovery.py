@@ -13,8 +13,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .map_guidance import refine
-from .placement import DEFAULT_PLACEMENT, HEAD, PAIRS, ROOT, Placement
+from .map_guidance import distance_residuals, refine
+from .placement import DEFAULT_PLACEMENT, HEAD, ROOT, Placement
 from .rotations import rotation_between
 from .skeleton import NUM_JOINTS, PARENTS, REST_OFFSETS, chain, forward_kinematics, global_to_local
 
@@ -27,7 +27,6 @@ RECOVER_DEG = 10.0
 RECOVER_ITERS = 4
 RECOVER_PRIOR_DEG = 30.0
 
-_IU = (PAIRS[:, 0], PAIRS[:, 1])  # the 15 pairs, in the residuals' order
 # (tag, upper joint whose bone direction is searched, the tag's joint): thigh -> shank, upper arm -> forearm
 LIMBS = ((2, 1, 4), (3, 2, 5), (0, 16, 18), (1, 17, 19))
 
@@ -108,11 +107,16 @@ def segment_rotations(local_rot: np.ndarray, joints) -> np.ndarray:
 def worst_orientation_error(local_rot: np.ndarray, ori: np.ndarray, placement: Placement = DEFAULT_PLACEMENT) -> np.ndarray:
     """``(F,)`` the largest angle (rad) between a segment of ``local_rot (F, 24, 3, 3)`` and its tag's
     ``ori (F, 6, 3, 3)``, over the tags that have a reading (0 where none has)."""
+    # the segments' rotations down their chains only: one frame's check is the stream's hot path
+    return tag_angles(segment_rotations(local_rot, placement.joints), ori).max(-1)
+
+
+def tag_angles(seg_rot: np.ndarray, ori: np.ndarray) -> np.ndarray:
+    """``(..., 6)`` the angle (rad) between each segment rotation ``seg_rot (..., 6, 3, 3)`` and its tag's
+    ``ori (..., 6, 3, 3)``, from the trace of measᵀ·G (0 where the tag has no reading)."""
     ok = np.all(np.isfinite(ori), (-1, -2))
-    # cos of each angle from the trace of measᵀ·G (one frame: no full FK, the hot path's check)
-    tr = np.einsum("...ij,...ij->...", np.where(ok[..., None, None], ori, 0.0), segment_rotations(local_rot, placement.joints))
-    a = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-    return np.where(ok, a, 0.0).max(-1)
+    tr = np.einsum("...ij,...ij->...", np.where(ok[..., None, None], ori, 0.0), seg_rot)
+    return np.where(ok, np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)), 0.0)
 
 
 def measurement_cost(local_rot, trans, dist, mask, ori, sigma_d, sigma_o, offsets=REST_OFFSETS,
@@ -121,15 +125,10 @@ def measurement_cost(local_rot, trans, dist, mask, ori, sigma_d, sigma_o, offset
     distances over ``sigma_d`` (m, scalar or ``(15,)``) and the 6 orientations over ``sigma_o`` (rad, scalar or
     ``(6,)``); the quantity the refinement minimises, less its prior. The same as
     :func:`udp_edge.map_guidance.residuals` squares, with each orientation residual's length taken from a
-    trace instead of its rotation vector (a third of the time: it runs three times per recovered frame)."""
-    G, J = forward_kinematics(local_rot, trans, offsets)
-    p = placement.sensor_positions(G, J)
-    i, j = _IU
-    m = np.asarray(mask, bool)[..., i, j] & np.isfinite(dist[..., i, j])
-    rd = np.where(m, np.linalg.norm(p[..., i, :] - p[..., j, :], axis=-1) - np.where(m, dist[..., i, j], 0.0), 0.0)
-    ok = np.all(np.isfinite(ori), (-1, -2))
-    tr = np.einsum("...ij,...ij->...", np.where(ok[..., None, None], ori, 0.0), placement.sensor_orientations(G))
-    ang = np.where(ok, np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0)), 0.0)
+    trace (:func:`tag_angles`) instead of its rotation vector (a third of the time: it runs three times per
+    recovered frame)."""
+    rd, (G, *_) = distance_residuals(local_rot, trans, dist, mask, offsets, placement)
+    ang = tag_angles(placement.sensor_orientations(G), ori)
     so = np.broadcast_to(np.asarray(sigma_o, float), ang.shape[-1:])
     return np.square(rd / np.asarray(sigma_d, float)).sum(-1) + np.square(ang / so).sum(-1)
 
@@ -148,22 +147,20 @@ def recover(local_rot: np.ndarray, trans: np.ndarray, dist: np.ndarray, mask: np
     starts = [rebuild_from_tags(local_rot, ori, dist, mask, offsets, placement)]
     if previous is not None:
         starts.append(np.asarray(previous, np.float64))
-    n = len(starts)
-    cat = lambda a: np.concatenate([a] * n)  # noqa: E731  the starts side by side: one batched refinement
+    n, F = len(starts), len(local_rot)
+    tile = lambda a, k: np.concatenate([a] * k)  # noqa: E731  the frames' inputs for k poses each, side by side
     if refine_fn is not None:
         refined = refine_fn(np.concatenate(starts))
     else:
-        refined = refine(np.concatenate(starts), cat(trans), cat(dist), cat(mask), cat(ori), sigma_d, sigma_o,
-                         np.deg2rad(RECOVER_PRIOR_DEG), RECOVER_ITERS, offsets, placement, max_step=max_step)
-    cand = np.concatenate([local_rot[None], refined.reshape((n,) + local_rot.shape)])  # (1 + n, F, 24, 3, 3)
-    F = len(local_rot)
-    cost = measurement_cost(cand.reshape((-1,) + local_rot.shape[1:]), np.concatenate([trans] * (n + 1)),
-                            np.concatenate([dist] * (n + 1)), np.concatenate([mask] * (n + 1)),
-                            np.concatenate([ori] * (n + 1)), sigma_d, sigma_o, offsets, placement).reshape(n + 1, F)
+        refined = refine(np.concatenate(starts), tile(trans, n), tile(dist, n), tile(mask, n), tile(ori, n), sigma_d,
+                         sigma_o, np.deg2rad(RECOVER_PRIOR_DEG), RECOVER_ITERS, offsets, placement, max_step=max_step)
+    cand = np.concatenate([local_rot, refined])  # (1 + n)·F poses: the current ones first
+    cost = measurement_cost(cand, tile(trans, n + 1), tile(dist, n + 1), tile(mask, n + 1), tile(ori, n + 1),
+                            sigma_d, sigma_o, offsets, placement).reshape(n + 1, F)
     pick = np.argmin(cost, 0)
-    return cand[pick, np.arange(F)], pick > 0
+    return cand.reshape((n + 1,) + local_rot.shape)[pick, np.arange(F)], pick > 0
 
 
-__all__ = ["rebuild_from_tags", "recover", "worst_orientation_error", "measurement_cost", "segment_rotations",
+__all__ = ["rebuild_from_tags", "recover", "worst_orientation_error", "measurement_cost", "segment_rotations", "tag_angles",
            "sphere_directions", "LIMBS",
            "RECOVER_DEG", "RECOVER_ITERS", "RECOVER_PRIOR_DEG"]
