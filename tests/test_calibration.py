@@ -1,7 +1,12 @@
-"""Calibration recovers mounting, heading, UWB biases and body scale from a simulated still pose."""
+"""Calibration recovers mounting, heading, UWB biases and body scale from a simulated still pose; its files are
+checked field by field when read."""
+import json
+
 import numpy as np
 import pytest
+from conftest import cli
 
+from udp_edge import SAMPLE_MOTION
 from udp_edge.calibration import Calibration, CalibrationError, calibrate, pose_rotations
 from udp_edge.motion import Motion
 from udp_edge.placement import DEFAULT_PLACEMENT, Placement
@@ -56,6 +61,61 @@ def test_json_round_trip(rng, tmp_path):
     assert (back.scale, back.pose) == (cal.scale, cal.pose) and back.residual_cm == pytest.approx(cal.residual_cm)
     for x, y in zip(back.apply(acc, ori, dist), cal.apply(acc, ori, dist)):
         np.testing.assert_allclose(x, y, atol=1e-12)
+
+
+def _good_file() -> dict:
+    yaw = axis_angle_to_matrix(np.array([0.0, 0.3, 0.0]))
+    return {"format": "udp-edge-calibration/1", "pose": "npose", "scale": 1.05, "heading": yaw.tolist(),
+            "mounting": axis_angle_to_matrix(np.full((6, 3), 0.2)).tolist(), "tag_bias_m": [0.01] * 6, "residual_cm": 0.4}
+
+
+@pytest.mark.parametrize("edit, says", [
+    (lambda d: d.pop("heading"), "field 'heading' is missing (expected a 3×3 rotation matrix)"),
+    (lambda d: d.update(mounting=d["mounting"][:5]), "field 'mounting': expected 6 rotation matrices, one per tag, got shape (5, 3, 3)"),
+    (lambda d: d.update(tag_bias_m="abc"), "field 'tag_bias_m': expected 6 UWB biases in metres, one per tag, got \"abc\""),
+    (lambda d: d.update(tag_bias_m=[0.0] * 5 + [None]), "field 'tag_bias_m': expected finite numbers"),
+    (lambda d: d.update(heading=(2 * np.eye(3)).tolist()), "field 'heading': not a rotation matrix"),
+    (lambda d: d["mounting"].__setitem__(3, np.diag([1.0, 1.0, -1.0]).tolist()), "field 'mounting': tag rk: not a rotation matrix"),
+    (lambda d: d.update(tag_bias_m=[0.0, 0.0, 1.5, 0.0, 0.0, 0.0]), "field 'tag_bias_m': expected biases within ±1 m, got 1.500 m"),
+    (lambda d: d.update(scale=2.0), "field 'scale': expected a body-scale factor in 0.5..1.5, got 2"),
+    (lambda d: d.update(scale="tall"), "field 'scale': expected the body scale, a number, got \"tall\""),
+    (lambda d: d.update(pose="sitting"), "field 'pose': expected one of tpose, npose, got 'sitting'"),
+    (lambda d: d.update(format="other/1"), "field 'format': expected 'udp-edge-calibration/1', got 'other/1'"),
+])
+def test_load_refuses_a_bad_field_naming_file_and_field(edit, says, tmp_path):
+    """A hand-edited or foreign calibration file is refused with its file and field, never half-applied (a
+    heading that is no rotation would make the Poser reject every tag reading)."""
+    path = tmp_path / "c.json"
+    d = _good_file()
+    path.write_text(json.dumps(d))
+    back = Calibration.load(path)  # the unedited file loads as written
+    assert (back.pose, back.scale, back.residual_cm) == ("npose", 1.05, 0.4) and back.mounting.shape == (6, 3, 3)
+    edit(d)
+    path.write_text(json.dumps(d))
+    with pytest.raises(CalibrationError) as e:
+        Calibration.load(path)
+    assert str(e.value).startswith(f"{path}: ") and says in str(e.value)
+
+
+def test_load_refuses_json_that_is_no_object(tmp_path):
+    path = tmp_path / "c.json"
+    path.write_text("[1, 2]")
+    with pytest.raises(CalibrationError, match=r"c\.json: expected a JSON object \(udp-edge calibrate's output\), got a list"):
+        Calibration.load(path)
+
+
+def test_stream_with_a_bad_calibration_file_is_one_line(tmp_path):
+    """Through the CLI (a real process): one line naming file and field, exit 2, no traceback."""
+    cap, path = tmp_path / "c.udpcap", tmp_path / "c.json"
+    assert cli("simulate", SAMPLE_MOTION, "--to", f"file:{cap}", "--seconds", "0.5").returncode == 0
+    d = _good_file()
+    del d["tag_bias_m"]
+    path.write_text(json.dumps(d))
+    r = cli("stream", "--replay", cap, "--calibration", path, "--jsonl", tmp_path / "o.jsonl", "--quiet")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines() == [f"udp-edge stream: error: {path}: field 'tag_bias_m' is missing "
+                                             "(expected 6 UWB biases in metres, one per tag)"]
+    assert not (tmp_path / "o.jsonl").exists()
 
 
 def test_rejects_moving_and_incomplete(rng):

@@ -5,6 +5,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from conftest import MOCAP, ROOT, cli
 from udp_edge.ingest import Ingest, ReplaySource, SerialSource
@@ -169,3 +170,44 @@ def test_cli_errors(tmp_path):
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout)
     assert info["model"]["precisions"] == ["fp32", "int8"] and "sampler_ddim5_int8.onnx" in info["model"]["sha256_ok"]
+
+
+@pytest.mark.parametrize("given, needs", [
+    (["--overwrite"], "--record"), (["--append"], "--record"), (["--bvh-units", "cm"], "--bvh"),
+    (["--bvh-names", "mixamo"], "--bvh"), (["--npz-checkpoint-s", "2"], "--npz"),
+    (["--hmd-offset", "0,0.1,0"], "--hmd-vmc"), (["--reset-pose", "npose"], "--web or --control"),
+])
+def test_stream_refuses_an_option_whose_output_is_not_given(given, needs, capsys):
+    """An option that only shapes another one's work would do nothing alone: refused in one line, not dropped."""
+    from udp_edge.cli import main
+
+    assert main(["stream", "--replay", "x.udpcap", "--jsonl", "-", *given]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    verb = "which is not given" if " or " not in needs else "neither is given"
+    assert err == [f"udp-edge stream: error: {given[0]} applies to {needs}, {verb}: add it, or leave {given[0]} out"]
+
+
+def test_stream_options_with_what_they_need_reach_the_config():
+    from udp_edge.cli import build_parser, stream_configs
+
+    args = build_parser().parse_args(["stream", "--replay", "x.udpcap", "--bvh", "o.bvh", "--bvh-units", "cm",
+                                      "--hmd-vmc", "127.0.0.1:0", "--hmd-offset", "0,0.1,0", "--control"])
+    (c,) = stream_configs(args)
+    assert (c.bvh_units, c.bvh_names, c.hmd_offset, c.reset_pose, c.npz_checkpoint_s) == ("cm", "smpl", "0,0.1,0", "tpose", 10.0)
+
+
+def test_hmd_offset_must_be_three_numbers(capsys):
+    from udp_edge.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["stream", "--replay", "x.udpcap", "--hmd-vmc", "127.0.0.1:0", "--hmd-offset", "0,0.1"])
+    assert e.value.code == 2
+    assert "argument --hmd-offset: expected X,Y,Z in metres (three numbers), got '0,0.1'" in capsys.readouterr().err
+
+
+def test_simulate_refuses_overwrite_without_a_file(capsys):
+    from udp_edge.cli import main
+
+    assert main(["simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "udp://127.0.0.1:9", "--append"]) == 2
+    assert capsys.readouterr().err.strip() == ("udp-edge simulate: error: --append applies to --to file:PATH, not "
+                                               "'udp://127.0.0.1:9': leave it out")

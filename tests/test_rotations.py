@@ -108,3 +108,14 @@ def test_slerp_resampling_halves_angle():
     np.testing.assert_allclose(r.matrix_to_axis_angle(up)[:, 2], [0, 0.5, 1.0, 1.5, 2.0], atol=1e-9)
     _, i0, i1, w = r.resample_grid(241, 120, 60)
     assert len(i0) == 121 and np.all(w == 0)
+
+
+def test_is_rotation_takes_rotations_and_refuses_the_rest(rng):
+    R = random_rotations(rng, (50,))
+    assert r.is_rotation(R).all() and r.is_rotation(R).shape == (50,)
+    # Q14 wire rounding (~1e-4 per entry) is still a rotation; a reflection, a scaled one, NaN are not
+    assert r.is_rotation(np.round(R * 2**14) / 2**14).all()
+    bad = np.stack([R[0] @ np.diag([1.0, 1.0, -1.0]), 1.1 * R[1], np.full((3, 3), np.nan)])
+    assert not r.is_rotation(bad).any()
+    # the tolerance is on RᵀR − I: stretching one axis by 2 % gives 0.0404 (taken), by 3 % 0.0609 (refused)
+    assert r.is_rotation(R[2] @ np.diag([1.02, 1.0, 1.0])) and not r.is_rotation(R[2] @ np.diag([1.03, 1.0, 1.0]))

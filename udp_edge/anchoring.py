@@ -20,6 +20,8 @@ import math
 
 import numpy as np
 
+from .rotations import is_rotation
+
 HEAD_JOINT = 15
 
 
@@ -97,7 +99,7 @@ def check_head_pose(head_pose, where: str = "SensorFrame.head_pose"):
         raise ValueError(f"{where}: expected (position (3,), rotation (3, 3)), got shapes {pos.shape}, {rot.shape}")
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
         return None
-    if np.abs(rot.T @ rot - np.eye(3)).max() > 0.05 or np.linalg.det(rot) <= 0:
+    if not is_rotation(rot):
         raise ValueError(f"{where}: the rotation is not a rotation matrix")
     return pos, rot
 

@@ -24,11 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from .placement import DEFAULT_PLACEMENT, NUM_SENSORS, PAIRS, ROOT
-from .rotations import angle_between_rotations, axis_angle_to_matrix, project_to_rotation
-from .skeleton import REST_OFFSETS, forward_kinematics
+from .rotations import angle_between_rotations, axis_angle_to_matrix, is_rotation, project_to_rotation
+from .skeleton import BODY_SCALE_RANGE, REST_OFFSETS, forward_kinematics
 from .synthesis import pairwise_distances
 
 NPOSE_SHOULDER_DEG = 75.0
+CALIBRATION_POSES = ("tpose", "npose")
+MAX_TAG_BIAS_M = 1.0  # a UWB antenna delay is centimetres; a metre is no bias a tag has (a file's, checked on load)
 
 
 class CalibrationError(ValueError):
@@ -86,15 +88,51 @@ class Calibration:
 
     @classmethod
     def load(cls, path) -> "Calibration":
+        """A calibration file (:meth:`save`'s), every field checked: a file edited by hand or written by another
+        tool is refused with the field it gets wrong, never applied half-read (a heading that is no rotation
+        would turn every tag reading into one the Poser rejects)."""
         path = Path(path)
         try:
             d = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise CalibrationError(f"{path}: cannot read calibration ({e})") from e
+        if not isinstance(d, dict):
+            raise CalibrationError(f"{path}: expected a JSON object (udp-edge calibrate's output), got a {type(d).__name__}")
         if d.get("format") != "udp-edge-calibration/1":
             raise CalibrationError(f"{path}: field 'format': expected 'udp-edge-calibration/1', got {d.get('format')!r}")
-        return cls(np.array(d["heading"]), np.array(d["mounting"]), np.array(d["tag_bias_m"]), float(d["scale"]),
-                   d["pose"], float(d["residual_cm"]))
+
+        def field(name: str, shape: tuple, what: str) -> np.ndarray:
+            if name not in d:
+                raise CalibrationError(f"{path}: field {name!r} is missing (expected {what})")
+            try:
+                a = np.asarray(d[name], float)
+            except (TypeError, ValueError):
+                raise CalibrationError(f"{path}: field {name!r}: expected {what}, got {json.dumps(d[name])[:60]}") from None
+            if a.shape != shape:
+                raise CalibrationError(f"{path}: field {name!r}: expected {what}, got shape {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise CalibrationError(f"{path}: field {name!r}: expected finite numbers, got {json.dumps(d[name])[:60]}")
+            return a
+
+        heading = field("heading", (3, 3), "a 3×3 rotation matrix")
+        mounting = field("mounting", (NUM_SENSORS, 3, 3), f"{NUM_SENSORS} rotation matrices, one per tag")
+        bias = field("tag_bias_m", (NUM_SENSORS,), f"{NUM_SENSORS} UWB biases in metres, one per tag")
+        scale = float(field("scale", (), "the body scale, a number"))
+        residual = float(field("residual_cm", (), "the distance fit's RMS residual in cm, a number"))
+        if not is_rotation(heading):
+            raise CalibrationError(f"{path}: field 'heading': not a rotation matrix (RᵀR ≠ I or det ≤ 0)")
+        bad = [DEFAULT_PLACEMENT.names[s] for s in np.flatnonzero(~is_rotation(mounting))]
+        if bad:
+            raise CalibrationError(f"{path}: field 'mounting': tag {', '.join(bad)}: not a rotation matrix (RᵀR ≠ I or det ≤ 0)")
+        if np.abs(bias).max() > MAX_TAG_BIAS_M:
+            raise CalibrationError(f"{path}: field 'tag_bias_m': expected biases within ±{MAX_TAG_BIAS_M:g} m, "
+                                   f"got {np.abs(bias).max():.3f} m")
+        lo, hi = BODY_SCALE_RANGE
+        if not lo < scale < hi:
+            raise CalibrationError(f"{path}: field 'scale': expected a body-scale factor in {lo}..{hi}, got {scale:g}")
+        if d.get("pose") not in CALIBRATION_POSES:
+            raise CalibrationError(f"{path}: field 'pose': expected one of {', '.join(CALIBRATION_POSES)}, got {d.get('pose')!r}")
+        return cls(heading, mounting, bias, scale, d["pose"], residual)
 
 
 def calibrate(acc: np.ndarray, ori: np.ndarray, dist: np.ndarray, mask: np.ndarray | None = None, pose: str = "tpose",

@@ -159,6 +159,17 @@ def _ori_noise_arg(text: str):
     return v[0] if len(v) == 1 else v
 
 
+def _xyz_arg(text: str) -> str:
+    """``X,Y,Z`` (three finite numbers), kept as given: ``--hmd-offset``'s metres."""
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres (three numbers), got {text!r}")
+    return text
+
+
 def _headset_noise(spec):
     """``--headset CM,DEG`` -> (position std m, rotation std rad), or None."""
     if spec is None:
@@ -308,6 +319,9 @@ def _cmd_simulate(args) -> int:
         raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
     if to.startswith("file:"):
         check_new_output(to[5:], "--to file:", overwrite=args.overwrite, append=args.append)
+    elif args.overwrite or args.append:
+        raise CliError(f"{'--overwrite' if args.overwrite else '--append'} applies to --to file:PATH, not {to!r}: "
+                       f"leave it out")
     if not (args.start_delay >= 0 and np.isfinite(args.start_delay)):
         raise CliError(f"--start-delay: expected seconds >= 0, got {args.start_delay}")
     cfg = SimConfig(rate_imu=args.rate_imu, rate_uwb=args.rate_uwb, loss=args.loss, jitter_ms=args.jitter_ms,
@@ -363,6 +377,14 @@ class _InputAction(argparse.Action):
 
 
 PER_INPUT = ("jsonl", "npz", "bvh", "vmc", "vrchat", "record", "calibration", "hmd_vmc")  # once per input, in order
+# Options that only shape another one's work: given without it they would do nothing, so they are refused
+# (given -> what they need, one of). Left out, StreamConfig's defaults hold.
+NEEDS = {"overwrite": ("record",), "append": ("record",), "bvh_units": ("bvh",), "bvh_names": ("bvh",),
+         "npz_checkpoint_s": ("npz",), "hmd_offset": ("hmd_vmc",), "reset_pose": ("web", "control")}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
 def stream_configs(ns) -> list:
@@ -372,14 +394,18 @@ def stream_configs(ns) -> list:
 
     inputs = getattr(ns, "inputs", None) or []
     n = max(len(inputs), 1)
+    for k, needs in NEEDS.items():
+        if getattr(ns, k, None) not in (None, False) and not any(getattr(ns, x, None) for x in needs):
+            raise CliError(f"{_flag(k)} applies to {' or '.join(map(_flag, needs))}, "
+                           f"{'which is not' if len(needs) == 1 else 'neither is'} given: add it, or leave {_flag(k)} out")
     for k in PER_INPUT:
         given = getattr(ns, k) or []
         if given and len(given) != n:
-            raise CliError(f"--{k.replace('_', '-')}: given {len(given)} time(s) for {n} input(s): give it once per "
+            raise CliError(f"{_flag(k)}: given {len(given)} time(s) for {n} input(s): give it once per "
                            f"input, in the inputs' order, or not at all")
     out = []
     for i in range(n):
-        d = dict(vars(ns))
+        d = {k: v for k, v in vars(ns).items() if not (k in NEEDS and v is None)}  # left out: the config's default
         d["port"] = d["udp"] = d["replay"] = None
         if inputs:
             d[inputs[i][0]] = inputs[i][1]
@@ -521,13 +547,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send VRChat OSC trackers (hip, chest, feet, knees, elbows, head) to HOST:PORT (given alone: 127.0.0.1:9000)")
     s.add_argument("--jsonl", action="append", help="JSON lines per frame to PATH, or - for stdout")
     s.add_argument("--npz", action="append", help="SMPL npz (AMASS keys); complete on exit, checkpointed while streaming")
-    s.add_argument("--npz-checkpoint-s", type=float, default=10.0, metavar="SECONDS",
+    s.add_argument("--npz-checkpoint-s", type=float, default=None, metavar="SECONDS",
                    help="rewrite the npz every SECONDS (or 5%% of the session once longer; default 10), so a killed "
                    "process leaves the poses up to the last checkpoint")
     s.add_argument("--bvh", action="append", help="BVH, streamed (its frame count patched every second)")
-    s.add_argument("--bvh-units", choices=("m", "cm"), default="m", help="BVH lengths in metres or centimetres")
-    s.add_argument("--bvh-names", choices=("smpl", "mixamo"), default="smpl",
-                   help="BVH joint names: SMPL (pelvis, left_hip, ...) or Mixamo (mixamorig:Hips, ...)")
+    s.add_argument("--bvh-units", choices=("m", "cm"), default=None, help="BVH lengths in metres or centimetres (default: m)")
+    s.add_argument("--bvh-names", choices=("smpl", "mixamo"), default=None,
+                   help="BVH joint names: SMPL (pelvis, left_hip, ...) or Mixamo (mixamorig:Hips, ...) (default: smpl)")
     s.add_argument("--record", action="append", help="raw capture of the incoming bytes (refuses an existing file unless "
                    "--overwrite or --append)")
     g = s.add_mutually_exclusive_group()
@@ -548,8 +574,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--calibration", default=None, action="append", help='calibration JSON (udp-edge calibrate: mounting, heading, UWB '
                    'biases, body scale), applied to every frame; each reset writes it back (a missing file: start '
                    'uncalibrated, the first reset creates it)')
-    s.add_argument("--reset-pose", choices=["tpose", "npose"], default="tpose",
-                   help="the pose held for a mounting or full reset")
+    s.add_argument("--reset-pose", choices=["tpose", "npose"], default=None,
+                   help="the pose held for a mounting or full reset from --web or --control (default: tpose)")
     s.add_argument("--control", nargs="?", const="127.0.0.1:9451", default=None, metavar="HOST:PORT",
                    help="OSC control port for resets: /udp_edge/reset/heading, /udp_edge/reset/mounting, "
                    "/udp_edge/reset/full; with several suits an int argument 1..N picks one, none: every suit "
@@ -558,8 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VR headset anchoring: listen for the headset's pose as VMC /VMC/Ext/Hmd/Pos (Unity frame) on "
                    "HOST:PORT (default 127.0.0.1:39541 when given without a value; once per suit with several, "
                    "each headset on its own port)")
-    s.add_argument("--hmd-offset", default=None, metavar="X,Y,Z",
-                   help="from the headset's origin to the head joint, metres in the head frame (default 0,0,0)")
+    s.add_argument("--hmd-offset", type=_xyz_arg, default=None, metavar="X,Y,Z",
+                   help="--hmd-vmc: from the headset's origin to the head joint, metres in the head frame (default 0,0,0)")
     s.add_argument("--web", nargs="?", const="127.0.0.1:8765", default=None, metavar="HOST:PORT",
                    help="serve the live view (skeleton, tags' figures, reset buttons; /status.json) on HOST:PORT "
                    "(default 127.0.0.1:8765 when given without a value); needs the web extra")

@@ -36,13 +36,13 @@ from .features import MOTION_DIM, TRANS_DIMS, condition, estimator_input, imu_fe
 from .layout import LayoutState, forward_fill, spatial_layout, spatial_layout_frames
 from .model import OrtModel
 from .pose import Pose, PoseSequence, Quality, pose_sequence
-from .skeleton import NUM_JOINTS, Skeleton
+from .skeleton import BODY_SCALE_RANGE, NUM_JOINTS, Skeleton
 from .smoothing import Smoother
 from .placement import DEFAULT_PLACEMENT, HEAD, NUM_SENSORS, PAIRS, Placement
 from .anchoring import HeadsetAnchor, check_head_pose
 from .map_guidance import MAX_REFINE_ITERS, REFINE_MAX_STEP_DEG, combined_prior, map_step, refine
 from .recovery import RECOVER_DEG, RECOVER_ITERS, RECOVER_PRIOR_DEG, measurement_cost, recover, worst_orientation_error
-from .rotations import matrix_to_axis_angle
+from .rotations import is_rotation, matrix_to_axis_angle
 
 
 NOISE_BLOCK = 16  # frames of sampler noise drawn at once
@@ -53,7 +53,6 @@ MAX_PAIR_DISTANCE_M = 3.0  # two tags on one person (fingertip to toe of a 2.2 m
 # axis), yet above the finite-difference spikes (up to ~90 g) that synthesized training and evaluation data
 # hold, which the model has learnt to see and which must not be gated.
 MAX_ACC_M_S2 = 100 * 9.80665
-MAX_ORTHO_ERR = 0.05  # max |RᵀR − I| entry of an orientation that is a rotation (Q14 rounding: ~1e-4)
 
 
 @dataclass
@@ -222,8 +221,9 @@ class Poser:
     def _set_scale(self, scale: float) -> None:
         """The body: the skeleton and tag placement the model was trained and exported with (its manifest),
         scaled uniformly as in training (bones and tag offsets grow together)."""
-        if not 0.5 < scale < 1.5:
-            raise ValueError(f"scale: expected a body-scale factor in 0.5..1.5, got {scale}")
+        lo, hi = BODY_SCALE_RANGE
+        if not lo < scale < hi:
+            raise ValueError(f"scale: expected a body-scale factor in {lo}..{hi}, got {scale}")
         self.scale = float(scale)
         man = self.model.manifest
         skel = Skeleton.from_dict(man["skeleton"]) if "skeleton" in man else Skeleton.neutral()
@@ -941,8 +941,7 @@ def _gate_tags(acc: np.ndarray, ori: np.ndarray):
     o_fin = np.isfinite(ori)
     o0 = np.where(o_fin, ori, 0.0)
     o_fin = np.all(o_fin, (-1, -2))
-    ortho = np.abs(np.swapaxes(o0, -1, -2) @ o0 - np.eye(3)).max((-1, -2))
-    o_ok = o_fin & (ortho < MAX_ORTHO_ERR) & (np.linalg.det(o0) > 0)
+    o_ok = o_fin & is_rotation(o0)
     a_bad = a_ok & (np.linalg.norm(np.where(a_ok[..., None], acc, 0.0), axis=-1) > MAX_ACC_M_S2)
     return a_ok & ~a_bad & o_ok, (a_bad | (o_fin & ~o_ok)).sum(-1)
 

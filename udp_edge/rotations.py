@@ -153,6 +153,17 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([y0 * z1 - z0 * y1, z0 * x1 - x0 * z1, x0 * y1 - y0 * x1], -1)
 
 
+MAX_ORTHO_ERR = 0.05  # max |RᵀR − I| entry of a matrix taken as a rotation (the wire's Q14 rounding: ~1e-4)
+
+
+def is_rotation(R: np.ndarray, tol: float = MAX_ORTHO_ERR) -> np.ndarray:
+    """Whether each ``(..., 3, 3)`` matrix is a rotation: every entry of ``RᵀR − I`` under ``tol`` and
+    ``det R > 0`` -> ``(...)`` bool (False where NaN)."""
+    ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max((-1, -2))
+    with np.errstate(invalid="ignore"):  # NaN matrices: no rotation, and no warning for it
+        return (ortho < tol) & (np.linalg.det(R) > 0)
+
+
 def project_to_rotation(M: np.ndarray) -> np.ndarray:
     """Nearest rotation (polar decomposition via SVD) of ``(..., 3, 3)`` matrices."""
     U, _, Vt = np.linalg.svd(M)

@@ -29,6 +29,7 @@ JOINT_NAMES: tuple[str, ...] = (
     "left_hand", "right_hand",
 )
 NUM_JOINTS = 24
+BODY_SCALE_RANGE = (0.5, 1.5)  # body-scale factors (height ratio to the neutral body) a Poser takes, exclusive
 PARENTS = np.array([-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21])
 
 # Local offsets from the parent joint (PHC smpl_humanoid.xml, 4 dp); row 0 is the absolute pelvis
