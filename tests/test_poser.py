@@ -167,6 +167,30 @@ def test_bad_model_dirs(tiny_run, tmp_path):
         Poser.load(bad)
 
 
+@pytest.mark.parametrize("edit, says", [
+    (lambda m: m.pop("schedule"), "field 'schedule': expected an object with kind, T, got nothing"),
+    (lambda m: m["model"].pop("segment"), "field 'model.segment': expected a whole number > 0, got null"),
+    (lambda m: m["dims"].update(denoiser_latent="256"), "field 'dims.denoiser_latent': expected a whole number > 0, got \"256\""),
+    (lambda m: m["schedule"].update(T=50.5), "field 'schedule.T': expected a whole number > 0, got 50.5"),
+    (lambda m: m["graphs"].pop("denoiser.onnx"), "field 'graphs': no sha256 for denoiser.onnx"),
+    (lambda m: m.pop("graphs"), "field 'graphs': expected each graph's sha256, got null"),
+])
+def test_a_manifest_missing_what_the_runtime_reads_is_refused_naming_it(tiny_run, tmp_path, edit, says):
+    """A model exported by hand or by another tool: refused on load with the manifest's field, where a missing
+    section was a KeyError from inside the Poser (or a sha256 'mismatch' against None)."""
+    d = tmp_path / "m"
+    shutil.copytree(tiny_run["model_dir"], d)
+    man = json.loads((d / "manifest.json").read_text())
+    edit(man)
+    (d / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError) as e:
+        Poser.load(d)
+    assert str(e.value) == f"{d / 'manifest.json'}: {says}"
+    (d / "manifest.json").write_text(json.dumps([man]))
+    with pytest.raises(ModelError, match=r"manifest\.json: expected a JSON object, got a list$"):
+        Poser.load(d)
+
+
 def test_manifest_skeleton_and_placement_are_the_posers(tiny_run, tmp_path, seq):
     """A model exported with another body or tag placement: the Poser uses the manifest's (scaled by ``scale``),
     so its joints and sensor points are that body's."""

@@ -96,7 +96,33 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+# What the runtime reads from a manifest without a default (section -> its fields, each a number unless a str is
+# named): a model exported by hand or by an older tool that lacks one is refused on load, naming it, not with a
+# KeyError halfway through building the Poser.
+REQUIRED = {"model": {"name": str, "latent": int, "layers": int, "segment": int, "history": int, "diffusion_steps": int},
+            "dims": {"estimator_layers": int, "estimator_hidden": int, "denoiser_layers": int, "denoiser_latent": int},
+            "schedule": {"kind": str, "T": int}}
+
+
+def _check_required(mf: Path, manifest: dict) -> None:
+    for section, keys in REQUIRED.items():
+        sec = manifest.get(section)
+        if not isinstance(sec, dict):
+            raise ModelError(f"{mf}: field {section!r}: expected an object with {', '.join(keys)}, got "
+                             f"{'nothing' if sec is None else type(sec).__name__}")
+        for key, kind in keys.items():
+            v = sec.get(key)
+            ok = isinstance(v, str) if kind is str else (isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                          and float(v).is_integer() and v > 0)
+            if not ok:
+                want = "a name" if kind is str else "a whole number > 0"
+                raise ModelError(f"{mf}: field '{section}.{key}': expected {want}, got {json.dumps(v)}")
+    if not isinstance(manifest.get("graphs"), dict):
+        raise ModelError(f"{mf}: field 'graphs': expected each graph's sha256, got {json.dumps(manifest.get('graphs'))[:60]}")
+
+
 def read_manifest(model_dir) -> dict:
+    """A model directory's ``manifest.json``, its format and the fields the runtime needs checked."""
     model_dir = Path(model_dir)
     mf = model_dir / "manifest.json"
     if not model_dir.is_dir():
@@ -107,8 +133,11 @@ def read_manifest(model_dir) -> dict:
         manifest = json.loads(mf.read_text())
     except json.JSONDecodeError as e:
         raise ModelError(f"{mf}: not valid JSON ({e})") from e
+    if not isinstance(manifest, dict):
+        raise ModelError(f"{mf}: expected a JSON object, got a {type(manifest).__name__}")
     if manifest.get("format") != "udp-edge-model/1":
         raise ModelError(f"{mf}: field 'format': expected 'udp-edge-model/1', got {manifest.get('format')!r}")
+    _check_required(mf, manifest)
     return manifest
 
 
@@ -125,7 +154,9 @@ def verify(model_dir, manifest: dict | None = None) -> dict:
         path = model_dir / g
         if not path.is_file():
             raise ModelError(f"{model_dir}: missing graph {g}")
-        want = manifest.get("graphs", {}).get(g, {}).get("sha256")
+        want = manifest["graphs"].get(g, {}).get("sha256")
+        if want is None:
+            raise ModelError(f"{model_dir / 'manifest.json'}: field 'graphs': no sha256 for {g}")
         got = _sha256(path)
         if want != got:
             raise ModelError(f"{path}: sha256 mismatch (manifest {str(want)[:12]}…, file {got[:12]}…)")
