@@ -124,6 +124,35 @@ def test_smpl_bvh_write_read_round_trip(tmp_path, rng, upside_down):
     np.testing.assert_allclose(back.root_pos, m.root_pos, atol=1e-5)
 
 
+def test_motion_files_with_values_that_are_not_numbers_are_refused(tmp_path):
+    """NaN or inf in a motion file (a converter's gap) would go on as NaN into every reading synthesized from it
+    and every metric against it: refused with the frames, in any format."""
+    m = generate("walk", seconds=0.5, seed=1)
+    poses, trans = m.axis_angle(), m.root_pos - REST_JOINTS[0]
+    poses[[4, 9, 11], 7] = np.nan
+    f = tmp_path / "gap.npz"
+    np.savez(f, poses=poses, trans=trans, mocap_framerate=60.0, up_axis="y")
+    with pytest.raises(ValueError, match=r"gap\.npz: 3 of 30 frames hold values that are not finite \(NaN or inf\), "
+                                         r"the first frame 4"):
+        load_motion(f)
+    np.savez(f, poses=m.axis_angle(), trans=np.where(np.arange(30)[:, None] == 20, np.inf, trans), mocap_framerate=60.0, up_axis="y")
+    with pytest.raises(ValueError, match=r"1 of 30 frames .* the first frame 20"):
+        load_motion(f)
+    np.savez(f, poses=m.axis_angle(), trans=trans, mocap_framerate=0.0, up_axis="y")
+    with pytest.raises(ValueError, match=r"gap\.npz: field 'mocap_framerate': expected frames per second > 0, got 0\.0"):
+        load_motion(f)
+    b = tmp_path / "gap.bvh"
+    write_bvh(b, m.local_rot, m.root_pos)
+    head, motion = b.read_text().split("Frame Time:")
+    lines = motion.splitlines()
+    lines[6] = " ".join(["nan"] + lines[6].split()[1:])  # frame 5's first channel (line 0 is the frame time)
+    b.write_text(head + "Frame Time:" + "\n".join(lines) + "\n")
+    with pytest.raises(ValueError, match=r"gap\.bvh: non-finite values in the motion data"):  # the BVH reader's own check
+        load_motion(b, fps=None)
+    np.savez(f, poses=m.axis_angle(), trans=trans, mocap_framerate=60.0, up_axis="y")
+    assert len(load_motion(f)) == 30  # the same file with numbers loads
+
+
 def test_bvh_errors(tmp_path):
     m = generate("walk", seconds=0.5, seed=1)
     f = tmp_path / "t.bvh"
@@ -233,3 +262,40 @@ def test_cmu31_bvh_retargets_to_smpl(tmp_path):
     # Root path: leg-length ratio is 1, so translation is preserved horizontally
     np.testing.assert_allclose(got.root_pos[:, [0, 2]] - got.root_pos[0, [0, 2]],
                                ref.root_pos[:, [0, 2]] - ref.root_pos[0, [0, 2]], atol=0.02)
+
+
+def test_index_csv_errors_name_the_file_and_line(tmp_path):
+    from udp_edge.motion import index_fps
+
+    (tmp_path / "sub").mkdir()
+    clip = tmp_path / "sub" / "a.npz"
+    idx = tmp_path / "index.csv"
+    idx.write_text("path,fps\nsub/b.npz,30\nsub/a.npz,120\n")
+    assert index_fps(clip, idx) == 120.0 and index_fps(tmp_path / "sub" / "c.npz", idx) is None
+    idx.write_text("path,fps\nsub/a.npz,abc\n")
+    with pytest.raises(ValueError, match=r"index\.csv: line 2: fps 'abc' for sub/a\.npz: expected frames per second > 0"):
+        index_fps(clip, idx)
+    idx.write_text("path,fps\nsub/b.npz,30\nsub/a.npz,-5\n")
+    with pytest.raises(ValueError, match=r"line 3: fps '-5'"):
+        index_fps(clip, idx)
+    idx.write_text("file,rate\nsub/a.npz,30\n")  # not an index: refused, not taken as listing nothing
+    with pytest.raises(ValueError, match=r"index\.csv: expected the columns path and fps, got file, rate"):
+        index_fps(clip, idx)
+    with pytest.raises(ValueError, match=r"index\.csv: expected the columns path and fps"):
+        index_fps(tmp_path / "elsewhere.npz", idx)
+
+
+def test_evaluate_says_when_a_clip_is_not_in_the_index(tmp_path, capsys):
+    """The header's rate is used for a clip the given index does not list, and that is said (some headers are wrong)."""
+    from udp_edge.cli import build_parser, _load_motion
+
+    m = generate("walk", seconds=0.5, seed=1)
+    clip = tmp_path / "a.npz"
+    save_motion(clip, m)
+    (tmp_path / "index.csv").write_text("path,fps\nother.npz,30\n")
+    args = build_parser().parse_args(["evaluate", str(clip), "--index-csv", str(tmp_path / "index.csv")])
+    assert len(_load_motion(args, clip)) == 30
+    assert capsys.readouterr().err == (f"udp-edge evaluate: {clip}: not listed in {tmp_path / 'index.csv'}; "
+                                       "its own header's frame rate is used\n")
+    (tmp_path / "index.csv").write_text("path,fps\na.npz,30\n")  # listed: the index's rate, nothing said
+    assert len(_load_motion(args, clip)) == 59 and capsys.readouterr().err == ""  # 30 frames at 30 fps resampled to 60

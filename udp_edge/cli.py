@@ -485,6 +485,9 @@ def _load_motion(args, path, source_fps=None):
     jm = _read_joint_map(args.joint_map) if args.joint_map else None
     if source_fps is None and args.index_csv:
         source_fps = index_fps(path, args.index_csv)
+        if source_fps is None:  # said, not silently taken: some of those headers state the wrong rate
+            print(f"udp-edge {args.command}: {path}: not listed in {args.index_csv}; its own header's frame rate is used",
+                  file=sys.stderr)
     return load_motion(path, source_fps=source_fps, joint_map=jm, unit_m=args.unit_m)
 
 

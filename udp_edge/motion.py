@@ -129,7 +129,18 @@ def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0,
     else:
         raise ValueError(f"{path}: unsupported motion format {''.join(path.suffixes)!r}; "
                          "expected .bvh[.xz], .npz (AMASS or udp-edge), DeepMimic .txt[.xz] or exp-map .txt[.xz]")
+    _check_finite(path, motion)
     return motion if fps is None else motion.resample(fps)
+
+
+def _check_finite(path: Path, motion: Motion) -> None:
+    """Every frame of a loaded motion holds numbers: a NaN or an infinity (a converter's gap) would go on into
+    every metric and every synthesized reading as NaN, so it is refused with the frames it is in."""
+    bad = ~(np.isfinite(motion.local_rot).all((1, 2, 3)) & np.isfinite(motion.root_pos).all(1))
+    if bad.any():
+        i = np.flatnonzero(bad)
+        raise ValueError(f"{path}: {len(i)} of {len(bad)} frames hold values that are not finite (NaN or inf), "
+                         f"the first frame {i[0]}: a motion file needs a number in every channel of every frame")
 
 
 def index_fps(path, index_csv) -> float | None:
@@ -139,14 +150,24 @@ def index_fps(path, index_csv) -> float | None:
     index_csv = Path(index_csv)
     if not index_csv.is_file():
         raise FileNotFoundError(f"{index_csv}: no such index file")
-    try:
-        rel = Path(path).resolve().relative_to(index_csv.resolve().parent).as_posix()
-    except ValueError:
-        return None
     with open(index_csv, newline="") as f:
-        for row in csv.DictReader(f):
-            if row.get("path") == rel and row.get("fps"):
-                return float(row["fps"])
+        rows = csv.DictReader(f)
+        if not {"path", "fps"} <= set(rows.fieldnames or ()):
+            raise ValueError(f"{index_csv}: expected the columns path and fps, got {', '.join(rows.fieldnames or ()) or 'none'}")
+        try:
+            rel = Path(path).resolve().relative_to(index_csv.resolve().parent).as_posix()
+        except ValueError:
+            return None  # not under the index's folder: not one of its files
+        for row in rows:
+            if row["path"] == rel and row["fps"]:
+                try:
+                    fps = float(row["fps"])
+                except ValueError:
+                    fps = float("nan")
+                if not (np.isfinite(fps) and fps > 0):
+                    raise ValueError(f"{index_csv}: line {rows.line_num}: fps {row['fps']!r} for {rel}: expected frames "
+                                     "per second > 0")
+                return fps
     return None
 
 
@@ -283,6 +304,13 @@ def _from_npz(path: Path, name: str) -> Motion:
     fr = _npz_scalar(d, "mocap_framerate", _npz_scalar(d, "mocap_frame_rate"))
     if fr is None:
         raise ValueError(f"{path}: npz lacks 'mocap_framerate' / 'mocap_frame_rate'")
+    try:
+        fr = float(fr)
+    except (TypeError, ValueError):
+        fr = float("nan")
+    if not (np.isfinite(fr) and fr > 0):
+        raise ValueError(f"{path}: field 'mocap_framerate': expected frames per second > 0, got "
+                         f"{_npz_scalar(d, 'mocap_framerate', _npz_scalar(d, 'mocap_frame_rate'))!r}")
     if poses.ndim != 2 or trans.shape != (poses.shape[0], 3):
         raise ValueError(f"{path}: 'poses' must be (N, D) and 'trans' (N, 3); got {poses.shape} and {trans.shape}")
     N = poses.shape[0]
