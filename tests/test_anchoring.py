@@ -132,3 +132,71 @@ def test_stream_takes_the_headset_pose_over_vmc(tmp_path):
     assert len(heads) > 150
     pinned = np.linalg.norm(heads - [0.3, 1.6, 2.0], axis=-1) < 2e-5  # JSONL rounds to 10 µm
     assert pinned[60:].all(), np.nonzero(~pinned)[0][:10]
+
+
+def _wait(cond, what, timeout=5.0):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, what
+        time.sleep(0.01)
+
+
+def test_headset_messages_that_are_no_pose_are_refused_said_once_and_counted():
+    """A broken VMC sender (a real python-osc client on loopback): wrong arguments, a string, NaN, a zero or
+    stretched quaternion are refused, not taken and not raised in the server thread (that printed a traceback).
+    The first is said, all are counted, and the last good pose is kept; a quaternion within 0.1 of unit length
+    is normalised."""
+    from pythonosc.udp_client import SimpleUDPClient
+
+    from udp_edge.stream import HmdReceiver
+
+    hmd = HmdReceiver("127.0.0.1", 0, stale_s=60.0)
+    try:
+        osc = SimpleUDPClient(*hmd.address)
+        osc.send_message("/VMC/Ext/Hmd/Pos", ["hmd", -0.3, 1.7, 2.0, 0.0, 0.0, 0.0, 1.05])  # unit to within 0.1
+        _wait(lambda: hmd.received == 1, "the good pose")
+        good = hmd.pose()
+        np.testing.assert_allclose(good[0], [0.3, 1.7, 2.0], atol=1e-6)
+        np.testing.assert_allclose(good[1], np.eye(3), atol=1e-6)
+        bad = [["hmd", 0.0, 1.6, 0.0], ["hmd", "x", 1.6, 0.0, 0.0, 0.0, 0.0, 1.0], ["hmd", float("nan"), 1.6, 0, 0, 0, 0, 1.0],
+               ["hmd", 0.0, 1.6, 0.0, 0.0, 0.0, 0.0, 0.0], ["hmd", 0.0, 1.6, 0.0, 0.0, 0.0, 0.0, 2.0]]
+        for args in bad:
+            osc.send_message("/VMC/Ext/Hmd/Pos", args)
+        osc.send_message("/VMC/Ext/Hmd/Rot", [])  # not an address it takes
+        _wait(lambda: hmd.refused_messages == 6, "six refusals")
+        said = []
+        while not hmd.refused.empty():
+            said.append(hmd.refused.get())
+        assert said == [
+            "--hmd-vmc: /VMC/Ext/Hmd/Pos: expected (serial, px, py, pz, qx, qy, qz, qw) with 7 numbers, got 4 argument(s) "
+            "of types str, float, float, float; ignored (further refused ones are counted, not said)",
+            "--hmd-vmc: /VMC/Ext/Hmd/Rot: not an address this port takes (expected /VMC/Ext/Hmd/Pos); ignored (further "
+            "refused ones are counted, not said)"]
+        assert hmd.received == 1 and hmd.pose()[0].tolist() == good[0].tolist()
+    finally:
+        hmd.close()
+
+
+def test_control_port_says_every_refused_command():
+    from pythonosc.udp_client import SimpleUDPClient
+
+    from udp_edge.stream import ControlServer, ResetQueue
+
+    q = ResetQueue(poser=None)
+    ctl = ControlServer("127.0.0.1", 0, [q])
+    try:
+        osc = SimpleUDPClient(*ctl.address)
+        for addr, args in [("/udp_edge/reset/headng", []), ("/udp_edge/reset/heading", 2), ("/udp_edge/reset/heading", 2)]:
+            osc.send_message(addr, args)
+        _wait(lambda: ctl.refused_messages == 3, "three refusals")
+        said = [ctl.refused.get() for _ in range(3)]
+        assert said[0] == ("--control: /udp_edge/reset/headng: not an address this port takes (expected "
+                           "/udp_edge/reset/heading, /udp_edge/reset/mounting, /udp_edge/reset/full); ignored")
+        assert said[1] == said[2] == "--control: /udp_edge/reset/heading 2: expected no argument (every suit) or a suit 1..1; ignored"
+        osc.send_message("/udp_edge/reset/heading", 1)
+        _wait(lambda: not q._q.empty(), "the good request")
+        assert q._q.get() == "heading" and ctl.refused_messages == 3
+    finally:
+        ctl.close()

@@ -26,6 +26,8 @@ from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender, VrchatSender
 from .poser import Poser, SensorFrame
 from .recording import capture_mode, check_new_output
 
+MAX_QUAT_NORM_ERR = 0.1  # a headset quaternion within this of unit length is normalised; further off it is no rotation
+
 
 def parse_hostport(s: str, what: str) -> tuple[str, int]:
     host, sep, port = s.rpartition(":")
@@ -179,20 +181,46 @@ class ResetQueue:
 
 
 class _OscListener:
-    """An OSC/UDP server (python-osc) on its own thread, handing each address to its handler."""
+    """An OSC/UDP server (python-osc) on its own thread, handing each address to its handler.
 
-    def __init__(self, host: str, port: int, handlers: dict, name: str):
+    What it cannot use is refused, never dropped unsaid: a message to an address it does not take, or one its
+    handler refuses (raises ``ValueError`` with what follows the address, e.g. ``": why"``), is counted in
+    :attr:`refused_messages` and queued in :attr:`refused` for the stream to say (it owns stderr's status line).
+    With ``say_once`` only the first refusal per address is said: a 90 Hz sender of bad poses is counted, not
+    echoed 90 times a second."""
+
+    def __init__(self, host: str, port: int, handlers: dict, name: str, flag: str, say_once: bool = False):
         from pythonosc.dispatcher import Dispatcher
         from pythonosc.osc_server import BlockingOSCUDPServer
 
+        self.flag, self.say_once = flag, say_once
+        self.refused = queue.SimpleQueue()  # lines to say
+        self.refused_messages = 0
+        self._said: set = set()
         d = Dispatcher()
         for addr, fn in handlers.items():
-            d.map(addr, fn)
+            d.map(addr, lambda a, *args, fn=fn: self._call(fn, a, args))
+        expected = ", ".join(handlers)
+        d.set_default_handler(lambda a, *args: self._refuse(a, f": not an address this port takes (expected {expected})"))
         self.server = BlockingOSCUDPServer((host, port), d)
         self.address = self.server.server_address[:2]
         self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
                                         name=name)
         self._thread.start()
+
+    def _call(self, fn, addr: str, args: tuple) -> None:
+        try:
+            fn(addr, *args)
+        except ValueError as e:  # the handler's reason; anything else is a bug and is raised
+            self._refuse(addr, str(e))
+
+    def _refuse(self, addr: str, why: str) -> None:
+        self.refused_messages += 1
+        if not self.say_once:
+            self.refused.put(f"{self.flag}: {addr}{why}; ignored")
+        elif addr not in self._said:
+            self._said.add(addr)
+            self.refused.put(f"{self.flag}: {addr}{why}; ignored (further refused ones are counted, not said)")
 
     def close(self) -> None:
         self.server.shutdown()
@@ -208,9 +236,8 @@ class ControlServer(_OscListener):
 
     def __init__(self, host: str, port: int, resets: list):
         self.resets = list(resets)
-        self.refused = queue.SimpleQueue()  # lines for the stream to say (it owns stderr's status line)
         handlers = {f"/udp_edge/reset/{k}": (lambda addr, *a, k=k: self._on(addr, k, a)) for k in ResetQueue.KINDS}
-        super().__init__(host, port, handlers, "udp-edge-control")
+        super().__init__(host, port, handlers, "udp-edge-control", "--control")
 
     def _on(self, addr: str, kind: str, args: tuple) -> None:
         if not args:
@@ -222,29 +249,37 @@ class ControlServer(_OscListener):
         if isinstance(suit, int) and not isinstance(suit, bool) and 1 <= suit <= n:
             self.resets[suit - 1].request(kind)
         else:
-            self.refused.put(f"--control: {addr} {suit!r}: expected no argument (every suit) or a suit 1..{n}; ignored")
+            raise ValueError(f" {suit!r}: expected no argument (every suit) or a suit 1..{n}")
 
 
 class HmdReceiver(_OscListener):
     """A VR headset's pose over VMC/OSC (``/VMC/Ext/Hmd/Pos (serial)(p.xyz)(q.xyzw)``, Unity's frame, as
     VMC-protocol overlays and SlimeVR send it) for headset anchoring: the newest pose, converted to the SDK
     frame and moved by ``offset (3,)`` (head frame, m: from the headset's origin to the head joint); None
-    when none came for ``stale_s`` (the headset is lost)."""
+    when none came for ``stale_s`` (the headset is lost). A message that is no pose (other arguments, NaN, a
+    quaternion that is not of unit length) is refused and said (:class:`_OscListener`), the last good pose
+    kept until it goes stale."""
 
     def __init__(self, host: str, port: int, offset=(0.0, 0.0, 0.0), stale_s: float = 0.2):
         self.offset, self.stale_s = np.asarray(offset, float), stale_s
         self._latest: tuple | None = None
         self.received = 0
-        super().__init__(host, port, {"/VMC/Ext/Hmd/Pos": self._on_pose}, "udp-edge-hmd")
+        super().__init__(host, port, {"/VMC/Ext/Hmd/Pos": self._on_pose}, "udp-edge-hmd", "--hmd-vmc", say_once=True)
 
     def _on_pose(self, _addr, *args) -> None:
         from .outputs import from_unity
         from .rotations import quaternion_to_matrix
 
-        if len(args) < 8:
-            return
-        pos, q = from_unity(np.array(args[1:4], float), np.array([args[7], *args[4:7]], float))
-        rot = quaternion_to_matrix(q)
+        nums = args[1:]
+        if len(args) != 8 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in nums):
+            raise ValueError(f": expected (serial, px, py, pz, qx, qy, qz, qw) with 7 numbers, got {len(args)} "
+                             f"argument(s) of types {', '.join(type(v).__name__ for v in args) or 'none'}")
+        pos, q = from_unity(np.array(nums[:3], float), np.array([nums[6], *nums[3:6]], float))
+        norm = float(np.sqrt(np.sum(q * q)))
+        if not (np.all(np.isfinite(pos)) and abs(norm - 1.0) <= MAX_QUAT_NORM_ERR):
+            raise ValueError(": position not finite or quaternion not of unit length (|q| = "
+                             f"{norm:.3g}); a pose needs finite numbers and a rotation")
+        rot = quaternion_to_matrix(q / norm)
         self._latest = (pos + rot @ self.offset, rot, time.monotonic())
         self.received += 1
 
@@ -692,6 +727,9 @@ def run_streams(configs: list) -> int:
                 while control is not None and not control.refused.empty():
                     p0.status.say(control.refused.get(), label="")
                 for p in people:
+                    while p.hmd is not None and not p.hmd.refused.empty():
+                        p.status.say(p.hmd.refused.get())
+                for p in people:
                     while p.ing.events:
                         p.status.say(p.ing.events.popleft())
                     if p.finished:
@@ -718,8 +756,12 @@ def run_streams(configs: list) -> int:
                     p.ing.close()
                     if p.hmd is not None:
                         p.hmd.close()
+                        if p.hmd.refused_messages:
+                            p.status.say(f"--hmd-vmc: {p.hmd.refused_messages} message(s) refused in all")
             if control is not None:
                 control.close()
+                if control.refused_messages:
+                    p0.status.say(f"--control: {control.refused_messages} message(s) refused in all", label="")
             if web is not None:
                 web.close()
             if any(p.status.enabled for p in people):
