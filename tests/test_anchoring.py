@@ -200,3 +200,19 @@ def test_control_port_says_every_refused_command():
         assert q._q.get() == "heading" and ctl.refused_messages == 3
     finally:
         ctl.close()
+
+
+def test_osc_listener_on_a_busy_port_names_its_option():
+    import socket
+
+    from udp_edge.stream import ControlServer, HmdReceiver
+
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        port = busy.getsockname()[1]
+        for make, flag in [(lambda: HmdReceiver("127.0.0.1", port), "--hmd-vmc"), (lambda: ControlServer("127.0.0.1", port, []), "--control")]:
+            with pytest.raises(OSError, match=rf"^{flag} 127\.0\.0\.1:{port}: cannot listen \(Address already in use\)$"):
+                make()
+    finally:
+        busy.close()

@@ -202,7 +202,10 @@ class _OscListener:
             d.map(addr, lambda a, *args, fn=fn: self._call(fn, a, args))
         expected = ", ".join(handlers)
         d.set_default_handler(lambda a, *args: self._refuse(a, f": not an address this port takes (expected {expected})"))
-        self.server = BlockingOSCUDPServer((host, port), d)
+        try:
+            self.server = BlockingOSCUDPServer((host, port), d)
+        except OSError as e:  # a port another app holds, an address this machine does not have
+            raise OSError(f"{flag} {host}:{port}: cannot listen ({e.strerror or e})") from None
         self.address = self.server.server_address[:2]
         self._thread = threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True,
                                         name=name)
