@@ -216,3 +216,15 @@ def test_osc_listener_on_a_busy_port_names_its_option():
                 make()
     finally:
         busy.close()
+
+
+def test_stream_config_hmd_offset_that_is_no_xyz_is_one_error(tmp_path):
+    """The API path (StreamConfig, no argparse): the same one line as the CLI's."""
+    from udp_edge.stream import StreamConfig, run_stream
+
+    cap = tmp_path / "s.udpcap"
+    assert cli("simulate", str(SAMPLE_MOTION), "--to", f"file:{cap}", "--seconds", "0.5").returncode == 0
+    for bad in ("a,b,c", "0,0", "0,nan,0"):
+        with pytest.raises(ValueError, match=rf"^--hmd-offset '{bad}': expected X,Y,Z in metres \(head frame\)$"):
+            run_stream(StreamConfig(replay=str(cap), hmd_vmc="127.0.0.1:0", hmd_offset=bad, jsonl=str(tmp_path / "o.jsonl"), quiet=True))
+    assert not (tmp_path / "o.jsonl").exists()  # refused before any output is opened

@@ -550,6 +550,18 @@ class _Person:
     def __init__(self, args: StreamConfig, poser, label: str):
         self.args, self.poser, self.label = args, poser, label
         self.resets = ResetQueue(poser)
+        # the headset's listener first: a refused offset or a busy port leaves no output or input opened
+        self.hmd = HmdReceiver(*parse_hostport(args.hmd_vmc, "--hmd-vmc"), offset=_hmd_offset(args)) if args.hmd_vmc else None
+        try:
+            self._open(args, poser, label)
+        except BaseException:
+            if self.hmd is not None:
+                self.hmd.close()
+            raise
+        if self.hmd is not None:
+            self.status.say(f"headset pose from VMC /VMC/Ext/Hmd/Pos on {self.hmd.address[0]}:{self.hmd.address[1]}")
+
+    def _open(self, args: StreamConfig, poser, label: str) -> None:
         live = []
         if args.vmc:
             live.append(("--vmc", VmcSender(*parse_hostport(args.vmc, "--vmc"), offsets=poser.skeleton.offsets)))
@@ -578,18 +590,22 @@ class _Person:
         self.max_frames = args.frames or (int(args.seconds * 60) if args.seconds else None)
         self.finished = False
         self.ok: list[bool] = []
-        self.hmd = None
-        if args.hmd_vmc:
-            off = [float(x) for x in args.hmd_offset.split(",")] if args.hmd_offset else [0.0, 0.0, 0.0]
-            if len(off) != 3:
-                raise ValueError(f"--hmd-offset {args.hmd_offset!r}: expected X,Y,Z in metres (head frame)")
-            self.hmd = HmdReceiver(*parse_hostport(args.hmd_vmc, "--hmd-vmc"), offset=off)
-            self.status.say(f"headset pose from VMC /VMC/Ext/Hmd/Pos on {self.hmd.address[0]}:{self.hmd.address[1]}")
 
     def frame(self, f) -> SensorFrame:
         self.status.observe(f)
         acc, ori = (f.acc, f.ori) if self.C is None else (f.acc @ self.C.T, self.C @ f.ori)
         return SensorFrame(acc, ori, f.dist, f.mask, f.t, None if self.hmd is None else self.hmd.pose())
+
+
+def _hmd_offset(args: StreamConfig) -> list:
+    """``--hmd-offset X,Y,Z`` (metres, head frame; none: 0, 0, 0) as three numbers, or a ValueError naming it."""
+    try:
+        off = [float(x) for x in args.hmd_offset.split(",")] if args.hmd_offset else [0.0, 0.0, 0.0]
+    except ValueError:
+        off = []
+    if len(off) != 3 or not all(map(math.isfinite, off)):
+        raise ValueError(f"--hmd-offset {args.hmd_offset!r}: expected X,Y,Z in metres (head frame)")
+    return off
 
 
 def _load_people(configs: list) -> list:
