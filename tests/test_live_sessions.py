@@ -613,3 +613,32 @@ def test_a_failing_output_is_reported_once_and_the_others_go_on(capsys):
 def test_stream_without_any_output_says_so(tiny_run, bad_files):
     r = cli("stream", "--replay", bad_files / "ok.udpcap", "--model", tiny_run["model_dir"], "--quiet", timeout=60)
     assert r.returncode == 0 and "no output given" in r.stderr and "poses are computed and dropped" in r.stderr
+
+
+def test_a_live_stream_piped_into_head_ends_when_head_does(tiny_run):
+    """``udp-edge stream --udp … --jsonl - | head -n 3``: a real sender, a real stream process and a reader that
+    closes the pipe after three lines. The stream ends by itself (it ran on with no output left, forever with a
+    live input), exit 0, without a BrokenPipeError or a traceback; a reader's going is no output failure."""
+    port = _free_udp_port()
+    live = subprocess.Popen([*CLI, "stream", "--udp", f"127.0.0.1:{port}", "--model", str(tiny_run["model_dir"]),
+                             "--jsonl", "-", "--quiet"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    sender = None
+    try:
+        _wait_bound(port, live)
+        sender = subprocess.Popen([*CLI, "simulate", SAMPLE, "--to", f"udp://127.0.0.1:{port}", "--seconds", "15"], cwd=ROOT,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        lines = [json.loads(live.stdout.readline()) for _ in range(3)]
+        assert [x["frame"] for x in lines] == [0, 1, 2]
+        live.stdout.close()  # head exits
+        err = live.stderr.read()
+        live.wait(timeout=30)
+        assert sender.poll() is None  # the stream ended while packets were still coming, not at their end
+    finally:
+        for p in (live, sender):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(10)
+    assert live.returncode == 0, err
+    assert "--jsonl: the reader of stdout closed it; this output ends here" in err
+    assert "every output of this input has ended: stopping it" in err
+    assert "Traceback" not in err and "BrokenPipeError" not in err and "output failed" not in err

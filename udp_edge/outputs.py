@@ -64,6 +64,7 @@ class JsonlWriter:
 
     def __init__(self, path):
         self._f = sys.stdout if str(path) == "-" else open(path, "w", buffering=1)  # line-buffered
+        self.reader_gone = False  # stdout's reader closed the pipe (``| head``): the normal end of this output
 
     def write(self, pose) -> None:
         q = pose.quality
@@ -71,11 +72,22 @@ class JsonlWriter:
                "local_rot_quat_wxyz": np.round(matrix_to_quaternion(pose.local_rot), 6).tolist(),
                "joints": np.round(pose.joints, 5).tolist(), "compute_ms": round(pose.compute_ms, 3),
                "quality": vars(q)}
-        self._f.write(dumps_json(rec) + "\n")  # numpy values made plain; a NaN uwb_residual_m written as null
-        if self._f is sys.stdout:
-            self._f.flush()
+        try:
+            self._f.write(dumps_json(rec) + "\n")  # numpy values made plain; a NaN uwb_residual_m written as null
+            if self._f is sys.stdout:
+                self._f.flush()
+        except BrokenPipeError:
+            if self._f is not sys.stdout:
+                raise
+            self.reader_gone = True
+            # What is still buffered can never be written: stdout goes to devnull, so the interpreter's own
+            # flush at exit does not print a BrokenPipeError either (Python's docs, "Note on SIGPIPE").
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise
 
     def close(self) -> None:
+        if self.reader_gone:
+            return
         self._f.flush()
         if self._f is not sys.stdout:
             self._f.close()

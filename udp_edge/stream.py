@@ -300,12 +300,20 @@ class _Sink:
     def __init__(self, name: str, writer, status: Status):
         self.name, self.writer, self.status, self.failed = name, writer, status, False
 
+    @property
+    def ended(self) -> bool:
+        """Failed, or its reader went away (``--jsonl - | head``): nothing more is written to it."""
+        return self.failed or getattr(self.writer, "reader_gone", False)
+
     def write(self, pose) -> None:
-        if self.failed:
+        if self.ended:
             return
         try:
             self.writer.write(pose)
         except (OSError, ValueError) as e:
+            if getattr(self.writer, "reader_gone", False):
+                self.status.say(f"{self.name}: the reader of stdout closed it; this output ends here")
+                return
             self.failed = True
             self.status.say(f"{self.name}: output failed ({e}); the other outputs go on")
 
@@ -718,6 +726,11 @@ def run_streams(configs: list) -> int:
         p.n += 1
         if pose is not None:
             emit(p, pose)
+            if p.sinks and all(o.ended for o in p.sinks) and not p.args.record and web is None:
+                # nothing would see another pose (a `| head` that has read its lines, a disk that filled up)
+                p.status.say("every output of this input has ended: stopping it")
+                p.finished = True
+                p.queue.clear()
         if p.max_frames is not None and p.n >= p.max_frames:
             p.finished = True
             p.queue.clear()
