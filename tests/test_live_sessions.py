@@ -642,3 +642,49 @@ def test_a_live_stream_piped_into_head_ends_when_head_does(tiny_run):
     assert "--jsonl: the reader of stdout closed it; this output ends here" in err
     assert "every output of this input has ended: stopping it" in err
     assert "Traceback" not in err and "BrokenPipeError" not in err and "output failed" not in err
+
+
+def test_an_output_naming_the_capture_it_replays_is_refused_and_the_capture_survives(tmp_path):
+    """``stream --replay take.udpcap --jsonl take.udpcap`` emptied the recording it read (a real process here);
+    now every file named twice is refused before anything is opened, through links too."""
+    cap = tmp_path / "take.udpcap"
+    assert cli("simulate", SAMPLE, "--to", f"file:{cap}", "--seconds", "0.5").returncode == 0
+    before = cap.read_bytes()
+    r = cli("stream", "--replay", cap, "--jsonl", cap, "--quiet")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"udp-edge stream: error: --replay and --jsonl name the same file {cap}: the output would destroy the "
+        "capture being replayed; give each its own file"]
+    r = cli("calibrate", "--replay", cap, "--out", cap)
+    assert r.returncode == 2 and "--replay and --out name the same file" in r.stderr
+    assert cap.read_bytes() == before
+
+
+def test_files_named_twice_across_options_links_and_suits(tmp_path):
+    import os
+
+    from udp_edge.stream import StreamConfig, check_distinct_files
+
+    d = tmp_path
+    (d / "take.udpcap").write_bytes(b"x")
+    os.link(d / "take.udpcap", d / "hard.udpcap")
+    (d / "soft.udpcap").symlink_to(d / "take.udpcap")
+
+    def refused(*configs):
+        try:
+            check_distinct_files(list(configs), suit_label=len(configs) > 1)
+        except ValueError as e:
+            return str(e)
+        return None
+
+    cap = str(d / "take.udpcap")
+    assert refused(StreamConfig(replay=cap, record=str(d / "hard.udpcap"), append=True)).startswith("--replay and --record")
+    assert refused(StreamConfig(replay=cap, npz=str(d / "soft.udpcap"))).startswith("--replay and --npz")
+    rel = os.path.relpath(d / "o.bvh")  # a relative and an absolute path to a file not yet there
+    assert refused(StreamConfig(replay=cap, bvh=rel, jsonl=str(d / "o.bvh"))).endswith(
+        "two outputs would write over each other; give each its own file")
+    assert refused(StreamConfig(replay=cap, jsonl=str(d / "a")), StreamConfig(replay=cap, jsonl=str(d / "a"))).startswith(
+        "--jsonl (suit 1) and --jsonl (suit 2) name the same file")
+    assert refused(StreamConfig(replay=cap, calibration=str(d / "c.json")), StreamConfig(replay=cap, calibration=str(d / "c.json"))) \
+        .endswith("each suit's resets would write over the other's calibration; give each its own file")
+    # what may share a file: two suits replaying one capture, and stdout named by both
+    assert refused(StreamConfig(replay=cap, jsonl="-"), StreamConfig(replay=str(d / "hard.udpcap"), jsonl="-")) is None

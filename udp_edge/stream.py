@@ -516,6 +516,9 @@ def run_calibrate(args: CalibrateConfig) -> int:
     from .calibration import calibrate
 
     _positive(args, "seconds")
+    if args.replay and Path(args.replay).exists() and Path(args.out).exists() and Path(args.replay).samefile(args.out):
+        raise ValueError(f"--replay and --out name the same file {args.out}: the calibration would overwrite the "
+                         "capture it is made from; give --out its own file")
     check_new_output(args.out, "--out", overwrite=True)
     source = open_source(args.port, args.udp, args.replay, baud=args.baud, replay_speed=replay_speed(args.replay_speed, False))
     ing = Ingest(source)
@@ -540,6 +543,46 @@ def run_calibrate(args: CalibrateConfig) -> int:
     print(f"wrote {args.out}: body scale {cal.scale:.3f}, UWB tag biases (cm) "
           f"{' '.join(f'{100 * b:+.1f}' for b in cal.tag_bias_m)}, distance fit RMS {cal.residual_cm:.1f} cm")
     return 0
+
+
+# the files a stream reads or writes, by option; an output named twice, or naming the capture being replayed,
+# would truncate or interleave it: a `--jsonl take.udpcap` emptied the very recording it replayed
+_FILE_FLAGS = ("replay", "calibration", "record", "jsonl", "npz", "bvh")
+
+
+def _clash(a: str, b: str) -> str | None:
+    """Why two options (``--flag`` names) may not share one file; None where they may (two suits replaying
+    one capture only read it)."""
+    if a == b == "replay":
+        return None
+    if "replay" in (a, b):
+        other = b if a == "replay" else a
+        return ("a reset would write over the capture being replayed" if other == "calibration"
+                else "the output would destroy the capture being replayed")
+    if a == b == "calibration":
+        return "each suit's resets would write over the other's calibration"
+    if "calibration" in (a, b):
+        return "the output would write over the calibration file the resets keep"
+    return "two outputs would write over each other"
+
+
+def check_distinct_files(configs: list, suit_label: bool = False) -> None:
+    """No file is named twice among every input's capture, calibration file and outputs (resolved: a relative
+    path, a symbolic link or a hard link to the same file count as the same); else one ValueError naming both."""
+    seen: dict = {}  # file -> the options naming it so far, as (flag, "--flag (suit K)")
+    for k, args in enumerate(configs):
+        for flag in _FILE_FLAGS:
+            path = getattr(args, flag, None)
+            if not path or (flag == "jsonl" and str(path) == "-"):
+                continue
+            p = Path(path)
+            key = (p.stat().st_dev, p.stat().st_ino) if p.exists() else str(p.resolve())
+            who = f"--{flag}" + (f" (suit {k + 1})" if suit_label else "")
+            for other_flag, other in seen.get(key, []):
+                why = _clash(other_flag, flag)
+                if why:
+                    raise ValueError(f"{other} and {who} name the same file {path}: {why}; give each its own file")
+            seen.setdefault(key, []).append((flag, who))
 
 
 def _check_outputs(args) -> None:
@@ -668,6 +711,7 @@ def run_streams(configs: list) -> int:
             _positive(args, name)
         _positive(args, "frames", integer=True)
         _check_outputs(args)
+    check_distinct_files(configs, suit_label=several)
     streams, model = _load_people(configs)
     people: list[_Person] = []
     try:
