@@ -211,3 +211,17 @@ def test_simulate_refuses_overwrite_without_a_file(capsys):
     assert main(["simulate", str(ROOT / "udp_edge/data/sample_motion.npz"), "--to", "udp://127.0.0.1:9", "--append"]) == 2
     assert capsys.readouterr().err.strip() == ("udp-edge simulate: error: --append applies to --to file:PATH, not "
                                                "'udp://127.0.0.1:9': leave it out")
+
+
+def test_simulate_refuses_to_write_over_its_own_motion(tmp_path, capsys):
+    import shutil
+
+    from udp_edge.cli import main
+
+    m = tmp_path / "m.npz"
+    shutil.copy(ROOT / "udp_edge/data/sample_motion.npz", m)
+    before = m.read_bytes()
+    assert main(["simulate", str(m), "--to", f"file:{m}", "--overwrite"]) == 2
+    assert capsys.readouterr().err.strip() == (f"udp-edge simulate: error: --to file:{m} is the motion being simulated: "
+                                               "the capture would destroy it; give it its own file")
+    assert m.read_bytes() == before

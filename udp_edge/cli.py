@@ -318,6 +318,8 @@ def _cmd_simulate(args) -> int:
     if not (to == "pty" or to.startswith("udp://") or to.startswith("file:")):
         raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
     if to.startswith("file:"):
+        if Path(to[5:]).exists() and Path(args.motion).exists() and Path(to[5:]).samefile(args.motion):
+            raise CliError(f"--to file:{to[5:]} is the motion being simulated: the capture would destroy it; give it its own file")
         check_new_output(to[5:], "--to file:", overwrite=args.overwrite, append=args.append)
     elif args.overwrite or args.append:
         raise CliError(f"{'--overwrite' if args.overwrite else '--append'} applies to --to file:PATH, not {to!r}: "
