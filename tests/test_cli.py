@@ -225,3 +225,22 @@ def test_simulate_refuses_to_write_over_its_own_motion(tmp_path, capsys):
     assert capsys.readouterr().err.strip() == (f"udp-edge simulate: error: --to file:{m} is the motion being simulated: "
                                                "the capture would destroy it; give it its own file")
     assert m.read_bytes() == before
+
+
+def test_outputs_that_are_devices_are_refused_and_jsonl_may_go_to_a_fifo(tmp_path):
+    """As root, --npz /dev/full replaced the device node with the npz (written beside it, moved into place)."""
+    import os
+
+    from udp_edge.recording import check_new_output
+
+    for flag in ("--npz", "--bvh", "--record", "--out", "--to file:"):
+        with pytest.raises(ValueError, match=rf"^{flag} /dev/null: not a regular file \(a device, pipe or socket\)"):
+            check_new_output("/dev/null", flag, overwrite=True)
+    fifo = tmp_path / "poses.fifo"
+    os.mkfifo(fifo)
+    assert check_new_output(fifo, "--jsonl", overwrite=True, stream_ok=True) == fifo
+    from udp_edge.outputs import NpzWriter
+
+    with pytest.raises(ValueError, match="not a regular file; an npz is written to a file and moved into place"):
+        NpzWriter("/dev/null")
+    assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")

@@ -688,3 +688,64 @@ def test_files_named_twice_across_options_links_and_suits(tmp_path):
         .endswith("each suit's resets would write over the other's calibration; give each its own file")
     # what may share a file: two suits replaying one capture, and stdout named by both
     assert refused(StreamConfig(replay=cap, jsonl="-"), StreamConfig(replay=str(d / "hard.udpcap"), jsonl="-")) is None
+
+
+def test_a_capture_that_fills_the_disk_ends_there_and_the_stream_goes_on(motion, tmp_path):
+    """Live UDP on loopback into an Ingest recording a capture; after 300 records its file's writes fail as a
+    full disk's do (ENOSPC). The failure is said once, the capture ends with every record before it (a reader
+    that is not the writer reads them), and the frames keep coming. It ended the whole stream, unnamed."""
+    src = UdpSource("127.0.0.1", 0)
+    cap = tmp_path / "full.udpcap"
+    ing = Ingest(src, record=cap)
+
+    class FullDisk:  # the capture's file object: writes fail once the disk is "full"
+        def __init__(self, f, room):
+            self.f, self.room = f, room
+
+        def write(self, b):
+            if self.room <= 0:
+                raise OSError(28, "No space left on device")
+            self.room -= 1
+            return self.f.write(b)
+
+        def __getattr__(self, k):
+            return getattr(self.f, k)
+
+    ing.recorder._f = FullDisk(ing.recorder._f, 300)
+    events = simulate_bytes(motion, SimConfig(seconds=2.0, seed=3))
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    th = threading.Thread(target=_send_paced, args=(tx, src.address, events))
+    th.start()
+    frames_before = frames_after = 0
+    end = time.monotonic() + 2.0 + 1.5
+    while time.monotonic() < end:
+        got = len(ing.poll())
+        if ing.recorder is not None:
+            frames_before += got
+        else:
+            frames_after += got
+        time.sleep(0.01)
+    th.join()
+    ing.close()
+    said = [e for e in ing.events if e.startswith("--record")]
+    assert said == [f"--record {cap}: cannot write (No space left on device): the capture ends after 300 records, "
+                    "the stream goes on"]
+    assert isinstance(ing.record_error, OSError) and ing.recorder is None
+    assert frames_before > 0 and frames_after > 60  # a second and more of poses after the disk filled
+    raw, _ = read_capture_file(cap)
+    assert len(raw) == 1 + 300 and raw[1][1] == events[0][1]  # the session marker, then the records as they came
+
+
+def test_a_capture_that_cannot_be_started_names_record(monkeypatch, tmp_path):
+    import udp_edge.ingest as ingest_mod
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ingest_mod, "CaptureWriter", full)
+    src = UdpSource("127.0.0.1", 0)
+    try:
+        with pytest.raises(ingest_mod.IngestError, match=r"^--record .*x\.udpcap: cannot write the capture \(No space left on device\)$"):
+            Ingest(src, record=tmp_path / "x.udpcap")
+    finally:
+        src.close()

@@ -368,7 +368,11 @@ class Ingest:
         self.decoder = Decoder()
         self.assembler = assembler or FrameAssembler(t0=0.0)
         self.replay = bool(source.recorded)
-        self.recorder = CaptureWriter(record, mode=record_mode) if record else None
+        try:
+            self.recorder = CaptureWriter(record, mode=record_mode) if record else None
+        except OSError as e:
+            raise IngestError(f"--record {record}: cannot write the capture ({e.strerror or e})") from None
+        self.record_error: OSError | None = None  # a capture that failed mid-session (a full disk): the stream goes on
         self._mono0 = time.monotonic_ns()
         self.stats = IngestStats()
         self.events: deque[str] = deque(maxlen=64)  # one line each, for the caller to show; bounded
@@ -421,13 +425,30 @@ class Ingest:
         if not data or not self._accept(data, sender, arrival):
             return
         if self.recorder:
-            self.recorder.write(data, arrival_ns)
+            self._record(data, arrival_ns)
         for p in self.decoder.feed(data):
             if isinstance(p, pc.Hello):
                 self._check_uid(p)
             self.assembler.feed(p, arrival)
         if sender is not None:
             self.decoder.end_datagram()
+
+    def _record(self, data: bytes, arrival_ns: int) -> None:
+        """One record into the capture; a failed write ends the capture (said once), not the stream: the live
+        poses go on, and the capture holds every record before the failure (each is whole: the writer
+        appends records, and a reader stops at a cut one)."""
+        try:
+            self.recorder.write(data, arrival_ns)
+        except OSError as e:
+            self.record_error = e
+            n = self.recorder.records
+            try:
+                self.recorder.close()
+            except OSError:
+                pass  # the disk is still full: what reached the file is what the capture holds
+            self.events.append(f"--record {self.recorder.path}: cannot write ({e.strerror or e}): the capture ends "
+                               f"after {n} records, the stream goes on")
+            self.recorder = None
 
     def _check_uid(self, p) -> None:
         old = self._uids.setdefault(p.tag, p.uid)

@@ -114,6 +114,8 @@ class NpzWriter:
 
     def __init__(self, path, checkpoint_s: float = 10.0, fps: float = 60.0):
         self.path, self.checkpoint_s, self.fps = Path(path), checkpoint_s, fps
+        if self.path.exists() and not self.path.is_file():  # os.replace would put the npz in the device's place
+            raise ValueError(f"{self.path}: not a regular file; an npz is written to a file and moved into place")
         self._frames = _Frames()
         self._t0 = self._last = time.monotonic()
         self._worker: threading.Thread | None = None

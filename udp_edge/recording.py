@@ -32,11 +32,17 @@ class CaptureExistsError(FileExistsError):
     pass
 
 
-def check_new_output(path, what: str, overwrite: bool = False, append: bool = False) -> Path:
-    """Refuse a directory, a missing parent or (without ``overwrite``/``append``) an existing file; one line."""
+def check_new_output(path, what: str, overwrite: bool = False, append: bool = False, stream_ok: bool = False) -> Path:
+    """Refuse a directory, a missing parent or (without ``overwrite``/``append``) an existing file; one line.
+    An existing path that is no regular file (a device, a pipe) is refused unless ``stream_ok`` (a JSONL stream
+    may go to a FIFO): the npz is moved into place (as root that replaced ``/dev/full`` itself), the BVH and
+    captures are patched and re-read in place."""
     path = Path(path)
     if path.is_dir():
         raise ValueError(f"{what} {path}: is a directory, expected a file path")
+    if path.exists() and not path.is_file() and not stream_ok:
+        raise ValueError(f"{what} {path}: not a regular file (a device, pipe or socket); this output is written as a "
+                         "file (moved into place or patched in place), give a file path")
     if not path.parent.is_dir():
         raise ValueError(f"{what} {path}: folder {path.parent} does not exist")
     if path.exists() and not (overwrite or append):

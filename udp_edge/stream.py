@@ -590,7 +590,7 @@ def _check_outputs(args) -> None:
     for flag in ("jsonl", "npz", "bvh"):
         path = getattr(args, flag)
         if path and not (flag == "jsonl" and path == "-"):
-            check_new_output(path, f"--{flag}", overwrite=True)
+            check_new_output(path, f"--{flag}", overwrite=True, stream_ok=flag == "jsonl")
     if args.record:
         check_new_output(args.record, "--record", overwrite=args.overwrite, append=args.append)
 
@@ -853,7 +853,7 @@ def run_streams(configs: list) -> int:
             print(f"udp-edge stream: error: {p.source.path}: capture is truncated after {p.source.n_records} records "
                   f"(replayed up to the cut)", file=sys.stderr)
             truncated = True
-        failed |= not all(p.ok)
+        failed |= not all(p.ok) or p.ing.record_error is not None
     if truncated:
         return 2
     if failed:
