@@ -150,3 +150,32 @@ def test_control_port_resets_a_running_stream_and_saves_the_file(tiny_run, tmp_p
     saved = Calibration.load(cal)
     assert np.degrees(angle_between_rotations(saved.mounting, mount)).max() < 2.0
     assert np.degrees(angle_between_rotations(saved.heading, _yaw(-50.0))) < 1.0
+
+
+def test_a_reset_whose_file_cannot_be_written_is_applied_and_said(rig, tmp_path):
+    """The calibration file's folder is gone (a USB stick pulled, a cleaned /tmp): the reset still applies, the
+    stream is told, and the next reset writes the file again. It raised out of the stream's loop and ended it."""
+    from udp_edge.stream import ResetQueue
+
+    mount, bias = rig
+    folder = tmp_path / "stick"
+    folder.mkdir()
+    live = LiveCalibration(None, path=folder / "calib.json")
+    _feed(live, *_tag_readings(np.broadcast_to(pose_rotations("tpose"), (90, 24, 3, 3)).copy(), 40.0, mount, bias)[:3])
+
+    class Stream:  # what ResetQueue drives: a Poser's resets and its calibration
+        calibration = live
+
+        def reset_heading(self):
+            return live.reset_heading()
+
+    folder.rmdir()
+    q = ResetQueue(Stream())
+    q.request("heading")
+    (line,) = q.run()
+    assert line == (f"heading reset applied, but {folder / 'calib.json'} could not be written (No such file or directory); "
+                    "the next reset writes it again")
+    assert q.done == ["heading"] and np.degrees(angle_between_rotations(live.calibration.heading, _yaw(40.0))) < 1.0
+    folder.mkdir()
+    q.request("heading")
+    assert q.run()[0].startswith("heading reset: heading +") and Calibration.load(folder / "calib.json").heading.shape == (3, 3)

@@ -173,6 +173,11 @@ class ResetQueue:
             except CalibrationError as e:
                 out.append(f"{kind} reset failed: {e}")
                 continue
+            except OSError as e:  # applied (the calibration is set before it is saved); its file could not be written
+                self.done.append(kind)
+                out.append(f"{kind} reset applied, but {self.poser.calibration.path} could not be written "
+                           f"({e.strerror or e}); the next reset writes it again")
+                continue
             self.done.append(kind)
             where = f", saved to {self.poser.calibration.path}" if self.poser.calibration.path else ""
             out.append(f"{kind} reset: heading {np.degrees(np.arctan2(cal.heading[0, 2], cal.heading[0, 0])):+.1f}°, "
