@@ -332,7 +332,10 @@ class Decoder:
             frame = bytes(self._buf) + data[start:z]
             self._buf.clear()
             start = z + 1
-            if self._overflow:  # tail of an oversize frame
+            # an oversize frame is one whether its bytes came in several reads (the tail of an overflow) or
+            # in the read that also holds its delimiter: counted as a bad frame, never parsed (so never a CRC
+            # error by the luck of the chunking; the C decoder's fixed buffer does the same)
+            if self._overflow or len(frame) > self.max_frame:
                 self._overflow = False
                 self.stats.bytes_discarded += len(frame) + 1
                 self.stats.bad_frames += 1

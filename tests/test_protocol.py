@@ -188,3 +188,65 @@ def test_both_codecs_reject_the_same_frames(proto_check):
     assert sixteen and [x.t_us for x in got] == [x.t_us for x in sixteen[0].samples] and len(got) == 16
     with pytest.raises(ValueError, match="1..16 samples, got 17"):
         c.encode(c.Batch(1, 0, 0, [c.Imu(1, 0, 0, (1.0, 0, 0, 0), (0, 0, 0))] * 17))
+
+
+def _corrupt_stream(seed: int, n: int = 3000) -> bytes:
+    """Framed sample packets as a wire gives them on a bad day: bit flips, cut frames, lost delimiters (two
+    frames run together), runs of junk up to 700 bytes (longer than any frame)."""
+    import random
+
+    rnd, pk, out = random.Random(seed), sample_packets(), bytearray()
+    for _ in range(n):
+        f = bytearray(c.encode(rnd.choice(pk)))
+        k = rnd.random()
+        if k < 0.15:
+            f[rnd.randrange(len(f))] ^= rnd.randrange(1, 256)
+        elif k < 0.25:
+            f = f[: rnd.randrange(len(f))]
+        elif k < 0.30:
+            f = bytearray(rnd.randrange(256) for _ in range(rnd.randrange(1, 700)))
+        elif k < 0.33:
+            f = f[:-1]
+        out += f
+    return bytes(out)
+
+
+@pytest.fixture(scope="module")
+def proto_check_sanitized(tmp_path_factory, proto_check):
+    """proto_check under AddressSanitizer and UBSan where the compiler has them (gcc and clang on Linux do),
+    else the plain build: either way a decoder that reads or writes out of bounds fails the test."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    exe = tmp_path_factory.mktemp("c_san") / "proto_check"
+    r = subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-g", "-fsanitize=address,undefined",
+                        "-fno-sanitize-recover=all", "-o", str(exe), str(C_DIR / "proto_check.c"), str(C_DIR / "udpe_proto.c")],
+                       capture_output=True, text=True, timeout=120)
+    return exe if r.returncode == 0 else proto_check
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_c_and_python_decoders_agree_on_a_corrupt_stream(proto_check_sanitized, tmp_path, seed):
+    """The same corrupt byte stream through both decoders (the C one under sanitizers): the same packets, field
+    for field, and the same counts of CRC errors and bad frames; the Python one whatever the chunking. An
+    oversize frame that arrived with its delimiter in one read was parsed by the Python decoder (a CRC error)
+    where the C decoder, as the spec says, discards it as a bad frame."""
+    import random
+
+    data = _corrupt_stream(seed)
+    (tmp_path / "wire.bin").write_bytes(data)
+    out = subprocess.run([str(proto_check_sanitized), "stream", str(tmp_path / "wire.bin")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stderr == "", out.stderr[-2000:]
+    rnd = random.Random(seed)
+    for chunking in ("whole", "random"):
+        d = c.Decoder()
+        if chunking == "whole":
+            got = d.feed(data)
+        else:
+            got, i = [], 0
+            while i < len(data):
+                k = rnd.randrange(1, 900)
+                got += d.feed(data[i : i + k])
+                i += k
+        py = [canonical(c.encode(p)) for p in got] + [f"COUNTS {d.stats.packets} {d.stats.bad_crc} {d.stats.bad_frames}"]
+        assert out.stdout.splitlines() == py, chunking
+    assert d.stats.packets > 1000 and d.stats.bad_crc > 100 and d.stats.bad_frames > 100

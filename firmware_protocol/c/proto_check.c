@@ -1,5 +1,7 @@
 /* Test driver: `proto_check decode FILE` prints the canonical fields of each vector's frame;
- * `proto_check encode FILE` encodes each vector's canonical fields and prints the frame hex.
+ * `proto_check encode FILE` encodes each vector's canonical fields and prints the frame hex;
+ * `proto_check stream FILE` feeds FILE's raw bytes through one decoder, prints each packet it yields and then
+ * "COUNTS packets bad_crc bad_frames" (a byte stream from the wire, corrupt parts and all).
  * Vector lines: "<frame hex> | <canonical fields>". */
 #define _POSIX_C_SOURCE 200809L /* strtok_r under -std=c99 */
 #include <stdio.h>
@@ -48,10 +50,20 @@ static void read_uwb(char **s, udpe_uwb_t *u) {
     u->responder = (uint8_t)num(s); u->distance_mm = (uint16_t)num(s); u->quality = (uint8_t)num(s); u->rssi = (int8_t)num(s); u->flags = (uint8_t)num(s);
 }
 
+static int stream(FILE *f) {
+    udpe_decoder_t d; udpe_packet_t p; int ch;
+    udpe_decoder_init(&d);
+    while ((ch = fgetc(f)) != EOF)
+        if (udpe_decoder_feed(&d, (uint8_t)ch, &p)) print_packet(&p);
+    printf("COUNTS %u %u %u\n", d.packets, d.bad_crc, d.bad_frames);
+    return 0;
+}
+
 int main(int argc, char **argv) {
-    if (argc != 3) { fprintf(stderr, "usage: proto_check decode|encode FILE\n"); return 2; }
-    FILE *f = fopen(argv[2], "r");
+    if (argc != 3) { fprintf(stderr, "usage: proto_check decode|encode|stream FILE\n"); return 2; }
+    FILE *f = fopen(argv[2], strcmp(argv[1], "stream") == 0 ? "rb" : "r");
     if (!f) { perror(argv[2]); return 2; }
+    if (strcmp(argv[1], "stream") == 0) { int rc = stream(f); fclose(f); return rc; }
     static char line[8192];
     int encode = strcmp(argv[1], "encode") == 0;
     while (fgets(line, sizeof line, f)) {
