@@ -23,6 +23,7 @@ import csv
 import hashlib
 import json
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,7 +130,11 @@ def clip_arrays(m: Motion) -> dict:
 
 
 def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_frames: int = 60,
-                  limit: int | None = None, progress: bool = True) -> dict:
+                  limit: int | None = None, progress: bool = True, strict: bool = False) -> dict:
+    """Clip arrays of every motion in ``mocap``'s index and under ``amass`` -> ``out`` (``meta.json`` and
+    ``clips/``). A file that cannot be read (a cut download, NaN frames, another format under the AMASS root)
+    is skipped and listed in ``meta["skipped"]`` with its reason, so one bad file of thousands does not end a
+    build hours in; ``strict`` raises on the first instead."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -147,9 +152,15 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
             key = str(p.relative_to(amass))
             items.append((p, key, "amass", None, "val" if is_validation(key) else "train", "amass", "smpl"))
     items = items[:limit] if limit else items
-    clips = []
+    clips, skipped = [], []
     for path, key, source, fps, split, category, rig in tqdm(items, desc="clips", disable=None if progress else True):
-        m = load_motion(path, source_fps=fps)
+        try:
+            m = load_motion(path, source_fps=fps)
+        except (ValueError, OSError) as e:  # the loaders' one-line reasons (they name the file)
+            if strict:
+                raise
+            skipped.append({"path": str(path), "reason": str(e)})
+            continue
         if len(m) < min_frames:
             continue
         name = re.sub(r"[^A-Za-z0-9_]+", "_", str(path.relative_to(path.parents[2]) if len(path.parents) > 2 else path.name))
@@ -163,7 +174,7 @@ def build_dataset(mocap: Path | None, out: Path, amass: Path | None = None, min_
             if c["take"] == clips[-1]["take"]:
                 c["split"] = "val"
     meta = {"fps": 60, "clips": clips, "attribution": ATTRIBUTION, "licence": CMU_LICENCE,
-            "sources": sorted({c["source"] for c in clips})}
+            "sources": sorted({c["source"] for c in clips}), "skipped": skipped}
     (out / "meta.json").write_text(json.dumps(meta, indent=1))
     return meta
 
@@ -319,6 +330,8 @@ def main(argv=None) -> int:
     p.add_argument("--mocap", type=Path, default=None, help="folder with index.csv (../shared/data/mocap)")
     p.add_argument("--amass", type=Path, default=None, help="AMASS root folder (optional)")
     p.add_argument("--limit", type=int, default=None, help="first N clips only (smoke tests)")
+    p.add_argument("--strict", action="store_true", help="stop at the first file that cannot be read (default: skip "
+                   "it, list it in meta.json 'skipped' and say so at the end)")
     p.add_argument("--out", type=Path, default=None, help="dataset folder to write")
     p.add_argument("--list", choices=["train", "val", "unseen"], default=None,
                    help="print the clip files of one split of --mocap (one per line) and write nothing")
@@ -332,7 +345,14 @@ def main(argv=None) -> int:
         p.error("give --out (or --list SPLIT)")
     if a.mocap is None and a.amass is None:
         p.error("give --mocap and/or --amass")
-    meta = build_dataset(a.mocap, a.out, a.amass, limit=a.limit)
+    try:
+        meta = build_dataset(a.mocap, a.out, a.amass, limit=a.limit, strict=a.strict)
+    except (ValueError, OSError) as e:
+        print(f"build-data: error: {e}", file=sys.stderr)
+        return 2
+    if meta["skipped"]:
+        print(f"skipped {len(meta['skipped'])} file(s) that cannot be read (listed in {a.out / 'meta.json'} 'skipped'), "
+              f"the first: {meta['skipped'][0]['reason']}", file=sys.stderr)
     tr = sum(c["frames"] for c in meta["clips"] if c["split"] == "train")
     va = sum(c["frames"] for c in meta["clips"] if c["split"] == "val")
     un = sum(c["frames"] for c in meta["clips"] if c["split"] == "unseen")

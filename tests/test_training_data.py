@@ -2,6 +2,7 @@
 import subprocess
 import sys
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -250,3 +251,35 @@ def test_unexpressed_joints_are_left_out_of_the_rotation_losses(tiny_run, tmp_pa
     masked = loss(b, w)[0]
     assert loss(b, w, wrong_head)[0] == pytest.approx(masked, rel=1e-6)  # ignored where masked
     assert loss(b, None, wrong_head)[0] > base + 1e-2  # counted where not
+
+
+def test_an_amass_folder_with_unreadable_files_is_built_without_them_and_lists_them(tmp_path):
+    """A user's AMASS tree: two good takes, a cut download, a take with NaN frames and the shape.npz files
+    AMASS ships beside the takes. The build goes on past the bad ones and lists them with their reasons
+    (``--strict`` stops at the first); the shape files are not takes and are left out."""
+    import json
+
+    import numpy as np
+
+    from export.data import build_dataset, main
+    from udp_edge.motion import save_motion
+    from udp_edge.procedural import generate
+
+    root = tmp_path / "amass" / "CMU" / "01"
+    root.mkdir(parents=True)
+    save_motion(root / "01_01_poses.npz", generate("walk", seconds=2.0, seed=1))
+    save_motion(root / "01_02_poses.npz", generate("squat", seconds=2.0, seed=2))
+    (root / "01_03_poses.npz").write_bytes((root / "01_01_poses.npz").read_bytes()[:5000])  # a cut download
+    d = dict(np.load(root / "01_02_poses.npz"))
+    d["poses"][10:14] = np.nan
+    np.savez(root / "01_04_poses.npz", **d)
+    np.savez(root / "shape.npz", betas=np.zeros(16), gender="neutral")
+    meta = build_dataset(None, tmp_path / "data", amass=tmp_path / "amass", progress=False)
+    assert sorted({c["take"] for c in meta["clips"]}) == ["CMU/01/01_01_poses.npz", "CMU/01/01_02_poses.npz"]
+    assert [Path(x["path"]).name for x in meta["skipped"]] == ["01_03_poses.npz", "01_04_poses.npz"]
+    assert "not a readable npz" in meta["skipped"][0]["reason"]
+    assert "4 of 120 frames hold values that are not finite" in meta["skipped"][1]["reason"]
+    assert json.loads((tmp_path / "data" / "meta.json").read_text())["skipped"] == meta["skipped"]
+    with pytest.raises(ValueError, match="01_03_poses.npz: not a readable npz"):
+        build_dataset(None, tmp_path / "strict", amass=tmp_path / "amass", progress=False, strict=True)
+    assert main(["--amass", str(tmp_path / "amass"), "--out", str(tmp_path / "cli"), "--strict"]) == 2
