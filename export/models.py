@@ -180,6 +180,26 @@ class UDPModel(nn.Module):
         return self.denoiser(x_t, self.condition(x_imu, layout, mirrored, scale, ar), t, history, ar)
 
 
+CHECKPOINT_KEYS = ("model", "step", "best", "config")
+
+
+def load_checkpoint(path, device="cpu") -> dict:
+    """A training checkpoint (``export.train``'s ``best.pt`` / ``last.pt``), read as tensors and plain values only
+    (``weights_only``: a checkpoint from elsewhere cannot run code when loaded); one ValueError naming the
+    file for one that is cut, is no checkpoint or lacks what a run needs."""
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise
+    except Exception as e:  # noqa: BLE001 - torch raises pickle, zip and runtime errors of its own for a bad file
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise ValueError(f"{path}: not a readable training checkpoint ({type(e).__name__}: {msg[:160]})") from None
+    missing = [k for k in CHECKPOINT_KEYS if not isinstance(ck, dict) or k not in ck]
+    if missing:
+        raise ValueError(f"{path}: not a training checkpoint of export.train (no {', '.join(missing)})")
+    return ck
+
+
 def estimator_input(x_imu, X, Xbar, scale):
     """Torch mirror of :func:`udp_edge.features.estimator_input` for (B, S, ...) tensors."""
     B, S = x_imu.shape[:2]

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import sys
 from pathlib import Path
 
 import torch
@@ -43,7 +44,7 @@ from udp_edge.skeleton import Skeleton
 from .data import ATTRIBUTION, CMU_LICENCE
 from .fk_jacobian import FKJacobian
 from .graph_io import export_graph
-from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel
+from .models import ModelConfig, PrefixGraph, StepGraph, UDPModel, load_checkpoint
 from .refine_graph import GRAPH as REFINE_GRAPH
 from .refine_graph import export_refine
 from .sampler_graph import ESTIMATOR_INT8_MIN_BYTES, GUIDANCE, estimator_lstm_bytes, export_estimator_step, export_sampler
@@ -59,7 +60,9 @@ def load_run(run_dir: Path, checkpoint: str = "best") -> tuple[UDPModel, dict]:
     ck_path = Path(run_dir) / f"{checkpoint}.pt"
     if not ck_path.is_file():
         ck_path = Path(run_dir) / "last.pt"
-    ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+    if not ck_path.is_file():
+        raise FileNotFoundError(f"{run_dir}: no {checkpoint}.pt or last.pt (a run folder of python -m export.train)")
+    ck = load_checkpoint(ck_path)
     cfg = ModelConfig(**ck["config"])
     model = UDPModel(cfg)
     model.load_state_dict(ck["model"])
@@ -170,7 +173,11 @@ def main(argv=None) -> int:
         fused = tuple(int(k) for k in a.fused_steps.split(",") if k.strip())
     except ValueError:
         p.error(f"--fused-steps: expected comma-separated integers, got {a.fused_steps!r}")
-    model, ck = load_run(a.run_dir, a.checkpoint)
+    try:
+        model, ck = load_run(a.run_dir, a.checkpoint)
+    except (ValueError, OSError) as e:
+        print(f"python -m export.onnx: error: {e}", file=sys.stderr)
+        return 2
     cfg_path = a.run_dir / "config.json"
     run_cfg = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
     data_meta = {}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -24,7 +25,7 @@ from torch import nn
 from udp_edge.diffusion import Schedule
 
 from .data import Batch, WindowSampler
-from .models import CONFIGS, ModelConfig, UDPModel
+from .models import CONFIGS, ModelConfig, UDPModel, load_checkpoint
 
 
 def to_tensors(b: Batch, device) -> dict:
@@ -94,8 +95,10 @@ def train(cfg: ModelConfig, data: Path, out: Path, steps: int, batch: int = 64, 
     opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
     lr_sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, steps // 3), gamma=0.33)
     start, best = 0, float("inf")
+    if resume and not (out / "last.pt").is_file() and rank == 0:
+        print(f"--resume: no {out / 'last.pt'} yet: starting from step 0", file=sys.stderr)
     if resume and (out / "last.pt").is_file():
-        ck = torch.load(out / "last.pt", map_location=device, weights_only=False)
+        ck = load_checkpoint(out / "last.pt", device)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         lr_sched.load_state_dict(ck["lr_sched"])
@@ -204,10 +207,16 @@ def main(argv=None) -> int:
         warp = (lo, hi)
     cfg = CONFIGS[a.config] if a.segment is None else replace(CONFIGS[a.config], segment=a.segment)
     cfg = replace(cfg, inputs=a.inputs, name=cfg.name if a.inputs == "full" else f"{cfg.name}_{a.inputs}")
-    rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
-                threads=a.threads, train_splits=splits, time_warp=warp, train_fraction=a.train_fraction,
-                exclude_sources=tuple(x.strip() for x in a.exclude_sources.split(",") if x.strip()),
-                mask_unexpressed=a.mask_unexpressed)
+    if not (a.data / "meta.json").is_file():
+        p.error(f"--data {a.data}: no meta.json (write the dataset with python -m export.data ... --out {a.data})")
+    try:
+        rec = train(cfg, a.data, a.out, a.steps, a.batch, a.lr, a.weight_decay, a.seed, a.val_every, a.resume,
+                    threads=a.threads, train_splits=splits, time_warp=warp, train_fraction=a.train_fraction,
+                    exclude_sources=tuple(x.strip() for x in a.exclude_sources.split(",") if x.strip()),
+                    mask_unexpressed=a.mask_unexpressed)
+    except ValueError as e:  # a checkpoint --resume cannot read, a dataset without what the run needs
+        print(f"python -m export.train: error: {e}", file=sys.stderr)
+        return 2
     print(json.dumps(rec))
     return 0
 

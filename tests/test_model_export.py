@@ -174,6 +174,48 @@ def test_training_resume_continues_from_last_checkpoint(tiny_run, tmp_path):
     assert steps == [3, 6, 9] and rec["step"] == 9
 
 
+def test_bad_runs_and_checkpoints_are_one_line(tiny_run, tmp_path, capsys):
+    """A cut or foreign checkpoint, a run folder without one, a dataset folder without meta.json: one line and
+    exit 2 from export.onnx / export.train, not a pickle traceback. Checkpoints load as tensors and plain values
+    only (weights_only), so one from elsewhere cannot run code."""
+    import shutil
+
+    import torch
+
+    from export.models import load_checkpoint
+    from export.onnx import load_run, main as export_main
+    from export.train import main as train_main
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run["run"], run)
+    ck = load_checkpoint(run / "last.pt")
+    assert {"model", "optim", "step", "best", "config"} <= set(ck)
+    (run / "best.pt").write_bytes((run / "best.pt").read_bytes()[:4000])
+    with pytest.raises(ValueError, match=r"best\.pt: not a readable training checkpoint"):
+        load_run(run)
+    torch.save({"weights": torch.zeros(3)}, run / "best.pt")
+    with pytest.raises(ValueError, match=r"best\.pt: not a training checkpoint of export\.train \(no model, step, best, config\)"):
+        load_run(run)
+
+    class Evil:
+        def __reduce__(self):
+            return (print, ("ran code",))
+
+    torch.save({"model": Evil(), "step": 1, "best": 0.0, "config": {}}, run / "best.pt")
+    with pytest.raises(ValueError, match="not a readable training checkpoint"):
+        load_run(run)
+    assert "ran code" not in capsys.readouterr().out
+    assert export_main([str(tmp_path / "none"), "--out", str(tmp_path / "m")]) == 2
+    assert capsys.readouterr().err.strip() == (f"python -m export.onnx: error: {tmp_path / 'none'}: no best.pt or last.pt "
+                                               "(a run folder of python -m export.train)")
+    (run / "last.pt").write_bytes(b"junk")
+    assert train_main(["--config", "tiny", "--data", str(tiny_run["data"]), "--out", str(run), "--steps", "1", "--resume"]) == 2
+    assert capsys.readouterr().err.strip().startswith(f"python -m export.train: error: {run / 'last.pt'}: not a readable")
+    with pytest.raises(SystemExit) as e:
+        train_main(["--config", "tiny", "--data", str(tmp_path / "nodata"), "--out", str(run), "--steps", "1"])
+    assert e.value.code == 2 and "no meta.json (write the dataset with python -m export.data" in capsys.readouterr().err
+
+
 def test_ddp_two_processes_gloo(tiny_run, tmp_path):
     run = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(_free_tcp_port()),
