@@ -630,8 +630,12 @@ def test_a_live_stream_piped_into_head_ends_when_head_does(tiny_run):
         lines = [json.loads(live.stdout.readline()) for _ in range(3)]
         assert [x["frame"] for x in lines] == [0, 1, 2]
         live.stdout.close()  # head exits
-        err = live.stderr.read()
-        live.wait(timeout=30)
+        errs = []
+        reader = threading.Thread(target=lambda: errs.append(live.stderr.read()), daemon=True)
+        reader.start()
+        live.wait(timeout=30)  # a stream that runs on after its last output is gone fails here
+        reader.join(10)
+        err = errs[0]
         assert sender.poll() is None  # the stream ended while packets were still coming, not at their end
     finally:
         for p in (live, sender):
