@@ -82,7 +82,9 @@ class JsonlWriter:
             self.reader_gone = True
             # What is still buffered can never be written: stdout goes to devnull, so the interpreter's own
             # flush at exit does not print a BrokenPipeError either (Python's docs, "Note on SIGPIPE").
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            null = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(null, sys.stdout.fileno())
+            os.close(null)
             raise
 
     def close(self) -> None:

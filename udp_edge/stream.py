@@ -722,9 +722,11 @@ def run_streams(configs: list) -> int:
     try:
         for k, (c, s) in enumerate(zip(configs, streams)):
             people.append(_Person(c, s, f"suit {k + 1}: " if several else ""))
-    except BaseException:
+    except BaseException:  # a later input refused (a busy port, a bad capture): the earlier ones' sockets closed
         for p in people:
             p.ing.close()
+            if p.hmd is not None:
+                p.hmd.close()
         raise
     args0 = configs[0]
     for p in people:
