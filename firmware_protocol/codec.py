@@ -211,6 +211,14 @@ class CrcError(ProtocolError):
     """The frame's CRC does not match its bytes (counted apart from other bad frames)."""
 
 
+class VersionError(ProtocolError):
+    """An intact packet (its CRC matches) of another protocol version: a hub newer or older than this codec."""
+
+    def __init__(self, version: int):
+        super().__init__(f"unsupported version {version}")
+        self.version = version
+
+
 def _parse_imu(tag, seq, t, flags, b: bytes) -> tuple[Imu, int]:
     if len(b) < 14:
         raise ProtocolError("IMU payload too short")
@@ -240,7 +248,7 @@ def parse(raw: bytes):
         raise CrcError("bad CRC")
     ver, typ, tag, flags, seq, t = HEADER.unpack_from(raw)
     if ver != VERSION:
-        raise ProtocolError(f"unsupported version {ver}")
+        raise VersionError(ver)
     b = raw[HEADER.size : -2]
     exact = {T_HELLO: 14, T_STATUS: 8, T_TIME_SYNC: 16, T_UWB: 6}
     if typ in exact and len(b) != exact[typ]:
@@ -299,6 +307,7 @@ class DecoderStats:
     packets: int = 0
     bad_crc: int = 0
     bad_frames: int = 0  # COBS errors, short, unknown type/version, oversize
+    other_versions: dict = field(default_factory=dict)  # protocol version -> intact packets of it (in bad_frames)
     bytes_discarded: int = 0
     tags: dict = field(default_factory=dict)  # tag id -> TagCounters
 
@@ -360,6 +369,11 @@ class Decoder:
             p = parse(raw)
         except CrcError:
             self.stats.bad_crc += 1
+            self.stats.bytes_discarded += len(frame) + 1
+            return None
+        except VersionError as e:
+            self.stats.other_versions[e.version] = self.stats.other_versions.get(e.version, 0) + 1
+            self.stats.bad_frames += 1
             self.stats.bytes_discarded += len(frame) + 1
             return None
         except (ValueError, struct.error):

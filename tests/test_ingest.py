@@ -266,3 +266,53 @@ def test_permission_denied_is_one_clear_line(monkeypatch):
     monkeypatch.setattr(serial, "Serial", deny)
     with pytest.raises(IngestError, match=r"^serial port /dev/ttyUSB0: permission denied \(add yourself to the 'dialout' group\)$"):
         SerialSource("/dev/ttyUSB0")
+
+
+@pytest.mark.parametrize("over", ["udp", "serial"])
+def test_a_hub_of_another_protocol_version_is_said_once(over):
+    """Intact packets of protocol version 2 (their CRC right) decode to nothing: the stream said nothing and
+    waited. Now it names the version once, over UDP (where they never claim the stream) and over serial; the
+    decoder counts them per version."""
+    import socket
+    import struct
+
+    from firmware_protocol import codec as pc
+    from udp_edge.ingest import Ingest, UdpSource
+
+    def v2(seq):
+        raw = bytearray(pc.encode(pc.Imu(1, seq, 1000 * seq, (1.0, 0, 0, 0), (0, 0, 0)))[:-1])  # COBS frame, no delimiter
+        raw = bytearray(pc.cobs_decode(bytes(raw)))
+        raw[0] = 2
+        raw[-2:] = struct.pack("<H", pc.crc16(bytes(raw[:-2])))
+        return pc.cobs_encode(bytes(raw)) + b"\x00"
+
+    d = pc.Decoder()
+    assert d.feed(v2(0) + v2(1)) == [] and d.stats.other_versions == {2: 2} and d.stats.bad_frames == 2 and d.stats.bad_crc == 0
+    if over == "udp":
+        src = UdpSource("127.0.0.1", 0)
+        ing = Ingest(src)
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        for k in range(5):
+            tx.sendto(v2(k), src.address)
+        deadline = time.monotonic() + 5
+        while src.datagrams < 5 and time.monotonic() < deadline:
+            ing.poll()
+            time.sleep(0.01)
+        ing.close()
+        tx.close()
+    else:
+        from udp_edge.ingest import Source
+
+        class Bytes(Source):  # a serial port's reads of what the hub sent
+            def __init__(self):
+                self.chunks = [v2(k) for k in range(5)]
+
+            def read(self):
+                return [(self.chunks.pop(0), None)] if self.chunks else []
+
+        ing = Ingest(Bytes())
+        for _ in range(6):
+            ing.poll()
+    said = [e for e in ing.events if "protocol version" in e]
+    assert len(said) == 1 and said[0].startswith("intact packets of protocol version 2 arrive")
+    assert said[0].endswith("this udp-edge reads version 1: they are dropped until the hub's firmware or udp-edge is updated")

@@ -380,6 +380,7 @@ class Ingest:
         self._silent = None
         self._sender, self._sender_seen = None, -float("inf")
         self._uids: dict[int, int] = {}
+        self._versions_said: set[int] = set()
         self._was_paused = False
 
     def now(self) -> float:
@@ -411,7 +412,9 @@ class Ingest:
             if n or len(self.stats.foreign_datagrams) < 64:  # bounded, even when a scan sweeps many ports
                 self.stats.foreign_datagrams[name] = n + 1
             return False
-        if not Decoder().feed(data):  # only a valid packet claims the stream (not a port scan's junk)
+        probe = Decoder()
+        if not probe.feed(data):  # only a valid packet claims the stream (not a port scan's junk)
+            self._say_versions(probe.stats.other_versions, sender)  # ... but a hub of another version is said
             return False
         if self._sender is not None:
             self.events.append(f"sender {self.stats.sender} silent for {arrival - self._sender_seen:.1f} s: "
@@ -430,6 +433,7 @@ class Ingest:
             if isinstance(p, pc.Hello):
                 self._check_uid(p)
             self.assembler.feed(p, arrival)
+        self._say_versions(self.decoder.stats.other_versions, sender)
         if sender is not None:
             self.decoder.end_datagram()
 
@@ -449,6 +453,16 @@ class Ingest:
             self.events.append(f"--record {self.recorder.path}: cannot write ({e.strerror or e}): the capture ends "
                                f"after {n} records, the stream goes on")
             self.recorder = None
+
+    def _say_versions(self, versions: dict, sender) -> None:
+        """Once per protocol version: intact packets of another version arrive (a hub with newer or older
+        firmware). They decode to nothing, so without this line the stream only waits and counts bad frames."""
+        for v in versions:
+            if v not in self._versions_said:
+                self._versions_said.add(v)
+                where = f" from {sender[0]}:{sender[1]}" if sender else ""
+                self.events.append(f"intact packets of protocol version {v} arrive{where}; this udp-edge reads version "
+                                   f"{pc.VERSION}: they are dropped until the hub's firmware or udp-edge is updated")
 
     def _check_uid(self, p) -> None:
         old = self._uids.setdefault(p.tag, p.uid)
