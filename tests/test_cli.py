@@ -244,3 +244,13 @@ def test_outputs_that_are_devices_are_refused_and_jsonl_may_go_to_a_fifo(tmp_pat
     with pytest.raises(ValueError, match="not a regular file; an npz is written to a file and moved into place"):
         NpzWriter("/dev/null")
     assert os.path.exists("/dev/null") and not os.path.isfile("/dev/null")
+
+
+def test_a_streamed_bvh_named_xz_is_refused(capsys):
+    """It was written as plain text under a .xz name, which load_motion (and evaluate) then read as xz and refused."""
+    from udp_edge.cli import main
+
+    assert main(["stream", "--replay", "x.udpcap", "--bvh", "take.bvh.xz"]) == 2
+    assert capsys.readouterr().err.strip() == ("udp-edge stream: error: --bvh take.bvh.xz: a streamed BVH is written "
+                                               "uncompressed, and a file named .xz is read as xz-compressed; name it .bvh "
+                                               "(and compress it afterwards if you like)")

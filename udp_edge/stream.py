@@ -592,6 +592,9 @@ def check_distinct_files(configs: list, suit_label: bool = False) -> None:
 
 def _check_outputs(args) -> None:
     """Every output path before anything starts: a bad one is found now, not after the session."""
+    if args.bvh and str(args.bvh).lower().endswith(".xz"):  # load_motion reads a .xz name as xz
+        raise ValueError(f"--bvh {args.bvh}: a streamed BVH is written uncompressed, and a file named .xz is read "
+                         "as xz-compressed; name it .bvh (and compress it afterwards if you like)")
     for flag in ("jsonl", "npz", "bvh"):
         path = getattr(args, flag)
         if path and not (flag == "jsonl" and path == "-"):
