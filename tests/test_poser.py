@@ -143,9 +143,18 @@ def test_estimate_continues_the_stream_clock(model, seq):
     assert b.frame.tolist() == list(range(30, 50))
 
 
-def test_empty_recording_is_a_clear_error(model):
+def test_empty_recording_is_a_clear_error(model, seq):
     with pytest.raises(ValueError, match=r"^estimate: the recording holds no frames \(T = 0\)$"):
         Poser(model).estimate(np.zeros((0, 6, 3)), np.zeros((0, 6, 3, 3)), np.zeros((0, 6, 6)))
+    # one empty recording among others: named (it was numpy's "need at least one array to concatenate")
+    good = (seq.acc[:40], seq.ori[:40], seq.dist[:40], seq.mask[:40])
+    empty = (np.zeros((0, 6, 3)), np.zeros((0, 6, 3, 3)), np.zeros((0, 6, 6)))
+    for workers in (1, 2):
+        for k in (0, 2):  # the caller's index, also when the recordings are split over workers
+            recs = [good, good, good]
+            recs[k] = empty
+            with pytest.raises(ValueError, match=rf"^estimate_batch: recording {k} holds no frames \(T = 0\)$"):
+                Poser(model).estimate_batch(recs, workers=workers)
 
 
 def test_bad_model_dirs(tiny_run, tmp_path):

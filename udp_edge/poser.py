@@ -451,7 +451,16 @@ class Poser:
         many threads (onnxruntime releases the GIL; use one intra-op thread per worker, the default).
         ``compute_ms`` is the batch's time per frame. The Poser's own stream is left as it was.
         """
-        recordings = list(recordings)
+        recs = []  # checked before any split over workers, so an error names the caller's index
+        for i, r in enumerate(recordings):
+            if len(r) not in (3, 4):
+                raise ValueError(f"estimate_batch: recording {i}: expected (acc, ori, dist[, mask]), got {len(r)} items")
+            acc, ori, dist = _check_recording(*r[:3], f"estimate_batch: recording {i}")
+            if len(acc) == 0:  # as estimate refuses one (there is no pose to give it)
+                raise ValueError(f"estimate_batch: recording {i} holds no frames (T = 0)")
+            mask = None if len(r) == 3 or r[3] is None else np.asarray(r[3], bool)
+            recs.append((acc, ori, dist, mask))
+        recordings = recs
         if workers > 1 and len(recordings) > 1:
             # balance the groups by frame count, longest recordings first
             order = sorted(range(len(recordings)), key=lambda i: -len(recordings[i][0]))
@@ -468,13 +477,6 @@ class Poser:
                 for i, r in zip(g, res):
                     out[i] = r
             return out
-        recs = []
-        for i, r in enumerate(recordings):
-            if len(r) not in (3, 4):
-                raise ValueError(f"estimate_batch: recording {i}: expected (acc, ori, dist[, mask]), got {len(r)} items")
-            acc, ori, dist = _check_recording(*r[:3], f"estimate_batch: recording {i}")
-            mask = None if len(r) == 3 or r[3] is None else np.asarray(r[3], bool)
-            recs.append((acc, ori, dist, mask))
         streams = []
         for _ in recs:
             p = copy.copy(self)
