@@ -151,6 +151,9 @@ def test_motion_files_with_values_that_are_not_numbers_are_refused(tmp_path):
         load_motion(b, fps=None)
     np.savez(f, poses=m.axis_angle(), trans=trans, mocap_framerate=60.0, up_axis="y")
     assert len(load_motion(f)) == 30  # the same file with numbers loads
+    np.savez(f, poses=np.zeros((0, 72)), trans=np.zeros((0, 3)), mocap_framerate=60.0, up_axis="y")
+    with pytest.raises(ValueError, match=r"gap\.npz: the motion holds no frames$"):  # was numpy's zero-size errors
+        load_motion(f)
 
 
 def test_bvh_errors(tmp_path):

@@ -129,13 +129,15 @@ def load_motion(path, source_fps: float | None = None, fps: float | None = 60.0,
     else:
         raise ValueError(f"{path}: unsupported motion format {''.join(path.suffixes)!r}; "
                          "expected .bvh[.xz], .npz (AMASS or udp-edge), DeepMimic .txt[.xz] or exp-map .txt[.xz]")
-    _check_finite(path, motion)
+    _check_frames(path, motion)
     return motion if fps is None else motion.resample(fps)
 
 
-def _check_finite(path: Path, motion: Motion) -> None:
-    """Every frame of a loaded motion holds numbers: a NaN or an infinity (a converter's gap) would go on into
-    every metric and every synthesized reading as NaN, so it is refused with the frames it is in."""
+def _check_frames(path: Path, motion: Motion) -> None:
+    """A loaded motion has frames, and every one holds numbers: a NaN or an infinity (a converter's gap) would
+    go on into every metric and every synthesized reading as NaN, so it is refused with the frames it is in."""
+    if len(motion) == 0:
+        raise ValueError(f"{path}: the motion holds no frames")
     bad = ~(np.isfinite(motion.local_rot).all((1, 2, 3)) & np.isfinite(motion.root_pos).all(1))
     if bad.any():
         i = np.flatnonzero(bad)
