@@ -654,3 +654,29 @@ def test_load_passes_its_settings_and_table_checks(tmp_path, seq):
     bad[0, 1] = -0.1
     with pytest.raises(ValueError, match=r"uwb_noise: expected a \(6, 6\) array"):
         Poser.load(None, uwb_noise=bad)
+
+
+def test_a_pair_given_in_one_direction_counts_in_both(model, seq):
+    """An app that fills only the upper triangle of ``dist`` (NaN below) or masks one direction: the same
+    poses as the full symmetric matrix, through push, estimate and push_many (the layout takes a pair only
+    when both directions are valid, so such a matrix lost every distance)."""
+    from udp_edge import PoseModel
+
+    T = 40
+    upper = seq.dist[:T].copy()
+    upper[:, np.tril_indices(6, -1)[0], np.tril_indices(6, -1)[1]] = np.nan
+    lower_mask = np.broadcast_to(np.tril(np.ones((6, 6), bool), -1), (T, 6, 6))
+    full = Poser(model).estimate(seq.acc[:T], seq.ori[:T], seq.dist[:T])
+    for dist, mask in ((upper, None), (seq.dist[:T], lower_mask)):
+        est = Poser(model).estimate(seq.acc[:T], seq.ori[:T], dist, mask)
+        np.testing.assert_array_equal(est.joints, full.joints)
+        assert (est.quality.pairs_valid == 15).all() and not est.quality.layout_completed.any()
+        p = Poser(model)
+        pushed = [p.push(SensorFrame(seq.acc[i], seq.ori[i], dist[i], None if mask is None else mask[i], i / 60)) for i in range(T)]
+        np.testing.assert_allclose(np.stack([x.joints for x in pushed]), full.joints, atol=1e-6)
+    pm = PoseModel(Poser(model))
+    a, b = pm.create_stream(seed=0), pm.create_stream(seed=0)
+    for i in range(T):
+        pa, pb = pm.push_many([a, b], [SensorFrame(seq.acc[i], seq.ori[i], seq.dist[i], None, i / 60),
+                                       SensorFrame(seq.acc[i], seq.ori[i], upper[i], None, i / 60)])
+        np.testing.assert_array_equal(pa.joints, pb.joints)

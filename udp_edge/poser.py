@@ -543,7 +543,7 @@ class Poser:
         st.last_acc, st.last_ori = acc[-1].copy(), ori[-1].copy()
         st.meas_ori = np.where(tag_ok[..., None, None], ori, np.nan)  # what orientation guidance pulls toward
         m = np.isfinite(dist) if mask is None else (np.asarray(mask, bool) & np.isfinite(dist))
-        m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
+        dist, m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
         lay = spatial_layout(np.where(d_bad, np.nan, dist), m, st.layout)
         st.layout = lay.state
         x_imu = imu_features(acc, ori, lay.dist)
@@ -950,11 +950,19 @@ def _gate_tags(acc: np.ndarray, ori: np.ndarray):
 
 def _gate_pairs(dist: np.ndarray, m: np.ndarray, tag_ok: np.ndarray, rejected: np.ndarray):
     """Usable pairs of ``dist (N, 6, 6)`` given the finite/masked ones ``m`` and the usable tags: impossible
-    distances (< 0, > 3 m) counted into ``rejected`` -> ``(m, d_bad, rejected)``."""
+    distances (< 0, > 3 m) counted into ``rejected`` -> ``(dist, m, d_bad, rejected)``.
+
+    A pair given in one direction only (an app's upper-triangular matrix, NaN below) is that pair in both:
+    the layout takes a pair only when both directions are valid, so such a matrix lost every distance while
+    ``pairs_valid`` said 7. The ingest's frames are symmetric already and pass through unchanged."""
+    mt = np.swapaxes(m, -1, -2)
+    one_way = mt & ~m
+    if one_way.any():
+        dist, m = np.where(one_way, np.swapaxes(dist, -1, -2), dist), m | mt
     off = ~np.eye(NUM_SENSORS, dtype=bool)
     d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
     m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
-    return m, d_bad, rejected + d_bad.sum((-1, -2)) // 2
+    return dist, m, d_bad, rejected + d_bad.sum((-1, -2)) // 2
 
 
 def _inputs_frames(posers: list, inputs: list) -> list:
@@ -974,7 +982,7 @@ def _inputs_frames(posers: list, inputs: list) -> list:
         st.meas_ori = meas[b : b + 1]
     fin = np.isfinite(dist)
     m = np.stack([fin[b] if x[3] is None else (np.asarray(x[3][0], bool) & fin[b]) for b, x in enumerate(inputs)])
-    m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
+    dist, m, d_bad, rejected = _gate_pairs(dist, m, tag_ok, rejected)
     lays = spatial_layout_frames(np.where(d_bad, np.nan, dist), m, [st.layout for st in sts])
     for st, lay in zip(sts, lays):
         st.layout = lay.state
