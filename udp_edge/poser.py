@@ -57,7 +57,8 @@ MAX_ACC_M_S2 = 100 * 9.80665
 
 @dataclass
 class SensorFrame:
-    """One frame of tag readings: ``acc (6, 3)`` m/s² world frame, ``ori (6, 3, 3)``, ``dist (6, 6)`` m,
+    """One frame of tag readings: ``acc (6, 3)`` m/s² world frame, ``ori (6, 3, 3)``, ``dist (6, 6)`` m (a pair
+    may be given in one direction, e.g. the upper triangle with NaN below, or in both, which are averaged),
     ``mask (6, 6)`` valid pairs (None: every finite pair), ``t`` timestamp in s (None: frame count / fps);
     ``head_pose``: a VR headset's ``(position (3,), rotation (3, 3))`` this frame, None when there is none
     or it lost tracking (:mod:`udp_edge.anchoring`)."""
