@@ -202,3 +202,30 @@ def test_numpy_refinement_of_bodies_of_two_sizes_in_one_push_many(people):
             assert np.abs(p.joints - w.joints).max() <= 1e-6 and np.abs(p.local_rot - w.local_rot).max() <= 1e-6, (i, k)
         u = unit.push(frames[1])
     assert np.abs(poses[1].joints - u.joints).max() > 0.02  # the bigger body is posed as one
+
+
+def test_one_model_shared_by_threads_gives_each_stream_its_own_poses(people):
+    """The documented thread safety, exercised: four threads, each pushing its own stream of one shared model at
+    once (the packaged model's sessions, each stream's segment starts on its own prefetch worker), give every
+    stream exactly the poses it gets pushed alone."""
+    import threading
+
+    model = PoseModel.load()
+    T = len(people[0].acc)
+
+    def run(k, out):
+        s = model.create_stream(seed=20 + k)
+        out[k] = np.stack([s.push(_frame(people[k], i, i / 60)).joints for i in range(T)])
+
+    alone = [None] * 4
+    for k in range(4):
+        run(k, alone)
+    together = [None] * 4
+    threads = [threading.Thread(target=run, args=(k, together)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not any(t.is_alive() for t in threads)
+    for k in range(4):
+        np.testing.assert_array_equal(together[k], alone[k])
