@@ -71,7 +71,8 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     ori[15:30, 4] = np.nan
     dist[40:50] = np.nan  # all distances missing
     mask[60:70, 0, :] = mask[60:70, :, 0] = False
-    dist[80, 1, 3] = np.inf
+    dist[80, 1, 3] = np.inf  # one direction of a pair: the other stands in for it
+    dist[81, 1, 3] = dist[81, 3, 1] = np.inf  # both: the pair is lost
     dist[90, 2, 5] = dist[90, 5, 2] = 10.0  # absurd: two tags of one person 10 m apart
     dist[91, 0, 4] = dist[91, 4, 0] = -0.2  # absurd: negative
     p = Poser(model, steps=5)
@@ -81,7 +82,7 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     assert q.tags_valid[[12, 16, 20, 35]].tolist() == [5, 4, 5, 6]
     assert q.pairs_valid[45] == 0 and q.layout_completed[45]
     assert q.pairs_valid[65] == 10
-    assert q.pairs_valid[80] == 14
+    assert q.pairs_valid[80] == 15 and q.pairs_valid[81] == 14
     assert q.pairs_valid[[90, 91]].tolist() == [14, 14] and q.rejected_readings[[89, 90, 91]].tolist() == [0, 1, 1]
     # the same through push
     p.reset()
