@@ -75,6 +75,7 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     dist[81, 1, 3] = dist[81, 3, 1] = np.inf  # both: the pair is lost
     dist[90, 2, 5] = dist[90, 5, 2] = 10.0  # absurd: two tags of one person 10 m apart
     dist[91, 0, 4] = dist[91, 4, 0] = -0.2  # absurd: negative
+    dist[92, 1, 2] = 7.0  # absurd in one direction only: counted, and the other direction stands in
     p = Poser(model, steps=5)
     out = p.estimate(acc, ori, dist, mask)
     assert np.all(np.isfinite(out.local_rot)) and np.all(np.isfinite(out.translation))
@@ -83,7 +84,7 @@ def test_missing_tags_pairs_and_nans_never_raise(model, seq):
     assert q.pairs_valid[45] == 0 and q.layout_completed[45]
     assert q.pairs_valid[65] == 10
     assert q.pairs_valid[80] == 15 and q.pairs_valid[81] == 14
-    assert q.pairs_valid[[90, 91]].tolist() == [14, 14] and q.rejected_readings[[89, 90, 91]].tolist() == [0, 1, 1]
+    assert q.pairs_valid[[90, 91, 92]].tolist() == [14, 14, 15] and q.rejected_readings[[89, 90, 91, 92]].tolist() == [0, 1, 1, 1]
     # the same through push
     p.reset()
     pushed = PoseSequence.from_poses([p.push(SensorFrame(acc[i], ori[i], dist[i], mask[i])) for i in range(len(acc))])

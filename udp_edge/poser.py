@@ -953,17 +953,20 @@ def _gate_pairs(dist: np.ndarray, m: np.ndarray, tag_ok: np.ndarray, rejected: n
     """Usable pairs of ``dist (N, 6, 6)`` given the finite/masked ones ``m`` and the usable tags: impossible
     distances (< 0, > 3 m) counted into ``rejected`` -> ``(dist, m, d_bad, rejected)``.
 
-    A pair given in one direction only (an app's upper-triangular matrix, NaN below) is that pair in both:
-    the layout takes a pair only when both directions are valid, so such a matrix lost every distance while
-    ``pairs_valid`` said 7. The ingest's frames are symmetric already and pass through unchanged."""
-    mt = np.swapaxes(m, -1, -2)
-    one_way = mt & ~m
-    if one_way.any():
-        dist, m = np.where(one_way, np.swapaxes(dist, -1, -2), dist), m | mt
+    A pair usable in one direction only (an app's upper-triangular matrix with NaN below, or one direction
+    impossible) is that pair in both: the layout takes a pair only when both directions are valid, so such a
+    matrix lost every distance while ``pairs_valid`` said 7. The ingest's frames are symmetric already and pass
+    through unchanged."""
     off = ~np.eye(NUM_SENSORS, dtype=bool)
     d_bad = m & off & ((np.where(m, dist, 0.0) < 0) | (np.where(m, dist, 0.0) > MAX_PAIR_DISTANCE_M))
+    rejected = rejected + (d_bad | np.swapaxes(d_bad, -1, -2)).sum((-1, -2)) // 2  # pairs with a bad reading
     m = m & ~d_bad & tag_ok[:, :, None] & tag_ok[:, None, :] & off
-    return dist, m, d_bad, rejected + d_bad.sum((-1, -2)) // 2
+    mt = np.swapaxes(m, -1, -2)
+    one_way = mt & ~m  # usable in the other direction only (missing, masked or impossible in this one)
+    if one_way.any():
+        dist, m = np.where(one_way, np.swapaxes(dist, -1, -2), dist), m | mt
+        d_bad = d_bad & ~m
+    return dist, m, d_bad, rejected
 
 
 def _inputs_frames(posers: list, inputs: list) -> list:
