@@ -13,12 +13,13 @@ each round's median call time, and over the rounds the median with min/max, and 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from results import write_json
 
 
 def _session(path: Path):
@@ -106,9 +107,7 @@ def main() -> int:
             print(f"{g} batch {r['batch']}: A {r['A']['median_ms']:.3f} ms ({r['A']['min_ms']:.3f}-{r['A']['max_ms']:.3f}), "
                   f"B {r['B']['median_ms']:.3f} ms ({r['B']['min_ms']:.3f}-{r['B']['max_ms']:.3f}), B/A {r['B_over_A']:.3f}, "
                   f"outputs differ by {r['max_output_diff']:.1e}")
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    write_json(res, a.json)
     return 0
 
 

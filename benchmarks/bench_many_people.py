@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
 from udp_edge.cli import _degrees_or_off_arg, _ori_noise_arg  # noqa: E402
 from udp_edge.pose_model import PoseModel  # noqa: E402
+from results import write_json  # noqa: E402
 
 
 def main() -> int:
@@ -103,9 +104,7 @@ def main() -> int:
         for q in ("p50", "p99"):
             res[f"vs_baseline_{q}"] = round(res["push_many"][f"{q}_ms"] / res["push_many_baseline"][f"{q}_ms"], 3)
     print(json.dumps(res, indent=1))
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    write_json(res, a.json)
     return 0
 
 

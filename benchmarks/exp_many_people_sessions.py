@@ -33,6 +33,7 @@ import udp_edge.pose_model as pose_model_mod  # noqa: E402
 import udp_edge.poser as poser_mod  # noqa: E402
 from udp_edge import SAMPLE_MOTION, SensorFrame, load_motion, synthesize  # noqa: E402
 from udp_edge.pose_model import PoseModel  # noqa: E402
+from results import write_json  # noqa: E402
 
 STAGES = ("_prepare_streams", "_inputs_frames", "_sample_streams", "_finish_streams", "_refine_streams")
 GRAPH_CALLS = ("run_estimator", "run_sampler", "run_refine", "run_prefix")
@@ -147,9 +148,7 @@ def main() -> int:
            "date": time.strftime("%Y-%m-%d %H:%M"), "people": a.people,
            "breakdown": breakdown(tags, a.ticks), "ways": live(tags, a.seconds)}
     print(json.dumps(res, indent=1))
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=1) + "\n")
+    write_json(res, a.json)
     return 0
 
 

@@ -148,11 +148,9 @@ def _ori_noise_arg(text: str):
     """``--ori-noise DEG | D1,...,D6 | off`` -> degrees (a float, or a list of 6 in tag order) or ``'off'``."""
     if text == "off":
         return "off"
-    parts = text.split(",")
-    try:
-        v = [float(x) for x in parts]
-    except ValueError:
-        v = [float("nan")]
+    from .stream import parse_floats
+
+    v = parse_floats(text) or [float("nan")]
     if len(v) not in (1, 6) or not all(np.isfinite(x) and x > 0 for x in v):
         raise argparse.ArgumentTypeError(f"expected degrees > 0 (one, or six in tag order lw,rw,lk,rk,head,root) "
                                          f"or 'off', got {text!r}")
@@ -161,11 +159,10 @@ def _ori_noise_arg(text: str):
 
 def _xyz_arg(text: str) -> str:
     """``X,Y,Z`` (three finite numbers), kept as given: ``--hmd-offset``'s metres."""
-    try:
-        v = [float(x) for x in text.split(",")]
-    except ValueError:
-        v = []
-    if len(v) != 3 or not all(np.isfinite(v)):
+    from .stream import parse_floats
+
+    v = parse_floats(text)
+    if v is None or len(v) != 3 or not all(np.isfinite(v)):
         raise argparse.ArgumentTypeError(f"expected X,Y,Z in metres (three numbers), got {text!r}")
     return text
 
@@ -174,10 +171,12 @@ def _headset_noise(spec):
     """``--headset CM,DEG`` -> (position std m, rotation std rad), or None."""
     if spec is None:
         return None
-    try:
-        cm, deg = (float(x) for x in str(spec).split(","))
-    except ValueError:
-        raise CliError(f"--headset {spec!r}: expected CM,DEG (noise of the headset's position and rotation)") from None
+    from .stream import parse_floats
+
+    v = parse_floats(spec)
+    if v is None or len(v) != 2:
+        raise CliError(f"--headset {spec!r}: expected CM,DEG (noise of the headset's position and rotation)")
+    cm, deg = v
     if not (cm >= 0 and deg >= 0 and np.isfinite(cm) and np.isfinite(deg)):
         raise CliError(f"--headset {spec!r}: expected noise >= 0")
     return cm / 100.0, np.deg2rad(deg)
@@ -311,14 +310,14 @@ def _cmd_simulate(args) -> int:
     import socket
     import time
 
-    from .recording import capture_mode, check_new_output, write_simulated_capture
+    from .recording import capture_mode, check_new_output, file_key, write_simulated_capture
     from .simulator import SimConfig, simulate_bytes
 
     to = args.to
     if not (to == "pty" or to.startswith("udp://") or to.startswith("file:")):
         raise CliError(f"--to {to!r}: expected pty, udp://HOST:PORT or file:PATH")
     if to.startswith("file:"):
-        if Path(to[5:]).exists() and Path(args.motion).exists() and Path(to[5:]).samefile(args.motion):
+        if file_key(to[5:]) == file_key(args.motion):
             raise CliError(f"--to file:{to[5:]} is the motion being simulated: the capture would destroy it; give it its own file")
         check_new_output(to[5:], "--to file:", overwrite=args.overwrite, append=args.append)
     elif args.overwrite or args.append:

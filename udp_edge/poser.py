@@ -461,23 +461,27 @@ class Poser:
                 raise ValueError(f"estimate_batch: recording {i} holds no frames (T = 0)")
             mask = None if len(r) == 3 or r[3] is None else np.asarray(r[3], bool)
             recs.append((acc, ori, dist, mask))
-        recordings = recs
-        if workers > 1 and len(recordings) > 1:
+        if workers > 1 and len(recs) > 1:
             # balance the groups by frame count, longest recordings first
-            order = sorted(range(len(recordings)), key=lambda i: -len(recordings[i][0]))
-            groups: list[list[int]] = [[] for _ in range(min(workers, len(recordings)))]
+            order = sorted(range(len(recs)), key=lambda i: -len(recs[i][0]))
+            groups: list[list[int]] = [[] for _ in range(min(workers, len(recs)))]
             load = [0] * len(groups)
             for i in order:
                 g = load.index(min(load))
                 groups[g].append(i)
-                load[g] += len(recordings[i][0])
+                load[g] += len(recs[i][0])
             with ThreadPoolExecutor(len(groups)) as ex:
-                parts = list(ex.map(lambda g: self.estimate_batch([recordings[i] for i in g]), groups))
-            out: list = [None] * len(recordings)
+                parts = list(ex.map(lambda g: self._estimate_checked([recs[i] for i in g]), groups))
+            out: list = [None] * len(recs)
             for g, res in zip(groups, parts):
                 for i, r in zip(g, res):
                     out[i] = r
             return out
+        return self._estimate_checked(recs)
+
+    def _estimate_checked(self, recs: list) -> list[PoseSequence]:
+        """:meth:`estimate_batch` of recordings already checked (``(acc, ori, dist, mask)`` arrays each), in this
+        thread."""
         streams = []
         for _ in recs:
             p = copy.copy(self)

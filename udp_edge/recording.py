@@ -32,6 +32,16 @@ class CaptureExistsError(FileExistsError):
     pass
 
 
+def file_key(path):
+    """What makes two paths one file: the (device, inode) of one that exists (through symbolic and hard links),
+    else the resolved path (a relative and an absolute name of a file not yet written)."""
+    p = Path(path)
+    if p.exists():
+        st = p.stat()
+        return st.st_dev, st.st_ino
+    return str(p.resolve())
+
+
 def check_new_output(path, what: str, overwrite: bool = False, append: bool = False, stream_ok: bool = False) -> Path:
     """Refuse a directory, a missing parent or (without ``overwrite``/``append``) an existing file; one line.
     An existing path that is no regular file (a device, a pipe) is refused unless ``stream_ok`` (a JSONL stream

@@ -24,9 +24,18 @@ from .frames import to_sdk_matrix
 from .ingest import Ingest, ReplaySource, SerialSource, UdpSource, check_port
 from .outputs import BvhWriter, JsonlWriter, NpzWriter, VmcSender, VrchatSender
 from .poser import Poser, SensorFrame
-from .recording import capture_mode, check_new_output
+from .recording import capture_mode, check_new_output, file_key
 
 MAX_QUAT_NORM_ERR = 0.1  # a headset quaternion within this of unit length is normalised; further off it is no rotation
+
+
+def parse_floats(text: str) -> list[float] | None:
+    """``"a,b,c"`` -> its numbers (inf and nan as float reads them), None where one is no number: the comma
+    lists of the options (``--hmd-offset``, ``--ori-noise``, ``--headset``), each caller checking count and range."""
+    try:
+        return [float(x) for x in str(text).split(",")]
+    except ValueError:
+        return None
 
 
 def parse_hostport(s: str, what: str) -> tuple[str, int]:
@@ -521,7 +530,7 @@ def run_calibrate(args: CalibrateConfig) -> int:
     from .calibration import calibrate
 
     _positive(args, "seconds")
-    if args.replay and Path(args.replay).exists() and Path(args.out).exists() and Path(args.replay).samefile(args.out):
+    if args.replay and file_key(args.replay) == file_key(args.out):
         raise ValueError(f"--replay and --out name the same file {args.out}: the calibration would overwrite the "
                          "capture it is made from; give --out its own file")
     check_new_output(args.out, "--out", overwrite=True)
@@ -580,8 +589,7 @@ def check_distinct_files(configs: list, suit_label: bool = False) -> None:
             path = getattr(args, flag, None)
             if not path or (flag == "jsonl" and str(path) == "-"):
                 continue
-            p = Path(path)
-            key = (p.stat().st_dev, p.stat().st_ino) if p.exists() else str(p.resolve())
+            key = file_key(path)
             who = f"--{flag}" + (f" (suit {k + 1})" if suit_label else "")
             for other_flag, other in seen.get(key, []):
                 why = _clash(other_flag, flag)
@@ -658,11 +666,8 @@ class _Person:
 
 def _hmd_offset(args: StreamConfig) -> list:
     """``--hmd-offset X,Y,Z`` (metres, head frame; none: 0, 0, 0) as three numbers, or a ValueError naming it."""
-    try:
-        off = [float(x) for x in args.hmd_offset.split(",")] if args.hmd_offset else [0.0, 0.0, 0.0]
-    except ValueError:
-        off = []
-    if len(off) != 3 or not all(map(math.isfinite, off)):
+    off = parse_floats(args.hmd_offset) if args.hmd_offset else [0.0, 0.0, 0.0]
+    if off is None or len(off) != 3 or not all(map(math.isfinite, off)):
         raise ValueError(f"--hmd-offset {args.hmd_offset!r}: expected X,Y,Z in metres (head frame)")
     return off
 
